@@ -1,0 +1,242 @@
+"""The one geometry module: intrinsics, projection, back-projection, rigid transforms, and
+the hierarchical image grid of GATs-Loc.
+
+Used by the synthetic renderer, training labels, runtime routing and evaluation alike, so
+that they cannot drift apart. Conventions:
+- OpenCV camera axes: x right, y down, z forward; metres.
+- `world_from_camera` (4, 4) maps camera points into the world (mesh) frame.
+- Pixel (u, v): u along the width (column), v along the height (row); the centre of pixel
+  (0, 0) is at (0.5, 0.5) in continuous image coordinates, so a point projecting to
+  u = fx * x / z + cx lands in column floor(u).
+- The grid is over the network input (NET_HEIGHT x NET_WIDTH = 288 x 512, landscape).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+NET_HEIGHT = 288
+NET_WIDTH = 512
+# (rows, cols) of the 7 grid levels: 1 cell, then 2 side by side, then each cell split 2x2.
+LEVEL_SHAPES: tuple[tuple[int, int], ...] = ((1, 1), (1, 2), (2, 4), (4, 8), (8, 16), (16, 32), (32, 64))
+LEVEL_DIMS: tuple[int, ...] = (256, 128, 128, 64, 64, 64, 64)
+NUM_LEVELS = len(LEVEL_SHAPES)
+DESCRIPTOR_DIM = sum(LEVEL_DIMS)  # 768
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics of an image of `width` x `height` pixels."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    def matrix(self) -> np.ndarray:
+        """(3, 3) float64 K."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def scaled(self, width: int, height: int) -> "Intrinsics":
+        """The same camera seen through an image resized to `width` x `height`."""
+        sx, sy = width / self.width, height / self.height
+        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, width, height)
+
+    def rotated_to_landscape(self) -> "Intrinsics":
+        """Intrinsics of the image rotated 90 degrees clockwise (np.rot90(img, k=-1)).
+
+        A portrait pixel (u, v) goes to (u', v') = (H - v, u) in the rotated image, so the
+        rotated camera's x axis is the old -y and its y axis the old x.
+        """
+        return Intrinsics(self.fy, self.fx, self.height - self.cy, self.cx, self.height, self.width)
+
+    def validate(self) -> None:
+        """Raise ValueError when the intrinsics are not usable."""
+        vals = np.array([self.fx, self.fy, self.cx, self.cy], dtype=np.float64)
+        if not np.all(np.isfinite(vals)):
+            raise ValueError("intrinsics must be finite numbers")
+        if self.fx <= 0 or self.fy <= 0:
+            raise ValueError("focal lengths fx and fy must be positive")
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError("image size must be positive")
+        if not (0 <= self.cx <= self.width and 0 <= self.cy <= self.height):
+            raise ValueError("principal point (cx, cy) must lie inside the image")
+
+    @property
+    def diagonal(self) -> float:
+        return float(np.hypot(self.width, self.height))
+
+
+# Camera frame of the landscape image: rotated_camera_from_portrait_camera, for points.
+# Portrait camera (x, y, z) -> rotated camera (-y, x, z).
+ROTATED_FROM_PORTRAIT = np.array(
+    [[0.0, -1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+)
+
+
+def invert_rigid(a_from_b: np.ndarray) -> np.ndarray:
+    """Inverse of a (4, 4) rigid transform, b_from_a."""
+    rot, t = a_from_b[:3, :3], a_from_b[:3, 3]
+    out = np.eye(4, dtype=np.float64)
+    out[:3, :3] = rot.T
+    out[:3, 3] = -rot.T @ t
+    return out
+
+
+def transform_points(dst_from_src: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a (4, 4) transform to (N, 3) points; keeps the dtype of `points`."""
+    rot = dst_from_src[:3, :3].astype(points.dtype, copy=False)
+    t = dst_from_src[:3, 3].astype(points.dtype, copy=False)
+    return points @ rot.T + t
+
+
+def orthonormalize(rotation: np.ndarray) -> np.ndarray:
+    """Nearest rotation matrix (SVD) to a (3, 3) matrix."""
+    u, _, vt = np.linalg.svd(rotation)
+    r = u @ vt
+    if np.linalg.det(r) < 0:
+        u[:, -1] *= -1
+        r = u @ vt
+    return r
+
+
+def project(points_camera: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Project (N, 3) camera-frame points. Returns uv (N, 2) float and z (N,).
+
+    Points with z <= 0 get uv = nan.
+    """
+    z = points_camera[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        safe_z = np.where(z > 1e-9, z, np.nan)
+        u = intr.fx * points_camera[:, 0] / safe_z + intr.cx
+        v = intr.fy * points_camera[:, 1] / safe_z + intr.cy
+    return np.stack([u, v], axis=1), z
+
+
+def in_image(uv: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(N,) bool: uv inside [0, width) x [0, height); nan is outside."""
+    with np.errstate(invalid="ignore"):
+        return (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+
+
+def pixel_rays(intr: Intrinsics) -> np.ndarray:
+    """(H, W, 3) float32 camera-frame directions with z = 1 through each pixel centre."""
+    u = (np.arange(intr.width, dtype=np.float32) + 0.5 - intr.cx) / intr.fx
+    v = (np.arange(intr.height, dtype=np.float32) + 0.5 - intr.cy) / intr.fy
+    uu, vv = np.meshgrid(u, v)
+    return np.stack([uu, vv, np.ones_like(uu)], axis=-1)
+
+
+def backproject_depth(depth: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Back-project a (H, W) metric z-depth map (0 = invalid).
+
+    Returns points (M, 3) float32 in the camera frame and the (H, W) bool mask of valid pixels.
+    """
+    valid = np.isfinite(depth) & (depth > 0)
+    rays = pixel_rays(intr)
+    pts = rays[valid] * depth[valid][:, None].astype(np.float32)
+    return pts, valid
+
+
+def backproject_pixels(uv: np.ndarray, z: np.ndarray, intr: Intrinsics) -> np.ndarray:
+    """(N, 2) continuous pixel positions with z-depth (N,) -> (N, 3) camera points."""
+    x = (uv[:, 0] - intr.cx) / intr.fx * z
+    y = (uv[:, 1] - intr.cy) / intr.fy * z
+    return np.stack([x, y, z], axis=1)
+
+
+def sample_depth(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Nearest-pixel depth at continuous positions uv (N, 2); 0 outside the image."""
+    h, w = depth.shape
+    col = np.floor(uv[:, 0]).astype(np.int64)
+    row = np.floor(uv[:, 1]).astype(np.int64)
+    ok = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    out = np.zeros(len(uv), dtype=np.float32)
+    out[ok] = depth[row[ok], col[ok]]
+    return out
+
+
+# ---------------------------------------------------------------- hierarchical grid
+
+
+def cell_of_pixel(uv: np.ndarray, level: int, width: int = NET_WIDTH, height: int = NET_HEIGHT) -> np.ndarray:
+    """(N,) int64 flat cell index (row * cols + col) at `level` of pixel positions uv (N, 2)
+    in an image of `width` x `height`; positions must be inside the image."""
+    rows, cols = LEVEL_SHAPES[level]
+    col = np.clip(np.floor(uv[:, 0] * cols / width), 0, cols - 1).astype(np.int64)
+    row = np.clip(np.floor(uv[:, 1] * rows / height), 0, rows - 1).astype(np.int64)
+    return row * cols + col
+
+
+def cell_offset(uv: np.ndarray, width: int = NET_WIDTH, height: int = NET_HEIGHT) -> np.ndarray:
+    """(N, 2) position inside the finest cell, each in [0, 1): (x along width, y along height)."""
+    rows, cols = LEVEL_SHAPES[-1]
+    gx = uv[:, 0] * cols / width
+    gy = uv[:, 1] * rows / height
+    off = np.stack([gx - np.floor(gx), gy - np.floor(gy)], axis=1)
+    return np.clip(off, 0.0, 1.0 - 1e-6)
+
+
+def pixel_of_cell(cell: np.ndarray, offset: np.ndarray, level: int = NUM_LEVELS - 1,
+                  width: int = NET_WIDTH, height: int = NET_HEIGHT) -> np.ndarray:
+    """Inverse of cell_of_pixel + cell_offset: (N,) cells and (N, 2) offsets -> (N, 2) uv."""
+    rows, cols = LEVEL_SHAPES[level]
+    row, col = np.divmod(cell, cols)
+    u = (col + offset[:, 0]) * width / cols
+    v = (row + offset[:, 1]) * height / rows
+    return np.stack([u, v], axis=1)
+
+
+def parent_cell(cell: np.ndarray, level: int) -> np.ndarray:
+    """Flat index at level-1 of the parent of flat `cell` at `level` (level >= 1)."""
+    rows, cols = LEVEL_SHAPES[level]
+    prows, pcols = LEVEL_SHAPES[level - 1]
+    row, col = np.divmod(cell, cols)
+    return (row * prows // rows) * pcols + (col * pcols // cols)
+
+
+def children_table(level: int) -> np.ndarray:
+    """(cells at level, k) int64: the flat indices at level+1 of each cell's children,
+    in a fixed order (k = 2 for level 0, else 4)."""
+    rows, cols = LEVEL_SHAPES[level]
+    crows, ccols = LEVEL_SHAPES[level + 1]
+    fr, fc = crows // rows, ccols // cols
+    table = np.empty((rows * cols, fr * fc), dtype=np.int64)
+    for r in range(rows):
+        for c in range(cols):
+            kids = [(r * fr + i) * ccols + (c * fc + j) for i in range(fr) for j in range(fc)]
+            table[r * cols + c] = kids
+    return table
+
+
+def level_slices() -> list[slice]:
+    """Slices of the 768-wide vertex descriptor belonging to each level."""
+    out, start = [], 0
+    for d in LEVEL_DIMS:
+        out.append(slice(start, start + d))
+        start += d
+    return out
+
+
+def rotation_error_deg(r_a: np.ndarray, r_b: np.ndarray) -> float:
+    """Angle of r_a^T r_b in degrees."""
+    cos = (np.trace(r_a.T @ r_b) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """world_from_camera (4, 4) of an OpenCV camera at `eye` looking at `target`, with the
+    image's up (-y) as close to `up` as possible."""
+    z = target - eye
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross(z, np.array([1.0, 0.0, 0.0]))
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    out = np.eye(4)
+    out[:3, 0], out[:3, 1], out[:3, 2], out[:3, 3] = x, y, z, eye
+    return out
