@@ -1,0 +1,239 @@
+"""Point-to-plane ICP of a frame's back-projected depth against the static part of the mesh.
+
+The target (static vertices, their normals and a k-d tree over them) is built once per scene
+and reused for every frame: open3d's `registration_icp` rebuilds its k-d tree on every call
+(about 23 ms for a 95k-vertex mesh here, the whole latency budget), so the iterations are
+written out below (Gauss-Newton on point-to-plane residuals with Huber weights) against a
+prebuilt scipy tree; open3d computes the target's vertex normals.
+
+A refinement is kept only when it lowers the truncated point-to-plane cost of the same source
+points (an MSAC-style fit: more points near the surface and smaller residuals both lower it),
+so ICP never replaces a pose by one that fits the depth worse; and, when the correspondences
+the pose came from are given, only when it keeps (almost) all of their inliers, so that a view
+of a few planes cannot slide along them.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from service.geometry import Intrinsics, backproject_depth, transform_points
+
+
+@dataclass
+class IcpConfig:
+    """Distances in metres."""
+
+    voxel: float = 0.025              # source down-sampling
+    max_points: int = 1200            # source points used at most
+    max_distances: tuple[float, ...] = (0.10, 0.05, 0.03, 0.02, 0.02, 0.02)  # |residual| gate per iteration
+    search_radius: float = 0.12       # nearest-vertex search; wider than the residual gate so
+                                      # that a coarse mesh's vertex spacing does not matter
+    huber: float = 0.01               # robust weight scale on point-to-plane residuals
+    fit_threshold: float = 0.03       # truncation of the acceptance cost and the fitness
+    min_points: int = 30              # fewer matched source points: keep the input pose
+    anchor_threshold: float = 0.05    # see refine_icp: correspondences the refined pose must keep
+    anchor_keep: float = 0.95
+    converge_translation: float = 2e-4
+    converge_rotation_deg: float = 0.02
+
+
+# From a coarse initial pose (a retrieved render, a global registration): a wide capture
+# range first, narrowing down to the fine gate.
+COARSE_ICP = IcpConfig(max_distances=(0.5, 0.4, 0.3, 0.25, 0.2, 0.15, 0.12, 0.1, 0.08, 0.06, 0.05, 0.04, 0.03,
+                                      0.03, 0.02, 0.02), max_points=1500)
+
+
+@dataclass
+class IcpResult:
+    """world_from_camera: (4, 4) float64, the refined pose when `improved`, else the input.
+    fitness: fraction of source points within `fit_threshold` of the target surface;
+    rmse: point-to-plane RMS residual of those points (metres); cost_before/cost_after: the
+    truncated cost of the input and of the ICP pose; iterations run."""
+
+    world_from_camera: np.ndarray
+    fitness: float
+    rmse: float
+    improved: bool
+    cost_before: float
+    cost_after: float
+    iterations: int = 0
+
+
+class IcpTarget:
+    """Static mesh vertices with unit normals and a k-d tree, built once per scene."""
+
+    def __init__(self, points: np.ndarray, normals: np.ndarray) -> None:
+        self.points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+        length = np.linalg.norm(nrm, axis=1, keepdims=True)
+        self.normals = np.where(length > 1e-12, nrm / np.maximum(length, 1e-12), 0.0)
+        self.tree = cKDTree(self.points) if len(self.points) else None
+
+    @classmethod
+    def from_arrays(cls, points: np.ndarray, normals: np.ndarray) -> "IcpTarget":
+        """points, normals: (N, 3) world frame (normals need not be unit length)."""
+        return cls(points, normals)
+
+    @classmethod
+    def from_mesh(cls, vertices: np.ndarray, faces: np.ndarray, static: np.ndarray | None = None) -> "IcpTarget":
+        """Target from a triangle mesh: vertex normals from the faces, only `static` vertices
+        ((N,) bool, default all) kept."""
+        import open3d as o3d
+
+        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, dtype=np.float64)),
+                                         o3d.utility.Vector3iVector(np.asarray(faces, dtype=np.int32)))
+        mesh.compute_vertex_normals()
+        normals = np.asarray(mesh.vertex_normals)
+        keep = np.ones(len(vertices), dtype=bool) if static is None else np.asarray(static, dtype=bool)
+        return cls(np.asarray(vertices)[keep], normals[keep])
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def icp_source_points(depth: np.ndarray, intr: Intrinsics, config: IcpConfig | None = None,
+                      rng: np.random.Generator | None = None) -> np.ndarray:
+    """Down-sampled camera-frame points of a (H, W) metric depth map (0 = invalid).
+
+    Returns (M, 3) float64, M <= config.max_points, voxel-filtered at config.voxel.
+    """
+    cfg = config or IcpConfig()
+    rng = rng if rng is not None else np.random.default_rng(0)
+    # A pixel stride first: voxel-filtering all 300k points of a VGA frame costs more than the ICP.
+    step = max(1, int(np.sqrt(depth.size / (6 * cfg.max_points))))
+    sub = depth[::step, ::step]
+    sub_intr = Intrinsics(intr.fx / step, intr.fy / step, intr.cx / step, intr.cy / step, sub.shape[1], sub.shape[0])
+    pts, _ = backproject_depth(sub, sub_intr)
+    return voxel_downsample(pts.astype(np.float64), cfg.voxel, cfg.max_points, rng)
+
+
+def voxel_downsample(points: np.ndarray, voxel: float, max_points: int, rng: np.random.Generator) -> np.ndarray:
+    """(N, 3) -> (M, 3): one point (the first) per voxel, then a random subset of max_points."""
+    if len(points) == 0:
+        return points.reshape(0, 3)
+    keys = np.floor(points / voxel).astype(np.int64)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, first = np.unique(flat, return_index=True)
+    out = points[np.sort(first)]
+    if len(out) > max_points:
+        out = out[np.sort(rng.choice(len(out), size=max_points, replace=False))]
+    return out
+
+
+def _rotation_from_vector(omega: np.ndarray) -> np.ndarray:
+    angle = float(np.linalg.norm(omega))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = omega / angle
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * kx + (1.0 - np.cos(angle)) * (kx @ kx)
+
+
+def _match(target: IcpTarget, world: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest target vertex within `radius` of each (M, 3) world point.
+    Returns (M,) int64 index (len(target) where none) and (M,) point-to-plane residuals
+    (inf where none)."""
+    dist, idx = target.tree.query(world, k=1, distance_upper_bound=radius)
+    found = np.isfinite(dist)
+    safe = np.where(found, idx, 0)
+    res = np.einsum("md,md->m", world - target.points[safe], target.normals[safe])
+    return np.where(found, idx, len(target)), np.where(found, res, np.inf)
+
+
+def fit_cost(world_from_camera: np.ndarray, camera_points: np.ndarray, target: IcpTarget,
+             threshold: float, radius: float = 0.12) -> tuple[float, float, float]:
+    """Truncated point-to-plane fit of camera points (M, 3) placed by world_from_camera.
+
+    Returns (cost = mean(min(r^2, threshold^2)) / threshold^2 in [0, 1], fitness = fraction
+    of points with |r| < threshold to a vertex within `radius`, rmse of those).
+    """
+    if len(camera_points) == 0 or target.tree is None:
+        return 1.0, 0.0, float("nan")
+    world = transform_points(world_from_camera, camera_points)
+    _, res = _match(target, world, radius)
+    return _fit_of_residuals(res, threshold)
+
+
+def _fit_of_residuals(res: np.ndarray, threshold: float) -> tuple[float, float, float]:
+    good = np.abs(res) < threshold
+    cost = float(np.mean(np.minimum(res ** 2, threshold ** 2)) / threshold ** 2)
+    rmse = float(np.sqrt(np.mean(res[good] ** 2))) if good.any() else float("nan")
+    return cost, float(good.mean()), rmse
+
+
+def anchor_inliers(world_from_camera: np.ndarray, anchor_camera: np.ndarray, anchor_world: np.ndarray,
+                   threshold: float) -> int:
+    """How many 3D-3D pairs (camera (K, 3), world (K, 3)) the pose maps within threshold."""
+    diff = transform_points(world_from_camera, anchor_camera) - anchor_world
+    return int((np.einsum("kd,kd->k", diff, diff) < threshold ** 2).sum())
+
+
+def refine_icp(world_from_camera: np.ndarray, camera_points: np.ndarray, target: IcpTarget,
+               config: IcpConfig | None = None, anchor_camera: np.ndarray | None = None,
+               anchor_world: np.ndarray | None = None) -> IcpResult:
+    """Refine a pose by point-to-plane ICP.
+
+    world_from_camera: (4, 4) initial pose; camera_points: (M, 3) float camera-frame points
+    (use `icp_source_points`); target: the scene's IcpTarget. Never raises on empty input:
+    the input pose comes back with improved=False.
+
+    anchor_camera, anchor_world: (K, 3) the correspondences the pose came from (RANSAC's
+    inliers). When given, the refined pose must also keep `anchor_keep` of them within
+    `anchor_threshold`: depth alone lets a view dominated by a few planes slide along them
+    (and, in a changed room, towards moved furniture), and the correspondences pin it.
+    """
+    cfg = config or IcpConfig()
+    init = np.asarray(world_from_camera, dtype=np.float64)
+    src = np.asarray(camera_points, dtype=np.float64).reshape(-1, 3)
+    src = src[np.isfinite(src).all(axis=1)]
+    if len(src) < cfg.min_points or target.tree is None or not np.isfinite(init).all():
+        cost0, fit0, rmse0 = fit_cost(init, src, target, cfg.fit_threshold, cfg.search_radius)
+        return IcpResult(init, fit0, rmse0, False, cost0, cost0, 0)
+    # The first iteration's nearest neighbours also give the input pose's fit when the radii agree.
+    first_radius = max(cfg.search_radius, cfg.max_distances[0])
+    first = _match(target, transform_points(init, src), first_radius)
+    if first_radius == cfg.search_radius:
+        cost0, fit0, rmse0 = _fit_of_residuals(first[1], cfg.fit_threshold)
+    else:
+        cost0, fit0, rmse0 = fit_cost(init, src, target, cfg.fit_threshold, cfg.search_radius)
+
+    pose = init.copy()
+    it = 0
+    for it, max_d in enumerate(cfg.max_distances, start=1):
+        world = transform_points(pose, src)
+        idx, res = first if it == 1 else _match(target, world, max(cfg.search_radius, max_d))
+        ok = np.abs(res) < max_d
+        if ok.sum() < cfg.min_points:
+            break
+        q, n, r = world[ok], target.normals[idx[ok]], res[ok]
+        # Huber weights: quadratic near the surface, linear for points on moved objects.
+        huber = max(cfg.huber, 0.2 * max_d)
+        w = np.where(np.abs(r) <= huber, 1.0, huber / np.maximum(np.abs(r), 1e-12))
+        jac = np.concatenate([np.cross(q, n), n], axis=1)  # (K, 6): d r / d (omega, delta)
+        jw = jac * w[:, None]
+        hess = jw.T @ jac + 1e-9 * np.eye(6)
+        step = -np.linalg.solve(hess, jw.T @ r)
+        update = np.eye(4)
+        update[:3, :3] = _rotation_from_vector(step[:3])
+        update[:3, 3] = step[3:]
+        pose = update @ pose
+        if (np.linalg.norm(step[3:]) < cfg.converge_translation
+                and np.degrees(np.linalg.norm(step[:3])) < cfg.converge_rotation_deg
+                and max_d <= min(cfg.max_distances)):
+            break
+    cost1, fit1, rmse1 = fit_cost(pose, src, target, cfg.fit_threshold, cfg.search_radius)
+    consistent = True
+    if anchor_camera is not None and anchor_world is not None and len(anchor_camera):
+        a_cam = np.asarray(anchor_camera, dtype=np.float64).reshape(-1, 3)
+        a_world = np.asarray(anchor_world, dtype=np.float64).reshape(-1, 3)
+        before = anchor_inliers(init, a_cam, a_world, cfg.anchor_threshold)
+        after = anchor_inliers(pose, a_cam, a_world, cfg.anchor_threshold)
+        consistent = after >= cfg.anchor_keep * before
+    if cost1 < cost0 and consistent:
+        return IcpResult(pose, fit1, rmse1, True, cost0, cost1, it)
+    return IcpResult(init, fit0, rmse0, False, cost0, cost1, it)

@@ -1,0 +1,125 @@
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+from scipy.spatial.transform import Rotation
+
+from service.geometry import Intrinsics, look_at, rotation_error_deg
+from service.pipeline.icp import IcpConfig, IcpTarget, fit_cost, icp_source_points, refine_icp, voxel_downsample
+from service.render import MeshRenderer
+
+INTR = Intrinsics(160.0, 160.0, 80.0, 60.0, 160, 120)
+
+
+def room_mesh() -> tuple[np.ndarray, np.ndarray]:
+    """A 5 x 4 x 3 m room with two boxes in it, densely tessellated (vertices at most 8 cm apart)."""
+    parts = []
+    for size, origin in (((5.0, 4.0, 3.0), (0.0, 0.0, 0.0)), ((1.0, 0.6, 0.8), (1.0, 1.0, 0.0)),
+                         ((0.5, 1.2, 1.5), (3.5, 2.2, 0.0))):
+        box = o3d.geometry.TriangleMesh.create_box(*size)
+        box.translate(origin)
+        box = box.subdivide_midpoint(6)
+        parts.append(box)
+    mesh = parts[0] + parts[1] + parts[2]
+    return np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    vertices, faces = room_mesh()
+    target = IcpTarget.from_mesh(vertices, faces)
+    renderer = MeshRenderer(vertices, faces)
+    gt = look_at(np.array([4.2, 0.6, 1.5]), np.array([1.5, 1.8, 0.7]), np.array([0.0, 0.0, 1.0]))
+    depth = renderer.render(gt, INTR).depth
+    src = icp_source_points(depth, INTR, IcpConfig(max_points=1500))
+    return target, gt, src
+
+
+def errors(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), rotation_error_deg(a[:3, :3], b[:3, :3])
+
+
+def perturb(pose: np.ndarray, rng: np.random.Generator, t: float, deg: float) -> np.ndarray:
+    out = pose.copy()
+    axis = rng.normal(size=3)
+    out[:3, :3] = Rotation.from_rotvec(np.radians(deg) * axis / np.linalg.norm(axis)).as_matrix() @ pose[:3, :3]
+    direction = rng.normal(size=3)
+    out[:3, 3] += t * direction / np.linalg.norm(direction)
+    return out
+
+
+def test_source_points_shape_and_voxel(scene):
+    _, _, src = scene
+    assert src.ndim == 2 and src.shape[1] == 3 and 100 < len(src) <= 1500
+    assert np.all(src[:, 2] > 0)
+
+
+def test_voxel_downsample_keeps_one_per_voxel():
+    pts = np.array([[0.0, 0, 0], [0.01, 0.01, 0.01], [0.5, 0, 0]])
+    out = voxel_downsample(pts, 0.1, 10, np.random.default_rng(0))
+    assert len(out) == 2
+
+
+def test_perturbed_good_pose_gets_better(scene):
+    target, gt, src = scene
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        start = perturb(gt, rng, 0.04, 2.0)
+        res = refine_icp(start, src, target)
+        t0, r0 = errors(start, gt)
+        t1, r1 = errors(res.world_from_camera, gt)
+        assert res.improved and res.cost_after < res.cost_before
+        assert t1 < 0.01 and r1 < 0.5 and t1 < t0 and r1 < r0
+        assert 0.9 < res.fitness <= 1.0
+
+
+def test_good_pose_does_not_get_worse(scene):
+    target, gt, src = scene
+    res = refine_icp(gt, src, target)
+    t1, r1 = errors(res.world_from_camera, gt)
+    assert t1 < 0.005 and r1 < 0.2
+    assert res.fitness > 0.95 and res.rmse < 0.01
+
+
+def test_icp_is_rejected_when_it_fits_worse(scene):
+    target, gt, src = scene
+    # A fit that ends after one huge-distance step cannot be trusted; the acceptance test
+    # compares the truncated costs and keeps the input pose when ICP did not lower it.
+    far = perturb(gt, np.random.default_rng(1), 1.5, 40.0)
+    res = refine_icp(far, src, target)
+    if not res.improved:
+        np.testing.assert_array_equal(res.world_from_camera, far)
+    assert res.cost_after <= res.cost_before or not res.improved
+    cost_far, _, _ = fit_cost(far, src, target, IcpConfig().fit_threshold)
+    cost_gt, _, _ = fit_cost(gt, src, target, IcpConfig().fit_threshold)
+    assert cost_gt < cost_far
+
+
+def test_empty_source_keeps_pose(scene):
+    target, gt, _ = scene
+    res = refine_icp(gt, np.zeros((0, 3)), target)
+    assert not res.improved
+    np.testing.assert_array_equal(res.world_from_camera, gt)
+
+
+def test_empty_target_keeps_pose(scene):
+    _, gt, src = scene
+    res = refine_icp(gt, src, IcpTarget.from_arrays(np.zeros((0, 3)), np.zeros((0, 3))))
+    assert not res.improved and res.fitness == 0.0
+
+
+def test_anchor_correspondences_veto_a_refinement_that_contradicts_them(scene):
+    target, gt, src = scene
+    rng = np.random.default_rng(3)
+    start = perturb(gt, rng, 0.07, 1.0)
+    anchor_cam = rng.uniform([-1, -1, 1], [1, 1, 3], (200, 3))
+    # Correspondences that agree with the start pose: ICP would move 7 cm away from all of them.
+    agree_start = anchor_cam @ start[:3, :3].T + start[:3, 3]
+    vetoed = refine_icp(start, src, target, anchor_camera=anchor_cam, anchor_world=agree_start)
+    assert not vetoed.improved
+    np.testing.assert_array_equal(vetoed.world_from_camera, start)
+    # Correspondences that agree with the truth: the same refinement is kept.
+    agree_gt = anchor_cam @ gt[:3, :3].T + gt[:3, 3]
+    kept = refine_icp(start, src, target, anchor_camera=anchor_cam, anchor_world=agree_gt)
+    assert kept.improved and errors(kept.world_from_camera, gt)[0] < 0.01
