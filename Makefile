@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 DEBS    := libusb-1.0-0 libgomp1 redis-server
 
-.PHONY: setup run test test-fast openapi train-tiny clean
+.PHONY: setup run test test-fast openapi openapi-check train-tiny clean
 
 setup: $(STAMP)
 
@@ -17,8 +17,11 @@ $(STAMP): pyproject.toml
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
 	fi
 	@[ -x $(BIN)/python ] || $(PY) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[dev,train]'
+	@if $(BIN)/python .ci/deps_ok.py dev train >/dev/null 2>&1; then \
+	  echo "python dependencies already installed"; \
+	else \
+	  $(BIN)/pip install -q --upgrade pip && $(BIN)/pip install -q -e '.[dev,train]'; \
+	fi
 	@touch $(STAMP)
 
 run: setup
@@ -29,6 +32,9 @@ test: setup
 
 openapi: setup
 	$(BIN)/reloc openapi --out openapi/openapi.json
+
+openapi-check: setup
+	$(BIN)/reloc openapi --check
 
 clean:
 	rm -rf $(VENV) .pytest_cache

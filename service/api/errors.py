@@ -1,0 +1,131 @@
+"""Mapping of every failure to an HTTP status and a `{"detail": "..."}` body for a person."""
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service.api.middleware import template_regex
+from service.pipeline.decode import DecodeError
+from service.scene.load import MeshError
+from service.store.base import StoreUnavailable, VersionConflict
+
+log = logging.getLogger("reloc.errors")
+
+SCENE_ID_RULE = "scene_id must be 1 to 64 characters of A-Z a-z 0-9 _ . - and must not start with '.'"
+
+
+class SceneNotFound(LookupError):
+    def __init__(self, scene_id: str) -> None:
+        super().__init__(f"scene {scene_id!r} is not registered")
+
+
+class UnknownModel(ValueError):
+    """Registration named a model that is not installed (422)."""
+
+
+class NotReady(RuntimeError):
+    """The worker cannot serve this call now (no model loaded, ...): 503."""
+
+
+class Saturated(RuntimeError):
+    """The bounded queue is full: 429 with Retry-After."""
+
+    def __init__(self, what: str, retry_after_s: int) -> None:
+        super().__init__(f"too many {what} pending; retry later")
+        self.retry_after_s = retry_after_s
+
+
+def _detail(status: int, detail: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse({"detail": detail}, status_code=status, headers=headers)
+
+
+def _validation_message(exc: RequestValidationError) -> str:
+    parts = []
+    for err in exc.errors():
+        loc = [str(x) for x in err.get("loc", ()) if x not in ("body", "path", "query", "header", "form")]
+        field = ".".join(loc) or "request"
+        if field == "scene_id":
+            parts.append(SCENE_ID_RULE)
+        elif err.get("type") == "missing":
+            parts.append(f"field '{field}' is required")
+        else:
+            parts.append(f"{field}: {err.get('msg', 'invalid')}")
+    return "; ".join(dict.fromkeys(parts)) or "invalid request"
+
+
+def _allowed_methods(request: Request) -> str:
+    """Every documented method on this path (Starlette names only the first matching route's)."""
+    methods: set[str] = set()
+    for template, ops in request.app.openapi()["paths"].items():
+        if template_regex(template).match(request.url.path):
+            methods |= {m.upper() for m in ops}
+    return ", ".join(sorted(methods))
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        headers = dict(getattr(exc, "headers", None) or {})
+        if exc.status_code == 405:
+            headers["Allow"] = _allowed_methods(request)
+        return _detail(exc.status_code, str(exc.detail), headers or None)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        return _detail(422, _validation_message(exc))
+
+    @app.exception_handler(DecodeError)
+    async def decode_error(request: Request, exc: DecodeError) -> JSONResponse:
+        return _detail(422, str(exc))
+
+    @app.exception_handler(MeshError)
+    async def mesh_error(request: Request, exc: MeshError) -> JSONResponse:
+        return _detail(422, str(exc))
+
+    @app.exception_handler(UnknownModel)
+    async def unknown_model(request: Request, exc: UnknownModel) -> JSONResponse:
+        return _detail(422, str(exc))
+
+    @app.exception_handler(SceneNotFound)
+    async def not_found(request: Request, exc: SceneNotFound) -> JSONResponse:
+        return _detail(404, str(exc))
+
+    @app.exception_handler(VersionConflict)
+    async def conflict(request: Request, exc: VersionConflict) -> JSONResponse:
+        return _detail(409, str(exc))
+
+    @app.exception_handler(Saturated)
+    async def saturated(request: Request, exc: Saturated) -> JSONResponse:
+        return _detail(429, str(exc), {"Retry-After": str(exc.retry_after_s)})
+
+    @app.exception_handler(StoreUnavailable)
+    async def store_down(request: Request, exc: StoreUnavailable) -> JSONResponse:
+        log.warning("store unavailable", extra={"error": str(exc)})
+        return _detail(503, f"scene store unavailable: {exc}", {"Retry-After": "2"})
+
+    @app.exception_handler(NotReady)
+    async def not_ready(request: Request, exc: NotReady) -> JSONResponse:
+        return _detail(503, str(exc), {"Retry-After": "5"})
+
+
+def error_responses(*codes: int) -> dict[int | str, dict]:
+    """OpenAPI `responses` entries with the ErrorResponse body for the given status codes."""
+    from service.schemas import ErrorResponse
+
+    text = {
+        400: "malformed request body (e.g. broken multipart framing)",
+        401: "missing or wrong credentials (admin bearer token or X-API-Key)",
+        404: "unknown scene",
+        409: "a newer registration of the same scene finished first",
+        413: "request body over the configured limit",
+        422: "invalid input: unreadable image or mesh, wrong bit depth, bad intrinsics, bad scene_id, "
+             "missing field",
+        429: "too many pending calls on this worker; retry after the Retry-After seconds",
+        503: "not ready: no model loaded, scene store unreachable, or admin disabled "
+             "(RELOC_ADMIN_TOKEN unset)",
+    }
+    return {c: {"model": ErrorResponse, "description": text[c]} for c in codes}

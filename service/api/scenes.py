@@ -1,0 +1,47 @@
+"""Public scene routes: list, describe, localise a frame."""
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, File, Form, Request, UploadFile
+
+from service.api.deps import ApiKeyAuth, RuntimeDep, SceneId
+from service.api.errors import SceneNotFound, error_responses
+from service.schemas import LocalizeResult, SceneInfo, SceneList
+
+router = APIRouter(tags=["scenes"])
+
+
+@router.get("/scenes", operation_id="list_scenes", response_model=SceneList, summary="list registered scenes", responses=error_responses(503))
+def list_scenes(runtime: RuntimeDep) -> SceneList:
+    return SceneList(scenes=[SceneInfo(**info) for info in runtime.store.list()])
+
+
+@router.get("/scenes/{scene_id}", operation_id="get_scene", response_model=SceneInfo, summary="one scene",
+            responses=error_responses(404, 422, 503))
+def get_scene(scene_id: SceneId, runtime: RuntimeDep) -> SceneInfo:
+    info = runtime.store.head(scene_id)
+    if info is None:
+        raise SceneNotFound(scene_id)
+    return SceneInfo(**info)
+
+
+@router.post("/scenes/{scene_id}/localize", operation_id="localize", response_model=LocalizeResult,
+             summary="estimate the camera pose of one RGB-D frame", dependencies=[ApiKeyAuth],
+             responses=error_responses(400, 401, 404, 413, 422, 429, 503))
+async def localize(
+    scene_id: SceneId,
+    runtime: RuntimeDep,
+    request: Request,
+    rgb: Annotated[UploadFile, File(description="PNG or JPEG, 8-bit colour")],
+    depth: Annotated[UploadFile, File(description="PNG, 16-bit, one channel, 0 = no measurement; "
+                                                  "registered to rgb, same field of view, any resolution")],
+    fx: Annotated[float, Form(description="focal length in rgb pixels")],
+    fy: Annotated[float, Form(description="focal length in rgb pixels")],
+    cx: Annotated[float, Form(description="principal point, rgb pixels")],
+    cy: Annotated[float, Form(description="principal point, rgb pixels")],
+    depth_scale: Annotated[float, Form(description="depth units per metre")] = 1000.0,
+) -> LocalizeResult:
+    rgb_bytes, depth_bytes = await rgb.read(), await depth.read()
+    result = await runtime.localize(scene_id, rgb_bytes, depth_bytes, fx, fy, cx, cy, depth_scale)
+    return LocalizeResult(**result, request_id=request.scope.get("state", {}).get("request_id"))

@@ -1,0 +1,75 @@
+"""The FastAPI application: factory and lifespan.
+
+The lifespan opens the store, loads every installed model's ONNX sessions once, and registers
+the sample scene when configured (the default of `make run`), before the first request.
+"""
+from __future__ import annotations
+
+import logging
+import re
+from contextlib import asynccontextmanager
+from typing import AsyncIterator
+
+from fastapi import FastAPI
+
+from service.api import admin, health, scenes
+from service.api.errors import install_error_handlers
+from service.api.metrics import Metrics
+from service.api.middleware import BodyLimitMiddleware, RequestContextMiddleware
+from service.pipeline.encoders import ModelBundle
+from service.runtime import Runtime, load_bundles
+from service.settings import Settings, get_settings
+from service.store import SceneStore, open_store
+
+log = logging.getLogger("reloc.app")
+API_VERSION = "1.0.0"
+_ADMIN_PUT = re.compile(r"^/admin/scenes/[^/]+$")
+
+DESCRIPTION = """Camera relocalisation (GATs-Loc) against registered scene meshes.
+
+Register a textured or vertex-coloured triangle mesh (admin), then send one RGB-D frame with its
+pinhole intrinsics and get back the 4x4 camera-to-world pose, a confidence in [0, 1] and a status.
+Every error body is `{"detail": "..."}`."""
+
+
+def create_app(settings: Settings | None = None, *, store: SceneStore | None = None,
+               bundles: dict[str, ModelBundle] | None = None) -> FastAPI:
+    """The app. Arguments left out come from the settings (environment) in the lifespan;
+    tests pass their own store or models."""
+    settings = settings or get_settings()
+    metrics = Metrics()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        runtime = Runtime(settings, store if store is not None else open_store(settings),
+                          bundles if bundles is not None else load_bundles(settings.models_dir, settings.onnx_threads),
+                          metrics)
+        app.state.runtime = runtime
+        log.info("starting", extra={"store": settings.store, "models": sorted(runtime.bundles),
+                                    "onnx_threads": settings.onnx_threads, "queue_size": settings.queue_size})
+        runtime.autoload_sample()
+        try:
+            yield
+        finally:
+            log.info("shutting down")
+            runtime.close()
+
+    app = FastAPI(title="reloc", version=API_VERSION, description=DESCRIPTION, lifespan=lifespan)
+    install_error_handlers(app)
+    app.include_router(health.router)
+    app.include_router(scenes.router)
+    app.include_router(admin.router)
+
+    def body_limit(method: str, path: str) -> int:
+        if method == "PUT" and _ADMIN_PUT.match(path):
+            return settings.max_mesh_body_bytes
+        return settings.max_body_bytes
+
+    def saturated() -> bool:
+        runtime = getattr(app.state, "runtime", None)
+        return runtime is not None and runtime.localize_queue.full
+
+    app.add_middleware(BodyLimitMiddleware, limit=body_limit, saturated=saturated,
+                       retry_after_s=settings.retry_after_s, on_reject=metrics.rejected.inc)
+    app.add_middleware(RequestContextMiddleware, metrics=metrics, templates=lambda: list(app.openapi()["paths"]))
+    return app

@@ -1,0 +1,107 @@
+"""One RGB-D frame + a prepared scene -> a pose, its confidence and status.
+
+A short list of timed stages, shared by the HTTP route and `reloc eval`:
+preprocess -> encode -> route -> correspond -> solve_pose -> refine_icp -> confidence.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service.geometry import Intrinsics
+from service.pipeline.confidence import pose_confidence
+from service.pipeline.correspond import correspondences
+from service.pipeline.encoders import ModelBundle
+from service.pipeline.icp import IcpConfig, icp_source_points, refine_icp
+from service.pipeline.ransac import RansacConfig, solve_pose
+from service.pipeline.routing import RoutingConfig, route
+from service.scene.registration import PreparedScene
+
+
+@dataclass
+class LocalizeConfig:
+    """confidence_threshold: below it a pose is 'limited'; min_valid_depth: fraction of pixels
+    with depth below which no pose is tried ('depth_mostly_missing'); icp: refine or not."""
+
+    confidence_threshold: float = 0.5
+    min_valid_depth: float = 0.05
+    icp: bool = True
+    seed: int = 0
+    routing: RoutingConfig | None = None
+    ransac: RansacConfig | None = None
+    icp_config: IcpConfig | None = None
+
+
+@dataclass
+class LocalizeOutcome:
+    """world_from_camera: (4, 4) float64 or None; confidence in [0, 1]; status 'ok' | 'limited' |
+    'failed'; reason: None for 'ok', else a stable word; timing_ms: per stage."""
+
+    world_from_camera: np.ndarray | None
+    confidence: float
+    status: str
+    reason: str | None
+    inliers: int
+    timing_ms: dict[str, float] = field(default_factory=dict)
+    correspondences: int = 0
+    icp_fitness: float | None = None
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.times: dict[str, float] = {}
+        self._t = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.times[stage] = round((now - self._t) * 1000.0, 3)
+        self._t = now
+
+
+def _failed(reason: str, clock: _Clock, inliers: int = 0, n_corr: int = 0) -> LocalizeOutcome:
+    return LocalizeOutcome(None, 0.0, "failed", reason, inliers, clock.times, n_corr)
+
+
+def localize(bundle: ModelBundle, scene: PreparedScene, color: np.ndarray, depth: np.ndarray,
+             intr: Intrinsics, config: LocalizeConfig | None = None) -> LocalizeOutcome:
+    """color: (H, W, 3) uint8; depth: (H, W) float32 metres registered to color, 0 = none;
+    intr: of color. The pose maps OpenCV camera points into the scene's mesh frame."""
+    cfg = config or LocalizeConfig()
+    clock = _Clock()
+    coverage = float(np.count_nonzero(depth > 0)) / max(depth.size, 1)
+    if coverage < cfg.min_valid_depth:
+        return _failed("depth_mostly_missing", clock)
+    record = scene.record
+
+    netframe = bundle.prepare(color, depth, intr)
+    clock.lap("preprocess")
+    image_embedding = bundle.encode_image(netframe)
+    clock.lap("encode")
+    routed = route(bundle, record.embeddings, image_embedding, cfg.routing)
+    clock.lap("route")
+    corr = correspondences(routed, netframe, record.vertices, record.static)
+    clock.lap("correspond")
+    estimate = solve_pose(corr.camera_points, corr.world_points, corr.static, corr.weights, cfg.ransac,
+                          np.random.default_rng(cfg.seed))
+    clock.lap("solve_pose")
+    if estimate.world_from_camera is None:
+        return _failed(estimate.reason or "no_hypothesis", clock, estimate.inliers, len(corr))
+
+    world_from_camera = estimate.world_from_camera
+    icp_fitness = icp_rmse = None
+    if cfg.icp and len(scene.icp_target):
+        source = icp_source_points(depth, intr, cfg.icp_config, np.random.default_rng(cfg.seed))
+        refined = refine_icp(world_from_camera, source, scene.icp_target, cfg.icp_config)
+        icp_fitness, icp_rmse = refined.fitness, refined.rmse
+        if refined.improved:
+            world_from_camera = refined.world_from_camera
+    clock.lap("refine_icp")
+    confidence = pose_confidence(estimate.inliers, estimate.static_count, estimate.inlier_rmse,
+                                 icp_fitness, icp_rmse, coverage)
+    confidence = float(np.clip(confidence, 0.0, 1.0)) if np.isfinite(confidence) else 0.0
+    clock.lap("confidence")
+    status, reason = ("ok", None) if confidence >= cfg.confidence_threshold else ("limited", "low_confidence")
+    return LocalizeOutcome(world_from_camera, confidence, status, reason, int(estimate.inliers),
+                           clock.times, len(corr), icp_fitness)

@@ -1,0 +1,100 @@
+"""Registration: a validated SceneMesh -> the SceneRecord the store keeps, and per worker the
+PreparedScene that localisation uses (record + ICP target, built once per scene version).
+
+Steps: vertex normals, normalisation into [-1, 1], neighbour lists, the 12 vertex features,
+the mesh encoder (ONNX, float16 output), the static mask from the movable classes.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+
+import numpy as np
+
+from scenes.dataset import SceneMesh
+from service.pipeline.encoders import ModelBundle
+from service.pipeline.icp import IcpTarget
+from service.scene.features import neighbour_lists, normalisation, vertex_features, vertex_normals
+from service.store.base import SceneRecord
+
+
+def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray,
+                  semantic_colors: np.ndarray | None, movable: np.ndarray | None, up: np.ndarray,
+                  bundle: ModelBundle, scene_id: str = "scene", model_name: str | None = None,
+                  timing_ms: dict[str, float] | None = None) -> SceneRecord:
+    """Everything the store keeps of one scene version.
+
+    mesh_vertices: (N, 3) float32 metres, world frame; faces: (M, 3) int32; colors: (N, 3) uint8;
+    semantic_colors: (N, 3) uint8 or None (unknown class, zero features); movable: (N,) bool or
+    None (all static); up: (3,) world up. timing_ms, when given, receives the time per step.
+    """
+    t = time.perf_counter()
+    times = timing_ms if timing_ms is not None else {}
+
+    def lap(name: str) -> None:
+        nonlocal t
+        now = time.perf_counter()
+        times[name] = round((now - t) * 1000.0, 3)
+        t = now
+
+    vertices = np.ascontiguousarray(mesh_vertices, dtype=np.float32)
+    faces = np.ascontiguousarray(faces, dtype=np.int32)
+    n = len(vertices)
+    normals = vertex_normals(vertices, faces)
+    center, scale = normalisation(vertices)
+    lap("normals")
+    neighbours = neighbour_lists(faces, n, bundle.neighbours)
+    lap("neighbours")
+    features = vertex_features(vertices, normals, colors, semantic_colors, center, scale)
+    embeddings = np.ascontiguousarray(bundle.embed_mesh(features, neighbours), dtype=np.float16)
+    lap("mesh_encoder")
+    static = np.ones(n, dtype=bool) if movable is None else ~np.asarray(movable, dtype=bool)
+    record = SceneRecord(
+        scene_id=scene_id, model=model_name or bundle.name, vertices=vertices, faces=faces,
+        normals=normals.astype(np.float32), colors=np.ascontiguousarray(colors, dtype=np.uint8),
+        static=static, embeddings=embeddings, center=np.asarray(center, np.float64), scale=float(scale),
+        up=np.asarray(up, np.float64),
+        registered_at=datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ"),
+        extra={"model_version": str(bundle.meta.get("version", "")), "neighbours": int(bundle.neighbours)},
+    )
+    record.check()
+    return record
+
+
+@dataclass
+class PreparedScene:
+    """One scene version ready for localisation in this worker.
+
+    record: the stored arrays (shared, read-only); icp_target: static vertices + normals with
+    their k-d tree; static_count: number of static vertices.
+    """
+
+    record: SceneRecord
+    icp_target: IcpTarget
+    static_count: int
+    built_ms: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def scene_id(self) -> str:
+        return self.record.scene_id
+
+    @property
+    def version(self) -> int:
+        return self.record.version
+
+    @classmethod
+    def from_mesh(cls, mesh: SceneMesh, bundle: ModelBundle, scene_id: str = "scene") -> "PreparedScene":
+        """Register a SceneMesh (scenes/dataset.py) in memory only, as `reloc eval` does."""
+        record = prepare_scene(mesh.vertices, mesh.faces, mesh.colors, mesh.semantic_colors, mesh.movable,
+                               mesh.up, bundle, scene_id=scene_id)
+        record.version = 1
+        return cls.from_record(record)
+
+    @classmethod
+    def from_record(cls, record: SceneRecord) -> "PreparedScene":
+        t0 = time.perf_counter()
+        static = np.asarray(record.static, dtype=bool)
+        target = IcpTarget.from_arrays(record.vertices[static], record.normals[static])
+        return cls(record, target, int(static.sum()), (time.perf_counter() - t0) * 1000.0)

@@ -1,0 +1,73 @@
+"""Request and response models of the HTTP API; the OpenAPI file is generated from these."""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class ErrorResponse(BaseModel):
+    """Body of every 4xx and 5xx answer."""
+
+    detail: str = Field(..., description="what is wrong, for a person")
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+
+
+class Readiness(BaseModel):
+    status: Literal["ready"] = "ready"
+    models: list[str] = Field(..., description="installed model names")
+    default_model: str
+    store: Literal["memory", "redis"]
+    scenes_cached: int = Field(..., description="prepared scenes held by the worker that answered")
+
+
+class SceneInfo(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"example": {
+        "scene_id": "office", "version": 3, "vertices": 61234, "faces": 120003, "static_vertices": 55012,
+        "registered_at": "2026-12-12T09:00:00Z", "model": "gatsloc-cpu"}})
+
+    scene_id: str
+    version: int = Field(..., ge=1, description="grows with every replacement of the scene")
+    vertices: int = Field(..., ge=0)
+    faces: int = Field(..., ge=0)
+    static_vertices: int = Field(..., ge=0, description="vertices that may vote for a pose")
+    registered_at: str = Field(..., description="ISO 8601 UTC time of this version's registration")
+    model: str = Field(..., description="name of the model whose mesh encoder embedded the scene")
+    up: list[float] | None = Field(None, min_length=3, max_length=3, description="the mesh's up direction")
+    embedding_dim: int | None = Field(None, description="width of the stored vertex embeddings")
+
+
+class SceneList(BaseModel):
+    scenes: list[SceneInfo]
+
+
+class LocalizeResult(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"example": {
+        "scene_id": "office", "scene_version": 3,
+        "pose": [[1, 0, 0, 0.5], [0, 1, 0, 1.2], [0, 0, 1, -0.3], [0, 0, 0, 1]],
+        "nan": False, "status": "ok", "reason": None, "confidence": 0.93, "inliers": 412,
+        "timing_ms": {"decode": 3.1, "encode": 21.0}}})
+
+    scene_id: str
+    scene_version: int = Field(..., description="version of the scene that answered")
+    pose: list[list[float]] | None = Field(
+        ..., description="4x4 world_from_camera (OpenCV camera: x right, y down, z forward; metres); "
+                         "null exactly when nan is true")
+    nan: bool = Field(..., description="true exactly when no pose could be estimated")
+    status: Literal["ok", "limited", "failed"] = Field(
+        ..., description="ok: pose trusted; limited: pose with confidence below the threshold; failed: no pose")
+    reason: str | None = Field(
+        ..., description="machine-readable cause for limited and failed, e.g. too_few_correspondences, "
+                         "no_hypothesis, low_inliers, depth_mostly_missing, low_confidence")
+    confidence: float = Field(..., ge=0.0, le=1.0)
+    inliers: int = Field(..., ge=0)
+    timing_ms: dict[str, float] = Field(..., description="milliseconds per stage, and total")
+    correspondences: int | None = Field(None, description="3D-3D matches the pose solver received")
+    scene_vertices: int | None = Field(None, description="vertices of the scene version that answered")
+    model: str | None = Field(None, description="model that answered")
+    request_id: str | None = Field(None, description="the X-Request-ID of this call")
+    served_from_cache: bool = Field(False, description="true when the store was unreachable and this "
+                                                       "worker answered from its cached scene")

@@ -1,0 +1,220 @@
+"""Shared fixtures: a random-weight model exported once per session, a small synthetic room
+with a movable box and a rendered RGB-D frame of it, and a Redis server (the machine's on
+127.0.0.1:6379 under a key prefix of this run, else one started on a free loopback port)."""
+from __future__ import annotations
+
+import io
+import os
+import shutil
+import socket
+import subprocess
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from service.geometry import Intrinsics, look_at
+
+ROOM_EXTENTS = (4.0, 3.0, 2.5)
+MOVABLE_COLOR = (200, 30, 30)
+WALL_COLOR = (90, 90, 200)
+
+
+@pytest.fixture(scope="session")
+def model_root(tmp_path_factory) -> Path:
+    """A models/ folder holding one random-weight model named like the default model."""
+    from models.train.export import export_random_model
+    from service.pipeline.encoders import DEFAULT_MODEL
+
+    root = tmp_path_factory.mktemp("models")
+    export_random_model(str(root / DEFAULT_MODEL), seed=0)
+    return root
+
+
+@pytest.fixture(scope="session")
+def bundles(model_root):
+    from service.runtime import load_bundles
+
+    out = load_bundles(model_root, threads=1)
+    assert out, "the exported random model did not load"
+    return out
+
+
+@dataclass
+class Room:
+    vertices: np.ndarray   # (N, 3) float32
+    faces: np.ndarray      # (M, 3) int32
+    colors: np.ndarray     # (N, 3) uint8
+    semantic: np.ndarray   # (N, 3) uint8
+    movable: np.ndarray    # (N,) bool
+    mesh_ply: bytes
+    semantic_ply: bytes
+
+
+def _ply(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray) -> bytes:
+    import trimesh
+
+    m = trimesh.Trimesh(vertices, faces, vertex_colors=np.c_[colors, np.full(len(colors), 255)], process=False)
+    return m.export(file_type="ply")
+
+
+def make_room(max_edge: float = 0.25) -> Room:
+    """An inward-facing box room with a checker pattern and a movable box on the floor."""
+    import trimesh
+
+    walls = trimesh.creation.box(extents=ROOM_EXTENTS)
+    walls.invert()
+    cube = trimesh.creation.box(extents=(0.6, 0.6, 0.6))
+    cube.apply_translation((1.0, 0.5, -ROOM_EXTENTS[2] / 2 + 0.3))
+    parts = []
+    for mesh, movable in ((walls, False), (cube, True)):
+        v, f = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=max_edge)
+        parts.append((v, f, movable))
+    offset = len(parts[0][0])
+    vertices = np.concatenate([parts[0][0], parts[1][0]]).astype(np.float32)
+    faces = np.concatenate([parts[0][1], parts[1][1] + offset]).astype(np.int32)
+    movable = np.r_[np.zeros(offset, bool), np.ones(len(parts[1][0]), bool)]
+    checker = (np.floor(vertices[:, 0] * 2) + np.floor(vertices[:, 1] * 2) + np.floor(vertices[:, 2] * 2)) % 2
+    colors = np.where(checker[:, None] > 0, [230, 220, 200], [40, 60, 90]).astype(np.uint8)
+    colors[movable] = (250, 200, 0)
+    semantic = np.where(movable[:, None], MOVABLE_COLOR, WALL_COLOR).astype(np.uint8)
+    return Room(vertices, faces, colors, semantic, movable, _ply(vertices, faces, colors),
+                _ply(vertices, faces, semantic))
+
+
+@pytest.fixture(scope="session")
+def room() -> Room:
+    return make_room()
+
+
+@pytest.fixture(scope="session")
+def room_factory():
+    """make_room(max_edge) for tests that need rooms of several sizes."""
+    return make_room
+
+
+def png_bytes(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(array).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+@dataclass
+class RgbdFrame:
+    color_png: bytes
+    depth_png: bytes
+    intrinsics: Intrinsics
+    world_from_camera: np.ndarray
+
+    def form(self, **override) -> dict[str, str]:
+        i = self.intrinsics
+        out = {"fx": str(i.fx), "fy": str(i.fy), "cx": str(i.cx), "cy": str(i.cy)}
+        out.update({k: str(v) for k, v in override.items()})
+        return out
+
+    def files(self, rgb: bytes | None = None, depth: bytes | None = None) -> dict:
+        return {"rgb": ("rgb.png", rgb if rgb is not None else self.color_png, "image/png"),
+                "depth": ("depth.png", depth if depth is not None else self.depth_png, "image/png")}
+
+
+@pytest.fixture(scope="session")
+def frame(room) -> RgbdFrame:
+    from service.render import MeshRenderer
+
+    intr = Intrinsics(260.0, 260.0, 160.0, 120.0, 320, 240)
+    world_from_camera = look_at(np.array([-0.8, -0.5, 0.2]), np.array([2.0, 0.8, -0.5]), np.array([0.0, 0.0, 1.0]))
+    render = MeshRenderer(room.vertices, room.faces, room.colors).render(world_from_camera, intr)
+    depth_mm = np.clip(np.rint(render.depth * 1000.0), 0, 65535).astype(np.uint16)
+    assert np.count_nonzero(depth_mm) > 0.9 * depth_mm.size
+    return RgbdFrame(png_bytes(render.color), png_bytes(depth_mm), intr, world_from_camera)
+
+
+# ---------------------------------------------------------------------- Redis
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _redis_answers(port: int) -> bool:
+    import redis
+
+    try:
+        return bool(redis.Redis(host="127.0.0.1", port=port, socket_timeout=0.5, socket_connect_timeout=0.5).ping())
+    except Exception:
+        return False
+
+
+class RedisServer:
+    """A redis-server of our own on a free loopback port (no persistence); can be stopped and
+    restarted on the same port for fault tests."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.port, self.tmp, self.proc = free_port(), tmp, None
+
+    @property
+    def url(self) -> str:
+        return f"redis://127.0.0.1:{self.port}/0"
+
+    def start(self) -> None:
+        exe = shutil.which("redis-server")
+        if exe is None:
+            pytest.fail("redis-server is not installed (make setup installs it)")
+        self.proc = subprocess.Popen([exe, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "",
+                                      "--appendonly", "no", "--dir", str(self.tmp)],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 10
+        while not _redis_answers(self.port):
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                raise RuntimeError("redis-server did not start")
+            time.sleep(0.05)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            self.proc.wait(10)
+        self.proc = None
+
+
+@pytest.fixture(scope="session")
+def redis_url(tmp_path_factory):
+    """URL of a Redis for this run: 127.0.0.1:6379 when it answers, else our own server."""
+    if os.environ.get("RELOC_TEST_REDIS_URL"):
+        yield os.environ["RELOC_TEST_REDIS_URL"]
+        return
+    if _redis_answers(6379):
+        yield "redis://127.0.0.1:6379/0"
+        return
+    server = RedisServer(tmp_path_factory.mktemp("redis"))
+    server.start()
+    try:
+        yield server.url
+    finally:
+        server.stop()
+
+
+@pytest.fixture
+def redis_prefix(redis_url):
+    """A key prefix of its own per test; every key under it is deleted afterwards."""
+    from service.store.redis import RedisStore
+
+    prefix = f"reloc-test-{uuid.uuid4().hex[:12]}:"
+    yield prefix
+    RedisStore(redis_url, prefix=prefix).purge()
+
+
+@pytest.fixture
+def own_redis(tmp_path):
+    """A redis-server started for this test alone (fault tests stop and restart it)."""
+    server = RedisServer(tmp_path)
+    server.start()
+    try:
+        yield server
+    finally:
+        server.stop()

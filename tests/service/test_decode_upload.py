@@ -1,0 +1,106 @@
+"""Upload decoding: formats, bit depths, bombs, aspect, depth range, intrinsics."""
+from __future__ import annotations
+
+import io
+import struct
+import zlib
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from service.pipeline.decode import DecodeError, decode_color, decode_depth, decode_frame, resize_nearest
+
+
+def png(array: np.ndarray, mode: str | None = None) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(array, mode=mode).save(buf, format="PNG") if mode else Image.fromarray(array).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def jpeg(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(array).save(buf, format="JPEG", quality=95)
+    return buf.getvalue()
+
+
+def bomb_png(width: int = 50000, height: int = 50000) -> bytes:
+    """A tiny valid-looking PNG whose header claims width x height 8-bit RGB pixels."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\x00" * 64)) + chunk(b"IEND", b"")
+
+
+RGB = (np.arange(48 * 64 * 3) % 251).astype(np.uint8).reshape(48, 64, 3)
+DEPTH = np.full((48, 64), 1500, np.uint16)
+
+
+def test_color_png_and_jpeg():
+    np.testing.assert_array_equal(decode_color(png(RGB)), RGB)
+    out = decode_color(jpeg(RGB))
+    assert out.shape == (48, 64, 3) and out.dtype == np.uint8
+
+
+@pytest.mark.parametrize("data, message", [
+    (png(np.zeros((8, 8, 4), np.uint8)), "RGBA"),
+    (png(np.zeros((8, 8), np.uint8)), "greyscale"),
+    (jpeg(np.zeros((8, 8), np.uint8)), "mode L"),
+    (png(RGB)[:60], "truncated"),
+    (b"GIF89a" + b"\x00" * 40, "PNG or JPEG"),
+    (b"", "empty"),
+    (bomb_png(), "50000x50000"),
+])
+def test_color_rejects(data, message):
+    with pytest.raises(DecodeError, match=message):
+        decode_color(data)
+
+
+def test_depth_decodes_metres_and_cuts_range():
+    raw = DEPTH.copy()
+    raw[0, 0], raw[0, 1], raw[0, 2] = 0, 65535, 10000
+    out = decode_depth(png(raw), depth_scale=1000.0, max_depth_m=10.0)
+    assert out.dtype == np.float32 and out[1, 1] == pytest.approx(1.5)
+    assert out[0, 0] == 0 and out[0, 1] == 0 and out[0, 2] == pytest.approx(10.0)
+    assert decode_depth(png(raw), depth_scale=5000.0)[1, 1] == pytest.approx(0.3)
+
+
+@pytest.mark.parametrize("data, kwargs, message", [
+    (png(np.full((8, 8), 100, np.uint8)), {}, "16-bit"),
+    (png(np.zeros((8, 8, 3), np.uint8)), {}, "single-channel"),
+    (jpeg(np.zeros((8, 8), np.uint8)), {}, "16-bit single-channel PNG"),
+    (png(DEPTH), {"depth_scale": 0.0}, "depth_scale"),
+    (png(DEPTH), {"depth_scale": float("nan")}, "depth_scale"),
+    (png(DEPTH)[:70], {}, "truncated|readable"),
+])
+def test_depth_rejects(data, kwargs, message):
+    with pytest.raises(DecodeError, match=message):
+        decode_depth(data, **kwargs)
+
+
+def test_frame_resizes_depth_to_rgb_by_nearest():
+    small = np.arange(24 * 32, dtype=np.uint16).reshape(24, 32) + 1000
+    f = decode_frame(png(RGB), png(small), 50, 50, 32, 24)
+    assert f.depth.shape == (48, 64) and f.depth_size == (32, 24)
+    assert f.depth[0, 0] == f.depth[1, 1] == pytest.approx(1.0)  # 2x2 blocks copy one pixel, no blending
+    assert set(np.unique(f.depth)) <= set(np.unique(small.astype(np.float32) / 1000))
+
+
+def test_resize_nearest_identity_and_values():
+    a = np.arange(12).reshape(3, 4)
+    assert resize_nearest(a, 4, 3) is a
+    np.testing.assert_array_equal(resize_nearest(a, 2, 3), a[:, [1, 3]])
+
+
+@pytest.mark.parametrize("fx, fy, cx, cy, message", [
+    (0, 50, 32, 24, "positive"), (-5, 50, 32, 24, "positive"), (float("nan"), 50, 32, 24, "finite"),
+    (50, float("inf"), 32, 24, "finite"), (50, 50, 100, 24, "inside"), (50, 50, 32, -1, "inside"),
+])
+def test_frame_rejects_intrinsics(fx, fy, cx, cy, message):
+    with pytest.raises(DecodeError, match=message):
+        decode_frame(png(RGB), png(DEPTH), fx, fy, cx, cy)
+
+
+def test_frame_rejects_incompatible_aspect():
+    with pytest.raises(DecodeError, match="aspect"):
+        decode_frame(png(RGB), png(np.full((48, 48), 1000, np.uint16)), 50, 50, 32, 24)

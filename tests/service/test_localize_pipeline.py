@@ -1,0 +1,104 @@
+"""Registration and the localisation pipeline on their own (no HTTP)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.pipeline.decode import decode_frame
+from service.pipeline.localize import LocalizeConfig, localize
+from service.scene.registration import PreparedScene, prepare_scene
+
+STAGES = ["preprocess", "encode", "route", "correspond", "solve_pose"]
+
+
+@pytest.fixture(scope="module")
+def prepared(bundles, room):
+    bundle = next(iter(bundles.values()))
+    record = prepare_scene(room.vertices, room.faces, room.colors, room.semantic, room.movable,
+                           np.array([0.0, 0.0, 1.0]), bundle, scene_id="room")
+    record.version = 1
+    return bundle, record, PreparedScene.from_record(record)
+
+
+def test_prepare_scene_record(prepared, room):
+    bundle, record, scene = prepared
+    n = len(room.vertices)
+    assert record.embeddings.shape == (n, sum(bundle.level_dims)) and record.embeddings.dtype == np.float16
+    assert np.isfinite(record.embeddings.astype(np.float32)).all()
+    np.testing.assert_array_equal(record.static, ~room.movable)
+    assert record.normals.shape == (n, 3)
+    np.testing.assert_allclose(np.linalg.norm(record.normals, axis=1), 1.0, atol=1e-4)
+    lo, hi = ((record.vertices - record.center) / record.scale).min(), ((record.vertices - record.center) / record.scale).max()
+    assert lo >= -1.0 - 1e-5 and hi <= 1.0 + 1e-5 and max(-lo, hi) > 0.99
+    assert len(scene.icp_target) == int((~room.movable).sum()) == scene.static_count
+
+
+def test_embeddings_deterministic(prepared, room):
+    bundle, record, _ = prepared
+    again = prepare_scene(room.vertices, room.faces, room.colors, room.semantic, room.movable,
+                          np.array([0.0, 0.0, 1.0]), bundle)
+    np.testing.assert_array_equal(again.embeddings, record.embeddings)
+
+
+def test_localize_outcome_and_stages(prepared, frame):
+    bundle, _, scene = prepared
+    f = decode_frame(frame.color_png, frame.depth_png, *(frame.intrinsics.fx, frame.intrinsics.fy,
+                                                          frame.intrinsics.cx, frame.intrinsics.cy))
+    out = localize(bundle, scene, f.color, f.depth, f.intrinsics)
+    assert list(out.timing_ms)[: len(STAGES)] == STAGES
+    assert out.status in ("ok", "limited", "failed")
+    assert (out.world_from_camera is None) == (out.status == "failed")
+    if out.world_from_camera is not None:
+        assert out.world_from_camera.shape == (4, 4) and list(out.timing_ms)[-2:] == ["refine_icp", "confidence"]
+    else:
+        assert out.reason in ("too_few_correspondences", "no_hypothesis", "low_inliers")
+    again = localize(bundle, scene, f.color, f.depth, f.intrinsics)
+    assert again.status == out.status and again.inliers == out.inliers  # seeded: reproducible
+
+
+def test_localize_missing_depth(prepared, frame):
+    bundle, _, scene = prepared
+    f = decode_frame(frame.color_png, frame.depth_png, 260, 260, 160, 120)
+    out = localize(bundle, scene, f.color, np.zeros_like(f.depth), f.intrinsics, LocalizeConfig())
+    assert out.status == "failed" and out.reason == "depth_mostly_missing" and out.world_from_camera is None
+
+
+def test_prepared_from_scene_mesh(bundles, room):
+    from scenes.dataset import SceneMesh
+
+    bundle = next(iter(bundles.values()))
+    mesh = SceneMesh(room.vertices, room.faces, room.colors, room.semantic, room.movable)
+    scene = PreparedScene.from_mesh(mesh, bundle, "room")
+    assert scene.version == 1 and scene.static_count == int((~room.movable).sum())
+
+
+def test_oracle_routing_recovers_the_true_pose(prepared, frame, monkeypatch):
+    """With routing replaced by the ground truth (every visible static vertex sent to the pixel
+    it projects to), the rest of the pipeline (net-frame geometry, lifting, RANSAC, ICP) must
+    give back the pose the frame was rendered from."""
+    import service.pipeline.localize as localize_module
+    from service.geometry import cell_of_pixel, in_image, invert_rigid, project, transform_points
+    from service.pipeline.routing import Routed
+
+    bundle, record, scene = prepared
+
+    def oracle_route(bundle_, embeddings, image_embedding, config=None):
+        net = bundle_.input_size  # (height, width)
+        cam = transform_points(invert_rigid(frame.world_from_camera), record.vertices.astype(np.float64))
+        uv, z = project(cam, frame.intrinsics)
+        ok = in_image(uv, frame.intrinsics.width, frame.intrinsics.height) & (z > 0) & record.static
+        net_uv = uv * [net[1] / frame.intrinsics.width, net[0] / frame.intrinsics.height]
+        idx = np.flatnonzero(ok)
+        return Routed(idx.astype(np.int64), cell_of_pixel(net_uv[idx], 6), net_uv[idx].astype(np.float32),
+                      np.ones(len(idx), np.float32), [len(idx)] * 7)
+
+    monkeypatch.setattr(localize_module, "route", oracle_route)
+    f = decode_frame(frame.color_png, frame.depth_png, frame.intrinsics.fx, frame.intrinsics.fy,
+                     frame.intrinsics.cx, frame.intrinsics.cy)
+    out = localize(bundle, scene, f.color, f.depth, f.intrinsics)
+    assert out.world_from_camera is not None, out
+    assert out.status in ("ok", "limited") and out.inliers > 50
+    err_t = np.linalg.norm(out.world_from_camera[:3, 3] - frame.world_from_camera[:3, 3])
+    cos = (np.trace(out.world_from_camera[:3, :3].T @ frame.world_from_camera[:3, :3]) - 1) / 2
+    assert err_t < 0.05 and np.degrees(np.arccos(np.clip(cos, -1, 1))) < 2.0
+    assert "refine_icp" in out.timing_ms and "confidence" in out.timing_ms

@@ -1,0 +1,235 @@
+"""SceneStore behaviour, the same for the in-memory and the Redis store, plus the Redis layout
+(chunks, pointer flipped last, pending and replaced versions expiring) and the worker cache."""
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+import redis
+
+from service.store import MemoryStore, SceneCache, SceneRecord, StoreUnavailable, VersionConflict
+from service.store.redis import RedisStore
+
+
+def make_record(scene_id: str = "office", n: int = 500, dim: int = 768, seed: int = 0) -> SceneRecord:
+    rng = np.random.default_rng(seed)
+    return SceneRecord(
+        scene_id=scene_id, model="m", vertices=rng.normal(size=(n, 3)).astype(np.float32),
+        faces=rng.integers(0, n, size=(2 * n, 3)).astype(np.int32),
+        normals=rng.normal(size=(n, 3)).astype(np.float32), colors=rng.integers(0, 255, (n, 3)).astype(np.uint8),
+        static=rng.random(n) > 0.2, embeddings=rng.normal(size=(n, dim)).astype(np.float16),
+        center=np.array([0.5, 1.0, -2.0]), scale=3.25, up=np.array([0.0, -1.0, 0.0]),
+        registered_at="2026-12-12T00:00:00Z")
+
+
+@pytest.fixture(params=["memory", "redis"])
+def store(request, redis_url, redis_prefix):
+    if request.param == "memory":
+        yield MemoryStore()
+    else:
+        s = RedisStore(redis_url, prefix=redis_prefix, chunk_bytes=64 * 1024)
+        yield s
+        s.close()
+
+
+def test_put_get_roundtrip(store):
+    rec = make_record()
+    version, replaced = store.put(rec)
+    assert (version, replaced) == (1, False)
+    got = store.get("office")
+    assert got is not None and got.version == 1
+    for name, arr in rec.arrays().items():
+        np.testing.assert_array_equal(getattr(got, name), arr)
+        assert getattr(got, name).dtype == arr.dtype
+    np.testing.assert_allclose(got.center, rec.center)
+    assert got.scale == rec.scale and got.model == "m"
+    assert store.head("office") == rec.info()
+    assert store.head("office")["static_vertices"] == int(rec.static.sum())
+
+
+def test_versions_grow_and_survive_delete(store):
+    assert store.put(make_record(seed=1)) == (1, False)
+    assert store.put(make_record(seed=2)) == (2, True)
+    got = store.get("office")
+    np.testing.assert_array_equal(got.vertices, make_record(seed=2).vertices)
+    assert store.delete("office") is True
+    assert store.delete("office") is False
+    assert store.head("office") is None and store.get("office") is None
+    # A re-registered scene never reuses a version a worker may still have cached.
+    assert store.put(make_record(seed=3)) == (3, False)
+
+
+def test_list_sorted(store):
+    for sid in ("b", "a", "c.1"):
+        store.put(make_record(sid, n=10))
+    assert [s["scene_id"] for s in store.list()] == ["a", "b", "c.1"]
+    store.delete("b")
+    assert [s["scene_id"] for s in store.list()] == ["a", "c.1"]
+
+
+def test_bad_record_rejected(store):
+    rec = make_record()
+    rec.embeddings = rec.embeddings.astype(np.float32)
+    with pytest.raises(ValueError):
+        store.put(rec)
+    assert store.head("office") is None
+
+
+def test_redis_layout_chunks_and_expiry(redis_url, redis_prefix):
+    s = RedisStore(redis_url, prefix=redis_prefix, chunk_bytes=64 * 1024, grace_s=30)
+    r = redis.Redis.from_url(redis_url)
+    s.put(make_record(n=2000, seed=1))
+    chunk_keys = r.keys(f"{redis_prefix}v:office:1:a:embeddings:*")
+    assert len(chunk_keys) == int(np.ceil(2000 * 768 * 2 / (64 * 1024)))
+    assert all(r.ttl(k) == -1 for k in chunk_keys)  # committed versions are permanent
+    s.put(make_record(n=2000, seed=2))
+    old = r.keys(f"{redis_prefix}v:office:1:*")
+    assert old and all(0 < r.ttl(k) <= 30 for k in old)  # replaced version expires after the grace
+    assert all(r.ttl(k) == -1 for k in r.keys(f"{redis_prefix}v:office:2:*"))
+    np.testing.assert_array_equal(s.get("office").embeddings, make_record(n=2000, seed=2).embeddings)
+
+
+def test_redis_unfinished_registration_leaves_previous_intact(redis_url, redis_prefix):
+    s = RedisStore(redis_url, prefix=redis_prefix, pending_ttl_s=60)
+    s.put(make_record(seed=1))
+    # A registration that died after writing its chunks but before the commit script:
+    r = redis.Redis.from_url(redis_url)
+    r.incr(f"{redis_prefix}seq:office")
+    r.set(f"{redis_prefix}v:office:2:meta", b"{}", ex=60)
+    r.set(f"{redis_prefix}v:office:2:a:vertices:0", b"x" * 10, ex=60)
+    got = s.get("office")
+    assert got.version == 1
+    np.testing.assert_array_equal(got.vertices, make_record(seed=1).vertices)
+    assert 0 < r.ttl(f"{redis_prefix}v:office:2:meta") <= 60  # garbage expires by itself
+    assert s.put(make_record(seed=3))[0] == 3
+
+
+def test_redis_follows_pointer_when_version_vanished(redis_url, redis_prefix):
+    s = RedisStore(redis_url, prefix=redis_prefix)
+    s.put(make_record(seed=1))
+    s.put(make_record(seed=2))
+    r = redis.Redis.from_url(redis_url)
+    for k in r.keys(f"{redis_prefix}v:office:1:*"):
+        r.delete(k)
+    got = s.get("office", version=1)
+    assert got.version == 2
+
+
+def test_redis_conflict_when_newer_committed(redis_url, redis_prefix, monkeypatch):
+    s = RedisStore(redis_url, prefix=redis_prefix)
+    s.put(make_record(seed=1))
+    r = redis.Redis.from_url(redis_url)
+    r.incrby(f"{redis_prefix}seq:office", 5)  # as if newer registrations were under way ...
+    s.put(make_record(seed=2))                # ... and one of them (version 7) committed
+    r.set(f"{redis_prefix}seq:office", 3)     # an older registration now tries to commit 4
+    with pytest.raises(VersionConflict):
+        s.put(make_record(seed=3))
+    assert s.head("office")["version"] == 7
+
+
+def test_redis_down_is_store_unavailable(own_redis):
+    s = RedisStore(own_redis.url, prefix="t:", timeout_s=0.5)
+    s.put(make_record())
+    own_redis.stop()
+    with pytest.raises(StoreUnavailable):
+        s.head("office")
+    with pytest.raises(StoreUnavailable):
+        s.ping()
+
+
+def test_prefix_isolation(redis_url, redis_prefix):
+    a = RedisStore(redis_url, prefix=redis_prefix + "a:")
+    b = RedisStore(redis_url, prefix=redis_prefix + "b:")
+    a.put(make_record("x", n=5))
+    assert b.head("x") is None and b.list() == []
+    assert a.purge() > 0 and a.head("x") is None
+
+
+# ---------------------------------------------------------------------- cache
+
+
+class CountingBuild:
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def __call__(self, record: SceneRecord) -> tuple[int, float]:
+        self.calls += 1
+        return record.version, float(record.vertices[0, 0])
+
+
+def test_cache_hits_and_sees_replacements(store):
+    build = CountingBuild()
+    cache = SceneCache(store, build, capacity=2)
+    assert cache.get("office") is None
+    store.put(make_record(seed=1))
+    prepared, version, stale = cache.get("office")
+    assert version == 1 and prepared[0] == 1 and not stale
+    cache.get("office")
+    assert build.calls == 1 and cache.hits == 1
+    store.put(make_record(seed=2))
+    prepared, version, _ = cache.get("office")
+    assert version == 2 and prepared[0] == 2 and build.calls == 2
+    assert len(cache) == 1  # the replaced version was dropped
+    store.delete("office")
+    assert cache.get("office") is None and len(cache) == 0
+
+
+def test_cache_bounded_lru(store):
+    cache = SceneCache(store, CountingBuild(), capacity=2)
+    for sid in ("a", "b", "c"):
+        store.put(make_record(sid, n=10))
+        cache.get(sid)
+    assert len(cache) == 2
+    cache.get("a")  # evicted earlier: rebuilt
+    assert cache.misses == 4
+
+
+def test_cache_single_build_under_concurrency():
+    store = MemoryStore()
+    store.put(make_record(n=10))
+    gate = threading.Event()
+
+    class Slow(CountingBuild):
+        def __call__(self, record):
+            gate.wait(2)
+            return super().__call__(record)
+
+    build = Slow()
+    cache = SceneCache(store, build)
+    threads = [threading.Thread(target=cache.get, args=("office",)) for _ in range(6)]
+    for t in threads:
+        t.start()
+    gate.set()
+    for t in threads:
+        t.join()
+    assert build.calls == 1
+
+
+def test_cache_serves_cached_version_when_store_down(own_redis):
+    s = RedisStore(own_redis.url, prefix="t:", timeout_s=0.5)
+    s.put(make_record())
+    cache = SceneCache(s, CountingBuild())
+    assert cache.get("office")[1] == 1
+    own_redis.stop()
+    prepared, version, stale = cache.get("office")
+    assert version == 1 and stale
+    with pytest.raises(StoreUnavailable):
+        cache.get("never-cached")
+
+
+@pytest.mark.parametrize("bad", ["a:b", "*", "x y", ".hidden", "a" * 65, "ids"[:0]])
+def test_redis_refuses_ids_outside_key_space(redis_url, redis_prefix, bad):
+    s = RedisStore(redis_url, prefix=redis_prefix)
+    with pytest.raises(ValueError):
+        s.head(bad)
+    with pytest.raises(ValueError):
+        s.put(make_record(bad, n=5))
+
+
+def test_put_if_absent(store):
+    store.put(make_record(seed=1), if_absent=True)
+    with pytest.raises(VersionConflict, match="exists"):
+        store.put(make_record(seed=2), if_absent=True)
+    assert store.head("office")["version"] == 1
+    np.testing.assert_array_equal(store.get("office").vertices, make_record(seed=1).vertices)
