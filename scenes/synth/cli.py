@@ -1,0 +1,34 @@
+"""`reloc synth`: generate a synthetic RGB-D dataset of changing rooms (resumable)."""
+from __future__ import annotations
+
+import os
+
+# OpenBLAS worker threads spin on a shared, busy CPU and make small products 100x slower;
+# open3d's ray casting already uses the cores. Must be set before numpy is imported.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import sys
+import time
+
+from scenes.synth.writer import write_dataset
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, help="dataset root folder (created; finished sequences are kept)")
+    parser.add_argument("--scenes", type=int, default=3, help="number of rooms")
+    parser.add_argument("--configs", type=int, default=3, help="configurations per room (01 = reference)")
+    parser.add_argument("--frames", type=int, default=50, help="frames per sequence")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--height", type=int, default=480)
+    parser.add_argument("--held-out", type=int, default=1, help="the last K scenes are held out of training")
+
+
+def run(args: argparse.Namespace) -> int:
+    t0 = time.monotonic()
+    write_dataset(args.out, args.scenes, args.configs, args.frames, args.seed, args.width, args.height,
+                  args.held_out, log=lambda s: print(s, file=sys.stderr, flush=True))
+    print(f"wrote {args.out}: {args.scenes} scenes x {args.configs} configurations x {args.frames} frames "
+          f"in {time.monotonic() - t0:.1f} s")
+    return 0

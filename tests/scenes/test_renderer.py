@@ -1,0 +1,55 @@
+"""The synthetic frame renderer: shading, shadows, sensor model."""
+from __future__ import annotations
+
+import numpy as np
+
+from scenes.synth.configurations import Light, Lighting, SceneArrays
+from scenes.synth.primitives import box, merge, quad, vertex_normals
+from scenes.synth.renderer import FrameRenderer, SensorModel
+from service.geometry import Intrinsics, backproject_depth, look_at, transform_points
+
+
+def _floor_with_block() -> SceneArrays:
+    floor = quad(np.array([-3.0, -3.0, 0.0]), np.array([6.0, 0, 0]), np.array([0, 6.0, 0]), 0.1).tinted([0.6, 0.6, 0.6])
+    block = [p.tinted([0.6, 0.6, 0.6]) for p in box(np.array([-0.3, -0.3, 0.6]), np.array([0.3, 0.3, 0.7]), 0.1)]
+    part = merge([floor] + block)
+    n = len(part.vertices)
+    v = part.vertices.astype(np.float32)
+    return SceneArrays(v, part.faces.astype(np.int32), part.albedo, np.zeros((n, 3), np.uint8), np.zeros(n, bool),
+                       np.full(n, -1, np.int32), vertex_normals(part.vertices, part.faces))
+
+
+INTR = Intrinsics(300.0, 300.0, 160.0, 120.0, 320, 240)
+QUIET = SensorModel(sigma0=0.0, sigma2=0.0, disparity_step=1e-5, edge_dropout=0.0, grazing_dropout=0.0,
+                    max_holes=0, speckle=0.0, color_noise=0.0, vignetting=0.0)
+
+
+def test_cast_shadow_darkens_the_floor_under_an_object() -> None:
+    arrays = _floor_with_block()
+    light = Lighting(np.array([0.2, 0.2, 0.2]), [Light("point", np.array([0.0, 0.0, 2.5]), np.ones(3), 1.0)])
+    pose = look_at(np.array([2.5, 0.0, 2.5]), np.array([0.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]))
+    out = FrameRenderer(arrays, light).render(pose, INTR, QUIET, np.random.default_rng(0))
+    lum = out.color.astype(float).mean(-1)
+    # floor pixels split by whether they lie under the block
+    p, valid = backproject_depth(out.clean.depth, INTR)
+    world = transform_points(pose, p.astype(np.float64))
+    on_floor = np.abs(world[:, 2]) < 0.01
+    under = on_floor & (np.abs(world[:, 0]) < 0.2) & (np.abs(world[:, 1]) < 0.2)
+    open_floor = on_floor & (np.hypot(world[:, 0], world[:, 1]) > 0.6) & (np.hypot(world[:, 0], world[:, 1]) < 1.0)
+    l = lum[valid]
+    assert under.sum() > 50 and open_floor.sum() > 50
+    assert l[under].mean() < 0.6 * l[open_floor].mean()
+
+
+def test_sensor_depth_invalid_out_of_range_and_quantised() -> None:
+    arrays = _floor_with_block()
+    light = Lighting(np.array([0.5, 0.5, 0.5]), [])
+    pose = look_at(np.array([0.0, -6.5, 1.0]), np.array([0.0, 3.0, 0.0]), np.array([0.0, 0.0, 1.0]))
+    sensor = SensorModel(disparity_step=0.0028, max_range=4.0, min_range=0.5, max_holes=0, speckle=0.0)
+    out = FrameRenderer(arrays, light).render(pose, INTR, sensor, np.random.default_rng(0))
+    d, z = out.depth, out.clean.depth
+    assert (d[z > 4.0 + 0.2] == 0).all() and (d[(z > 0) & (z < 0.45)] == 0).all()
+    levels = 1.0 / (d[d > 0] * 0.0028)
+    np.testing.assert_allclose(levels, np.round(levels), atol=1e-3)  # disparity steps
+    err = np.abs(d - z)[d > 0]
+    assert np.median(err) < 0.02 and (err < sensor.tolerance(z[d > 0])).mean() > 0.99
