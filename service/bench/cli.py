@@ -11,6 +11,10 @@ import importlib
 
 BENCHES: dict[str, tuple[str, str]] = {
     "solver": ("service.bench.solver", "RANSAC + Kabsch + ICP on 4,000 correspondences (median latency)"),
+    "stages": ("service.bench.stages", "per-stage latency of one localisation (median, p95) and the encoder share"),
+    "http": ("service.bench.http", "end-to-end HTTP latency and throughput vs concurrency and worker processes"),
+    "registration": ("service.bench.registration", "registration time and resident memory vs vertex count"),
+    "scenes": ("service.bench.scenes", "many scenes in Redis, bounded worker cache: latency on hit vs miss"),
 }
 
 

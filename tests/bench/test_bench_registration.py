@@ -1,0 +1,26 @@
+"""Tiny `reloc bench registration`: one small size, structure of the figures."""
+from __future__ import annotations
+
+import json
+
+from service.cli import main
+
+
+def test_bench_registration_reports_time_and_memory(model_root, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("RELOC_BENCH_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "registration.json"
+    assert main(["bench", "registration", "--data", "scenes/sample", "--sizes", "2000,4000",
+                 "--models-dir", str(model_root), "--threads", "1", "--out", str(out)]) == 0
+    f = json.loads(out.read_text())
+    assert f["machine"]["cores"] >= 1
+    sizes = f["sizes"]
+    assert [s["requested_vertices"] for s in sizes] == [2000, 4000]
+    for s in sizes:
+        assert abs(s["vertices"] - s["requested_vertices"]) <= 0.05 * s["requested_vertices"]
+        assert s["total_ms"] >= s["prepare_ms"] > 0 and s["parse_ms"] > 0
+        assert {"normals", "neighbours", "mesh_encoder"} <= set(s["steps_ms"])
+        assert s["record_arrays_mb"] > 0 and s["rss_peak_mb"] >= 0
+        assert s["fpfh_prepare_ms"] > 0
+    # a worker holds the arrays of the record
+    assert sizes[1]["record_arrays_mb"] > 1.5 * sizes[0]["record_arrays_mb"]
+    assert "registration per scene" in capsys.readouterr().out

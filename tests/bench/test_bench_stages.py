@@ -1,0 +1,48 @@
+"""Tiny `reloc bench stages` on the sample scene with the random model: structure, not timing."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from service.cli import main
+
+
+@pytest.fixture
+def bench_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("RELOC_BENCH_CACHE", str(tmp_path / "cache"))
+
+
+def test_bench_stages_reports_every_stage(model_root, bench_cache, tmp_path, capsys):
+    out = tmp_path / "stages.json"
+    assert main(["bench", "stages", "--data", "scenes/sample", "--vertices", "3000", "--models-dir", str(model_root),
+                 "--frames", "3", "--warmup", "1", "--fpfh-runs", "1", "--threads", "1", "--out", str(out)]) == 0
+    f = json.loads(out.read_text())
+    assert f["machine"]["cores"] >= 1 and f["machine"]["cpu_model"]
+    assert abs(f["scene"]["vertices"] - 3000) <= 0.05 * 3000 and f["scene"]["frame_size"] == [640, 480]
+    stages = f["stages_ms"]
+    for name in ("scene", "decode", "preprocess", "encode", "route", "correspond", "solve_pose", "serialise",
+                 "route.level0", "route.level6"):
+        assert stages[name]["n"] == 3 and stages[name]["median"] >= 0, name
+    assert f["total_ms"]["n"] == 3 and f["total_ms"]["p95"] >= f["total_ms"]["median"] > 0
+    # the stages add up to no more than the whole
+    parts = sum(stages[k]["median"] for k in stages if "." not in k)
+    assert parts <= 1.5 * f["total_ms"]["max"]
+    assert 0 < f["encoder_share_of_medians"] < 1
+    assert f["encoder_alone_ms"]["n"] >= 3 and f["fpfh_ms"]["n"] == 1
+    assert sum(f["statuses"].values()) == 3
+    printed = capsys.readouterr().out
+    assert "image-encoder share" in printed and "x encoder alone" in printed
+
+
+def test_routing_timer_restores_the_routing_functions(model_root):
+    from service.bench.stages import RoutingTimer
+    from service.pipeline import routing
+    from service.pipeline.encoders import DEFAULT_MODEL, ModelBundle
+
+    bundle = ModelBundle.load(str(model_root / DEFAULT_MODEL), threads=1)
+    before = (routing._descend, routing.in_image_probability, bundle.heads.confidence)
+    with RoutingTimer().installed(bundle):
+        assert routing._descend is not before[0]
+    assert routing._descend is before[0] and routing.in_image_probability is before[1]
+    assert bundle.heads.confidence == before[2]
