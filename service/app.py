@@ -5,6 +5,7 @@ the sample scene when configured (the default of `make run`), before the first r
 """
 from __future__ import annotations
 
+import hmac
 import logging
 import re
 from contextlib import asynccontextmanager
@@ -30,6 +31,13 @@ DESCRIPTION = """Camera relocalisation (GATs-Loc) against registered scene meshe
 Register a textured or vertex-coloured triangle mesh (admin), then send one RGB-D frame with its
 pinhole intrinsics and get back the 4x4 camera-to-world pose, a confidence in [0, 1] and a status.
 Every error body is `{"detail": "..."}`."""
+
+
+def _has_admin_token(headers: dict[bytes, bytes], token: str | None) -> bool:
+    """Whether the raw headers carry `Authorization: Bearer <token>` (constant-time compare)."""
+    scheme, _, given = headers.get(b"authorization", b"").decode("latin-1").partition(" ")
+    return bool(token) and scheme.lower() == "bearer" and hmac.compare_digest(
+        given.strip().encode("utf-8"), token.encode("utf-8"))
 
 
 def create_app(settings: Settings | None = None, *, store: SceneStore | None = None,
@@ -60,8 +68,10 @@ def create_app(settings: Settings | None = None, *, store: SceneStore | None = N
     app.include_router(scenes.router)
     app.include_router(admin.router)
 
-    def body_limit(method: str, path: str) -> int:
-        if method == "PUT" and _ADMIN_PUT.match(path):
+    def body_limit(method: str, path: str, headers: dict[bytes, bytes]) -> int:
+        # The mesh limit only with the admin token: without it nobody can make a worker buffer
+        # a mesh-sized body just to be answered 401.
+        if method == "PUT" and _ADMIN_PUT.match(path) and _has_admin_token(headers, settings.admin_token):
             return settings.max_mesh_body_bytes
         return settings.max_body_bytes
 

@@ -88,10 +88,11 @@ class RequestContextMiddleware:
 
 class BodyLimitMiddleware:
     """Reads the whole request body, refusing it with 413 once it exceeds the limit of its route
-    (mesh uploads have their own, larger limit), then replays it to the app. A localize call
-    is refused with 429 before its body is read when the worker's queue is already full."""
+    and headers (mesh uploads that carry the admin token have their own, larger limit), then
+    replays it to the app. A localize call is refused with 429 before its body is read when the
+    worker's queue is already full."""
 
-    def __init__(self, app, limit: Callable[[str, str], int], saturated: Callable[[], bool],
+    def __init__(self, app, limit: Callable[[str, str, dict[bytes, bytes]], int], saturated: Callable[[], bool],
                  retry_after_s: int, on_reject: Callable[[], None]) -> None:
         self.app, self.limit, self.saturated = app, limit, saturated
         self.retry_after = str(int(retry_after_s)).encode()
@@ -107,8 +108,8 @@ class BodyLimitMiddleware:
             await send_json(send, 429, "too many localisations pending; retry later",
                             [(b"retry-after", self.retry_after)])
             return
-        limit = self.limit(method, path)
         headers = dict(scope.get("headers") or [])
+        limit = self.limit(method, path, headers)
         declared = headers.get(b"content-length")
         if declared is not None:
             try:

@@ -1,0 +1,86 @@
+"""Fixtures of the reliability suite: apps on the in-memory or a Redis store of our own, and a
+tally of every bad input tried, written as JSON when RELOC_RELIABILITY_RESULTS names a file
+(`python tests/reliability/results_table.py FILE` prints it as the note's table)."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Iterator
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.store import MemoryStore
+from tests.reliability.helpers import TALLY, Tally, settings
+
+
+@pytest.fixture(scope="session")
+def tally() -> Iterator[Tally]:
+    yield TALLY
+    target = os.environ.get("RELOC_RELIABILITY_RESULTS")
+    if target:
+        path = Path(target)
+        old = json.loads(path.read_text()) if path.exists() else {}
+        new = TALLY.as_dict()
+        for section, values in new.items():
+            old.setdefault(section, {}).update(values)
+        path.write_text(json.dumps(old, indent=1, sort_keys=True))
+
+
+# ---------------------------------------------------------------------- apps
+
+
+@pytest.fixture
+def make_app(bundles):
+    """make_app(scene_store=None, **settings) -> an entered TestClient (server errors become 500s)."""
+    from service.store.redis import RedisStore
+
+    clients = []
+
+    def make(scene_store=None, **kw) -> TestClient:
+        if isinstance(scene_store, RedisStore):
+            kw.setdefault("store", "redis")
+        s = settings(**kw)
+        client = TestClient(create_app(s, store=scene_store if scene_store is not None else MemoryStore(),
+                                       bundles=bundles),
+                            raise_server_exceptions=False)
+        client.__enter__()
+        clients.append(client)
+        return client
+
+    yield make
+    for c in clients:
+        c.__exit__(None, None, None)
+
+
+# ---------------------------------------------------------------------- Redis of our own
+
+
+@pytest.fixture(scope="session")
+def private_redis(tmp_path_factory):
+    """A redis-server of this suite on a free loopback port (never the machine's 6379)."""
+    from tests.conftest import RedisServer
+
+    server = RedisServer(tmp_path_factory.mktemp("reliability-redis"))
+    server.start()
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+@pytest.fixture
+def redis_store(private_redis):
+    """A RedisStore on the private server under a prefix of its own, purged afterwards."""
+    import uuid
+
+    from service.store.redis import RedisStore
+
+    store = RedisStore(private_redis.url, prefix=f"rel-{uuid.uuid4().hex[:10]}:", timeout_s=2.0)
+    yield store
+    try:
+        store.purge()
+    except Exception:
+        pass

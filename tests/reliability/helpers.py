@@ -1,0 +1,216 @@
+"""Helpers of the reliability suite: settings and clients, the clean-error assertion, scene
+snapshots, a live uvicorn server in a thread, `reloc serve` processes, a persistent Redis of
+our own, and the tally of bad inputs tried."""
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+from collections import defaultdict
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+from fastapi.testclient import TestClient
+
+from service.settings import Settings
+
+TOKEN = "reliability-admin-token"
+ADMIN = {"Authorization": f"Bearer {TOKEN}"}
+TRACE_MARKERS = ("Traceback", 'File "', "site-packages", "/work/", "raise ", "Exception:")
+
+
+def settings(**kw) -> Settings:
+    base = dict(sample_scene=False, admin_token=TOKEN, log_json=True, log_level="WARNING")
+    base.update(kw)
+    return Settings(**base)
+
+
+def assert_clean_error(resp, statuses: set[int] | int, contains: str = "", what: str = "") -> None:
+    """A documented 4xx: `{"detail": "<non-empty sentence>"}`, no trace or source path in it."""
+    statuses = {statuses} if isinstance(statuses, int) else statuses
+    assert resp.status_code in statuses, (what, resp.status_code, resp.text[:300])
+    body = resp.json()
+    assert set(body) == {"detail"} and isinstance(body["detail"], str), body
+    assert len(body["detail"]) >= 8 and " " in body["detail"], body["detail"]
+    assert contains.lower() in body["detail"].lower(), body["detail"]
+    for marker in TRACE_MARKERS:
+        assert marker not in resp.text, resp.text
+
+
+# ---------------------------------------------------------------------- tally
+
+
+class Tally:
+    """kind -> counts of tries by status; exported as JSON at the end of the session."""
+
+    def __init__(self) -> None:
+        self.kinds: dict[str, dict] = defaultdict(lambda: {"endpoints": set(), "tried": 0, "statuses": defaultdict(int)})
+        self.extra: dict[str, dict] = {}
+
+    def add(self, kind: str, endpoint: str, status: int) -> None:
+        k = self.kinds[kind]
+        k["endpoints"].add(endpoint)
+        k["tried"] += 1
+        k["statuses"][str(status)] += 1
+
+    def note(self, section: str, name: str, value) -> None:
+        """A free-form result (a fault scenario's observed behaviour, a fuzzing phase's counts)."""
+        self.extra.setdefault(section, {})[name] = value
+
+    def as_dict(self) -> dict:
+        out = {}
+        for kind, k in sorted(self.kinds.items()):
+            st = {s: n for s, n in sorted(k["statuses"].items())}
+            out[kind] = {"endpoint": ", ".join(sorted(k["endpoints"])), "tried": k["tried"], "statuses": st,
+                         "4xx": sum(n for s, n in st.items() if s.startswith("4")),
+                         "5xx": sum(n for s, n in st.items() if s.startswith("5"))}
+        return {"bad_input": out, **self.extra}
+
+
+TALLY = Tally()
+
+
+def register(client: TestClient, room, scene_id: str = "room", semantic: bool = True, **form):
+    files = {"mesh": ("mesh.ply", room.mesh_ply, "application/octet-stream")}
+    data = dict(form)
+    if semantic:
+        files["semantic_mesh"] = ("semantic.ply", room.semantic_ply, "application/octet-stream")
+        data.setdefault("dynamic_classes", "[[200, 30, 30]]")
+    return client.put(f"/admin/scenes/{scene_id}", headers=ADMIN, files=files, data=data)
+
+
+def snapshot(client: TestClient, scene_id: str) -> tuple[dict, np.ndarray, np.ndarray]:
+    """(SceneInfo, embeddings, vertices) of the scene's current version, read from the store."""
+    runtime = client.app.state.runtime
+    record = runtime.store.get(scene_id)
+    return runtime.store.head(scene_id), np.array(record.embeddings), np.array(record.vertices)
+
+
+def assert_unchanged(client: TestClient, scene_id: str, before: tuple[dict, np.ndarray, np.ndarray]) -> None:
+    info, emb, verts = snapshot(client, scene_id)
+    assert info == before[0]
+    np.testing.assert_array_equal(emb, before[1])
+    np.testing.assert_array_equal(verts, before[2])
+
+
+# ---------------------------------------------------------------------- live server
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def live_server(app) -> Iterator[str]:
+    """uvicorn serving `app` in a thread of this process; yields its base URL."""
+    import uvicorn
+
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
+                                           lifespan="on", timeout_graceful_shutdown=5))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not server.started:
+        if time.monotonic() > deadline or not thread.is_alive():
+            raise RuntimeError("uvicorn did not start")
+        time.sleep(0.02)
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(15)
+
+
+# ---------------------------------------------------------------------- processes
+
+
+class PersistentRedis:
+    """A redis-server of our own on a free loopback port with an append-only file fsynced at
+    every write, so that a stop and a start on the same port keep the data (fault tests)."""
+
+    def __init__(self, directory: Path) -> None:
+        self.port, self.dir, self.proc = free_port(), directory, None
+
+    @property
+    def url(self) -> str:
+        return f"redis://127.0.0.1:{self.port}/0"
+
+    def start(self) -> None:
+        import shutil
+        import subprocess
+
+        import redis
+
+        self.proc = subprocess.Popen(
+            [shutil.which("redis-server") or "redis-server", "--port", str(self.port), "--bind", "127.0.0.1",
+             "--save", "", "--appendonly", "yes", "--appendfsync", "always", "--dir", str(self.dir)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 15
+        while True:
+            try:
+                if redis.Redis(port=self.port, socket_timeout=0.5, socket_connect_timeout=0.5).ping():
+                    return
+            except redis.RedisError:
+                pass
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                raise RuntimeError("redis-server did not start")
+            time.sleep(0.05)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            self.proc.wait(15)
+        self.proc = None
+
+
+class ServeProcess:
+    """`reloc serve` in a process of its own (the real entry point), logging to a file."""
+
+    def __init__(self, env: dict[str, str], log: Path) -> None:
+        import subprocess
+        import sys
+
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log_path = log
+        self._log = open(log, "ab")
+        exe = str(Path(sys.executable).parent / "reloc")
+        self.proc = subprocess.Popen([exe, "serve", "--port", str(self.port)], env=env, stdout=self._log,
+                                     stderr=subprocess.STDOUT)
+
+    def wait_ready(self, timeout: float = 90.0) -> None:
+        import httpx
+
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"reloc serve exited {self.proc.returncode}: {self.log_path.read_text()[-2000:]}")
+            try:
+                if httpx.get(self.url + "/readyz", timeout=2).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        raise RuntimeError("reloc serve not ready in time")
+
+    def kill(self, sig: int) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            return self.proc.wait(30)
+        finally:
+            self._log.close()
+
+
+def serve_env(model_root: Path, **extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RELOC_")}
+    env.update({"RELOC_MODELS_DIR": str(model_root), "RELOC_ADMIN_TOKEN": TOKEN, "RELOC_SAMPLE_SCENE": "false",
+                "RELOC_ORT_THREADS": "1", "RELOC_LOG_LEVEL": "WARNING"})
+    env.update(extra)
+    return env
