@@ -42,6 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--time-limit", type=float, default=None, help="stop (and checkpoint) after N seconds")
     parser.add_argument("--cache", default="data/cache/train", help="label cache directory")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-validate", action="store_true", help="skip the teacher-forced validation at the end")
     parser.add_argument("--figure", action="store_true",
                         help="instead of training: routing figure of one held-out frame with --model")
     parser.add_argument("--model", default=None, help="model directory for --figure")
@@ -82,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
         by_val: dict[str, list] = {}
         for s in val:
             by_val.setdefault(s.scene, []).append(s)
-        for scene, ss in sorted(by_val.items())[:4]:
+        for scene, ss in ([] if args.no_validate else sorted(by_val.items())[:4]):
             val_scenes.append(load_scene(ds, scene, ss, max(args.stride, 4), cache, max_frames=16))
     n_frames = sum(len(s.frames) for s in train_scenes)
     print(f"training on {len(train_scenes)} scenes, {n_frames} frames; validating on {len(val_scenes)} scenes",

@@ -265,6 +265,9 @@ class Trainer:
         if new_log:
             writer.writerow(["step", "stage", "wall_s", "total", "conf", "sim", "offset", "norm"]
                             + [f"acc{l}" for l in range(7)])
+        # the stage follows from the step, so a resume with longer stages carries on
+        ends = np.cumsum([n for _, n in stages])
+        self.stage_index = int(np.searchsorted(ends, self.step, side="right"))
         self.model.train()
         stop = {"now": False}
 
@@ -348,7 +351,9 @@ def plot_losses(log_path: str, png_path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = list(csv.DictReader(open(log_path)))
+    # a step redone after an interruption keeps its last record
+    rows = list({int(r["step"]): r for r in csv.DictReader(open(log_path))}.values())
+    rows.sort(key=lambda r: int(r["step"]))
     if len(rows) < 2:
         return
     step = np.array([int(r["step"]) for r in rows])
