@@ -100,6 +100,12 @@ class MeshRenderer:
         rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
         return self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays))["t_hit"].numpy()
 
+    def ray_hits(self, origins: np.ndarray, dirs: np.ndarray, max_range: float = 15.0) -> np.ndarray:
+        """(O, D) bool: does the ray from each of origins (O, 3) along each unit direction of
+        dirs (D, 3) hit the mesh within max_range metres."""
+        t = self.first_hit(np.repeat(origins, len(dirs), axis=0), np.tile(dirs, (len(origins), 1)))
+        return (np.isfinite(t) & (t < max_range)).reshape(len(origins), len(dirs))
+
     def render(self, world_from_camera: np.ndarray, intr: Intrinsics, with_vertex: bool = True) -> Render:
         """Render the mesh seen by a camera at `world_from_camera` (4, 4), OpenCV axes.
         `with_vertex=False` skips the nearest-vertex map (left all -1) when it is not needed."""

@@ -22,6 +22,7 @@ from PIL import Image
 from scipy.spatial import cKDTree
 
 from service.geometry import Intrinsics, look_at
+from service.render import MeshRenderer
 from service.pipeline.icp import COARSE_ICP, IcpTarget, icp_source_points, refine_icp
 from service.progress import Progress
 
@@ -126,29 +127,6 @@ def virtual_poses(vertices: np.ndarray, up: np.ndarray, cfg: RetrievalConfig, re
     return np.asarray(poses).reshape(-1, 4, 4)
 
 
-class _Renderer:
-    """MeshRenderer (SYNTH engineer's service.render) plus a ray-hit query."""
-
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None) -> None:
-        import open3d as o3d
-
-        from service.render import MeshRenderer
-
-        self.mesh = MeshRenderer(vertices, faces, colors)
-        self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
-                                  o3d.core.Tensor(np.asarray(faces, np.uint32)))
-
-    def ray_hits(self, origins: np.ndarray, dirs: np.ndarray, max_range: float = 15.0) -> np.ndarray:
-        """(O, D) bool: does the ray from each origin along each direction hit within max_range."""
-        import open3d as o3d
-
-        rays = np.concatenate([np.repeat(origins, len(dirs), axis=0), np.tile(dirs, (len(origins), 1))], axis=1)
-        ans = self._scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
-        t = ans["t_hit"].numpy()
-        return (np.isfinite(t) & (t < max_range)).reshape(len(origins), len(dirs))
-
-
 def _mesh_key(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray, intr: Intrinsics, cfg: RetrievalConfig) -> str:
     h = hashlib.sha1()
     h.update(np.ascontiguousarray(vertices, np.float32).tobytes())
@@ -186,14 +164,14 @@ class RetrievalBaseline:
             self._index()
             return
         t0 = time.perf_counter()
-        renderer = _Renderer(vertices, faces, colors)
+        renderer = MeshRenderer(vertices, faces, colors)
         poses = virtual_poses(vertices, up, cfg, renderer)
         rw, rh = cfg.thumb_width * cfg.render_scale, cfg.thumb_height * cfg.render_scale
         rintr = intr.scaled(rw, rh)
         keep, cthumbs, dthumbs = [], [], []
         progress = Progress(len(poses), f"retrieval database {label}".strip(), every=10.0)
         for i, pose in enumerate(poses):
-            r = renderer.mesh.render(pose, rintr)
+            r = renderer.render(pose, rintr)
             progress.update()
             if r.valid.mean() < cfg.min_valid:
                 continue

@@ -19,6 +19,7 @@ import numpy as np
 from service.geometry import NUM_LEVELS, Intrinsics, cell_of_pixel, in_image, invert_rigid, project, transform_points
 from service.pipeline.encoders import ImageEmbedding, ModelBundle
 from service.progress import Progress
+from service.render import MeshRenderer
 
 # Renders mimic a 4:3 depth camera (~62 degrees horizontal field of view), squashed into the
 # 16:9 network input exactly as a query from such a camera is.
@@ -73,27 +74,6 @@ def _view_poses(vertices: np.ndarray, up: np.ndarray, cfg: ViewConfig, renderer)
     return virtual_poses(vertices, up, rc, renderer)
 
 
-class _HitRenderer:
-    """MeshRenderer plus the ray-hit query virtual_poses uses to find free space."""
-
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray) -> None:
-        import open3d as o3d
-
-        from service.render import MeshRenderer
-
-        self.mesh = MeshRenderer(vertices, faces, colors)
-        self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
-                                  o3d.core.Tensor(np.asarray(faces, np.uint32)))
-
-    def ray_hits(self, origins: np.ndarray, dirs: np.ndarray, max_range: float = 15.0) -> np.ndarray:
-        import open3d as o3d
-
-        rays = np.concatenate([np.repeat(origins, len(dirs), axis=0), np.tile(dirs, (len(origins), 1))], axis=1)
-        t = self._scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
-        return (np.isfinite(t) & (t < max_range)).reshape(len(origins), len(dirs))
-
-
 def adapt_scene(bundle: ModelBundle, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray,
                 up: np.ndarray, embeddings: np.ndarray, config: ViewConfig | None = None,
                 progress: bool = False) -> tuple[np.ndarray, SceneViews]:
@@ -104,7 +84,7 @@ def adapt_scene(bundle: ModelBundle, vertices: np.ndarray, faces: np.ndarray, co
     vertex seen by at least one view gets the mean of the cells it landed in.
     """
     cfg = config or ViewConfig()
-    renderer = _HitRenderer(vertices, faces, colors)
+    renderer = MeshRenderer(vertices, faces, colors)
     poses = _view_poses(vertices, up, cfg, renderer)
     n = len(vertices)
     slices = bundle.level_slices
@@ -115,7 +95,7 @@ def adapt_scene(bundle: ModelBundle, vertices: np.ndarray, faces: np.ndarray, co
     v64 = np.asarray(vertices, np.float64)
     height, width = bundle.input_size
     for pose in poses:
-        r = renderer.mesh.render(pose, VIEW_INTRINSICS)
+        r = renderer.render(pose, VIEW_INTRINSICS)
         nf = bundle.prepare(r.color, r.depth, VIEW_INTRINSICS)
         image = bundle.encode_image(nf)
         descriptors.append(image_descriptor(image))
