@@ -115,8 +115,11 @@ def test_redis_stops_and_freezes_under_load(persistent_redis, bundles, room, fra
             t.start()
         time.sleep(1.5)
 
-        phase["name"] = "stopped"
+        # label the phase only once Redis is really gone: a request that checked the version just
+        # before the stop is legitimately answered from the store
+        phase["name"] = "stopping"
         persistent_redis.stop()
+        phase["name"] = "stopped"
         time.sleep(0.3)
         refused = _put(url, room.mesh_ply, "cold-a")  # a replacement while the store is gone
         time.sleep(2.5)
@@ -130,8 +133,9 @@ def test_redis_stops_and_freezes_under_load(persistent_redis, bundles, room, fra
         phase["name"] = "back"
         time.sleep(1.5)
 
-        phase["name"] = "frozen"
+        phase["name"] = "freezing"
         os.kill(persistent_redis.proc.pid, signal.SIGSTOP)  # accepts connections, never answers
+        phase["name"] = "frozen"
         time.sleep(4.0)
         phase["name"] = "thawing"
         os.kill(persistent_redis.proc.pid, signal.SIGCONT)
