@@ -31,7 +31,7 @@ class RoutingConfig:
     start_level: int = 1        # > 1: brute-force top-k over all cells of that level first
     max_hypotheses: int = 60000  # final (vertex, cell) pairs, best confidence first
     keep_trace: bool = False     # record the hypotheses of every level (figures, rates)
-    chunk: int = 65536
+    chunk: int = 4096  # vertices per level-0 call: fits in cache, 2.7x faster than 65536 on 100k (same result)
 
 
 @dataclass
@@ -56,7 +56,7 @@ class Routed:
 
 
 def in_image_probability(bundle: ModelBundle, vertex_embeddings: np.ndarray, image: ImageEmbedding,
-                         chunk: int = 65536) -> np.ndarray:
+                         chunk: int = 4096) -> np.ndarray:
     """(N,) float32 level-0 probability that each vertex is seen in the frame."""
     sl = bundle.level_slices[0]
     f0 = image.levels[0][0]
