@@ -152,11 +152,13 @@ def _redis_answers(port: int) -> bool:
 
 
 class RedisServer:
-    """A redis-server of our own on a free loopback port (no persistence); can be stopped and
-    restarted on the same port for fault tests."""
+    """A redis-server of our own on a free loopback port; can be stopped and restarted on the
+    same port for fault tests. `persistent`: an append-only file fsynced at every write, so a
+    stop and a start keep the data."""
 
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, persistent: bool = False, timeout_s: float = 10.0) -> None:
         self.port, self.tmp, self.proc = free_port(), tmp, None
+        self.persistent, self.timeout_s = persistent, timeout_s
 
     @property
     def url(self) -> str:
@@ -166,10 +168,11 @@ class RedisServer:
         exe = shutil.which("redis-server")
         if exe is None:
             pytest.fail("redis-server is not installed (make setup installs it)")
+        aof = ["--appendonly", "yes", "--appendfsync", "always"] if self.persistent else ["--appendonly", "no"]
         self.proc = subprocess.Popen([exe, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "",
-                                      "--appendonly", "no", "--dir", str(self.tmp)],
+                                      *aof, "--dir", str(self.tmp)],
                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + self.timeout_s
         while not _redis_answers(self.port):
             if time.monotonic() > deadline or self.proc.poll() is not None:
                 raise RuntimeError("redis-server did not start")
@@ -178,7 +181,7 @@ class RedisServer:
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
             self.proc.terminate()
-            self.proc.wait(10)
+            self.proc.wait(self.timeout_s)
         self.proc = None
 
 

@@ -4,7 +4,6 @@ our own, and the tally of bad inputs tried."""
 from __future__ import annotations
 
 import os
-import socket
 import threading
 import time
 from collections import defaultdict
@@ -16,6 +15,7 @@ import numpy as np
 from fastapi.testclient import TestClient
 
 from service.settings import Settings
+from tests.conftest import RedisServer, free_port
 
 TOKEN = "reliability-admin-token"
 ADMIN = {"Authorization": f"Bearer {TOKEN}"}
@@ -99,12 +99,6 @@ def assert_unchanged(client: TestClient, scene_id: str, before: tuple[dict, np.n
 # ---------------------------------------------------------------------- live server
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @contextmanager
 def live_server(app) -> Iterator[str]:
     """uvicorn serving `app` in a thread of this process; yields its base URL."""
@@ -130,43 +124,9 @@ def live_server(app) -> Iterator[str]:
 # ---------------------------------------------------------------------- processes
 
 
-class PersistentRedis:
-    """A redis-server of our own on a free loopback port with an append-only file fsynced at
-    every write, so that a stop and a start on the same port keep the data (fault tests)."""
-
-    def __init__(self, directory: Path) -> None:
-        self.port, self.dir, self.proc = free_port(), directory, None
-
-    @property
-    def url(self) -> str:
-        return f"redis://127.0.0.1:{self.port}/0"
-
-    def start(self) -> None:
-        import shutil
-        import subprocess
-
-        import redis
-
-        self.proc = subprocess.Popen(
-            [shutil.which("redis-server") or "redis-server", "--port", str(self.port), "--bind", "127.0.0.1",
-             "--save", "", "--appendonly", "yes", "--appendfsync", "always", "--dir", str(self.dir)],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.monotonic() + 15
-        while True:
-            try:
-                if redis.Redis(port=self.port, socket_timeout=0.5, socket_connect_timeout=0.5).ping():
-                    return
-            except redis.RedisError:
-                pass
-            if time.monotonic() > deadline or self.proc.poll() is not None:
-                raise RuntimeError("redis-server did not start")
-            time.sleep(0.05)
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            self.proc.wait(15)
-        self.proc = None
+def persistent_redis_server(directory: Path) -> RedisServer:
+    """A redis-server of our own whose data survives a stop and a start on the same port."""
+    return RedisServer(directory, persistent=True, timeout_s=15.0)
 
 
 class ServeProcess:

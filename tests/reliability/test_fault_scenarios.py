@@ -34,7 +34,7 @@ from service.app import create_app
 from service.settings import REPO_ROOT
 from service.store.redis import RedisStore
 from tests.reliability.badinput import grid_mesh, ply_binary
-from tests.reliability.helpers import ADMIN, PersistentRedis, ServeProcess, live_server, serve_env, settings
+from tests.reliability.helpers import ADMIN, ServeProcess, persistent_redis_server, live_server, serve_env, settings
 
 REDIS_TIMEOUT_S = 0.5
 # A request may touch Redis a few times (pointer, record, fallback): bounded well below this.
@@ -43,7 +43,7 @@ REQUEST_BOUND_S = 6.0
 
 @pytest.fixture
 def persistent_redis(tmp_path):
-    server = PersistentRedis(tmp_path)
+    server = persistent_redis_server(tmp_path)
     server.start()
     try:
         yield server
