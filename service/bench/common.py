@@ -70,6 +70,17 @@ def busy_warning(info: dict) -> str | None:
     return None
 
 
+
+def announce_machine() -> dict:
+    """machine_info(), printed as the benchmark's first line, with a warning when the CPU is busy."""
+    info = machine_info()
+    print(machine_line(info))
+    warn = busy_warning(info)
+    if warn:
+        print(warn)
+    return info
+
+
 # ---------------------------------------------------------------------- summaries
 
 

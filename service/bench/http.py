@@ -42,11 +42,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from service.pipeline.encoders import ModelBundle
 
-    info = common.machine_info()
-    print(common.machine_line(info))
-    warn = common.busy_warning(info)
-    if warn:
-        print(warn)
+    info = common.announce_machine()
     concurrency = [int(x) for x in args.concurrency.split(",") if x.strip()]
     workers = [int(x) for x in args.workers.split(",") if x.strip()]
     path = common.model_dir(args)

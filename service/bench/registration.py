@@ -129,11 +129,7 @@ def run(args: argparse.Namespace) -> int:
 
     from service.progress import Progress
 
-    info = common.machine_info()
-    print(common.machine_line(info))
-    warn = common.busy_warning(info)
-    if warn:
-        print(warn)
+    info = common.announce_machine()
     sizes = [int(x) for x in args.sizes.split(",") if x.strip()]
     path, n_threads = common.model_dir(args), common.threads(args)
     base = common.load_bench_scene(args.data, args.scene, 0, max_frames=1)

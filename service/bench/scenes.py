@@ -41,11 +41,7 @@ def run(args: argparse.Namespace) -> int:
     from service.scene.registration import prepare_scene
 
     single_threaded_blas()
-    info = common.machine_info()
-    print(common.machine_line(info))
-    warn = common.busy_warning(info)
-    if warn:
-        print(warn)
+    info = common.announce_machine()
     if args.cache >= args.scenes:
         raise SystemExit("--cache must be smaller than --scenes, or nothing ever misses")
     path = common.model_dir(args)

@@ -96,11 +96,7 @@ def run(args: argparse.Namespace) -> int:
     from service.schemas import LocalizeResult
 
     single_threaded_blas()
-    info = common.machine_info()
-    print(common.machine_line(info))
-    warn = common.busy_warning(info)
-    if warn:
-        print(warn)
+    info = common.announce_machine()
     n_threads = common.threads(args)
     bundle = ModelBundle.load(common.model_dir(args), threads=n_threads)
     bench = common.load_bench_scene(args.data, args.scene, args.vertices)
