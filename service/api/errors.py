@@ -66,6 +66,12 @@ def _allowed_methods(request: Request) -> str:
     return ", ".join(sorted(methods))
 
 
+def _plain_handler(status: int):
+    async def handler(request: Request, exc: Exception) -> JSONResponse:
+        return _detail(status, str(exc))
+    return handler
+
+
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -78,25 +84,10 @@ def install_error_handlers(app: FastAPI) -> None:
     async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
         return _detail(422, _validation_message(exc))
 
-    @app.exception_handler(DecodeError)
-    async def decode_error(request: Request, exc: DecodeError) -> JSONResponse:
-        return _detail(422, str(exc))
-
-    @app.exception_handler(MeshError)
-    async def mesh_error(request: Request, exc: MeshError) -> JSONResponse:
-        return _detail(422, str(exc))
-
-    @app.exception_handler(UnknownModel)
-    async def unknown_model(request: Request, exc: UnknownModel) -> JSONResponse:
-        return _detail(422, str(exc))
-
-    @app.exception_handler(SceneNotFound)
-    async def not_found(request: Request, exc: SceneNotFound) -> JSONResponse:
-        return _detail(404, str(exc))
-
-    @app.exception_handler(VersionConflict)
-    async def conflict(request: Request, exc: VersionConflict) -> JSONResponse:
-        return _detail(409, str(exc))
+    # errors whose message is the whole answer
+    for exc_type, status in ((DecodeError, 422), (MeshError, 422), (UnknownModel, 422),
+                             (SceneNotFound, 404), (VersionConflict, 409)):
+        app.add_exception_handler(exc_type, _plain_handler(status))
 
     @app.exception_handler(Saturated)
     async def saturated(request: Request, exc: Saturated) -> JSONResponse:
