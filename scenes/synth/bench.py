@@ -1,8 +1,9 @@
 """`reloc render-bench`: time one 640x480 frame render of a generated room (median over N).
 
 Reports the ray-cast mesh render (`service.render.MeshRenderer.render`: depth, colour,
-triangle, normal, vertex maps) and the full synthetic RGB-D frame (that render plus shading,
-camera effects and depth-sensor noise).
+triangle, normal, vertex maps) and the full synthetic RGB-D frame (`FrameRenderer.render`: the
+ray cast plus shading with lights and shadows, camera effects and depth-sensor noise). The
+budget (exit code) applies to the full frame, which is what a generated frame costs.
 """
 from __future__ import annotations
 
@@ -30,7 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--budget-ms", type=float, default=100.0, help="fail (exit 1) when the median mesh render exceeds this")
+    parser.add_argument("--budget-ms", type=float, default=100.0,
+                        help="fail (exit 1) when the median full synthetic frame exceeds this")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -60,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
           f"{args.runs} runs; load average {load:.2f} on {os.cpu_count()} CPUs")
     print(f"MeshRenderer.render   median {med_mesh:.1f} ms  (p90 {np.percentile(mesh_ms, 90):.1f} ms)")
     print(f"synthetic RGB-D frame median {med_frame:.1f} ms  (p90 {np.percentile(frame_ms, 90):.1f} ms)")
-    ok = med_mesh <= args.budget_ms
-    print(f"{'OK' if ok else 'OVER BUDGET'}: median mesh render {med_mesh:.1f} ms vs {args.budget_ms:.0f} ms")
+    ok = med_frame <= args.budget_ms
+    verdict = "OK" if ok else "OVER BUDGET"
+    print(f"{verdict}: median synthetic RGB-D frame {med_frame:.1f} ms vs {args.budget_ms:.0f} ms")
     return 0 if ok else 1

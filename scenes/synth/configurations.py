@@ -3,7 +3,8 @@ remove and add movable objects, change the lighting and now and then nudge a sta
 
 `assemble` turns a configuration into flat mesh arrays with per-vertex appearance, class
 colour, movable flag and object id; `shade` is the lighting model shared by the baked mesh
-colours and the frame renderer.
+colours and the frame renderer (which calls its two parts, `light_terms` and `irradiance`, to
+shadow each light's term in between).
 """
 from __future__ import annotations
 
@@ -88,25 +89,55 @@ def random_lighting(rng: np.random.Generator, layout: Layout) -> Lighting:
     return Lighting(ambient, lights)
 
 
-def shade(points: np.ndarray, normals: np.ndarray, lighting: Lighting,
-          visibility: list[np.ndarray] | None = None) -> np.ndarray:
-    """(N, 3) irradiance at world points with unit normals facing the viewer (Lambert +
-    ambient, point lights falling off with distance). visibility: per light, (N,) in [0, 1]
-    the share of it reaching each point (shadows); all lit when None."""
-    out = np.tile(lighting.ambient.astype(np.float32), (len(points), 1))
-    for k, light in enumerate(lighting.lights):
-        lit = None if visibility is None else visibility[k]
+def light_terms(points: np.ndarray, normals: np.ndarray, lighting: Lighting) -> list[np.ndarray]:
+    """Per light, (N,) float32 Lambert term at world points (N, 3) with unit normals (N, 3)
+    facing the viewer, point lights falling off with distance; no shadows. Works column by
+    column, so (3, N) float32 planes passed as `.T` are read contiguously."""
+    px, py, pz = (points[:, k].astype(np.float32, copy=False) for k in range(3))
+    nx, ny, nz = (normals[:, k].astype(np.float32, copy=False) for k in range(3))
+    terms = []
+    for light in lighting.lights:
         if light.kind == "point":
-            to_light = light.vector.astype(np.float32) - points
-            dist = np.sqrt(np.einsum("ij,ij->i", to_light, to_light))
-            lam = np.maximum(np.einsum("ij,ij->i", normals, to_light) / np.maximum(dist, 1e-6), 0.0)
-            lam = lam * (1.0 / (1.0 + (dist / 3.0) ** 2)) * 1.6
+            lx, ly, lz = light.vector.astype(np.float32)
+            tx, ty, tz = lx - px, ly - py, lz - pz
+            dist2 = tx * tx
+            dist2 += ty * ty
+            dist2 += tz * tz
+            lam = nx * tx
+            lam += ny * ty
+            lam += nz * tz
+            # cosine, times 1.6 / (1 + (d / 3)^2)
+            lam /= np.maximum(np.sqrt(dist2), np.float32(1e-6))
+            np.maximum(lam, 0.0, out=lam)
+            dist2 *= np.float32(1 / 9)
+            dist2 += np.float32(1.0)
+            lam *= np.float32(1.6)
+            lam /= dist2
         else:
-            lam = np.maximum(-np.einsum("pi,i->p", normals, light.vector.astype(np.float32)), 0.0)
-        if lit is not None:
-            lam = lam * lit
-        out += (light.intensity * lam)[:, None] * light.color.astype(np.float32)
-    return out
+            dx, dy, dz = light.vector.astype(np.float32)
+            lam = nx * -dx
+            lam -= ny * dy
+            lam -= nz * dz
+            np.maximum(lam, 0.0, out=lam)
+        terms.append(lam)
+    return terms
+
+
+def irradiance(lighting: Lighting, terms: list[np.ndarray], n: int) -> np.ndarray:
+    """(n, 3) float32 ambient plus each light's intensity * colour * its (n,) term, as the
+    transpose of contiguous (3, n) planes."""
+    out = np.empty((3, n), dtype=np.float32)
+    out[:] = lighting.ambient.astype(np.float32)[:, None]
+    for light, term in zip(lighting.lights, terms):
+        for c in range(3):
+            out[c] += term * np.float32(light.intensity * light.color[c])
+    return out.T
+
+
+def shade(points: np.ndarray, normals: np.ndarray, lighting: Lighting) -> np.ndarray:
+    """(N, 3) irradiance at world points with unit normals facing the viewer (Lambert +
+    ambient, point lights falling off with distance), without shadows."""
+    return irradiance(lighting, light_terms(points, normals, lighting), len(points))
 
 
 def reference_configuration(rng: np.random.Generator, layout: Layout) -> Configuration:
