@@ -227,6 +227,20 @@ def rotation_error_deg(r_a: np.ndarray, r_b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
+def look_along(eyes: np.ndarray, forward: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Many look_at at once: eyes (N, 3), unit viewing directions forward (N, 3), one up (3,)
+    -> (N, 4, 4) world_from_camera. A direction parallel to up takes the world x axis as its
+    second vector, as look_at does."""
+    z = forward / np.linalg.norm(forward, axis=1, keepdims=True)
+    x = np.cross(z, np.asarray(up, np.float64)[None])
+    degenerate = np.linalg.norm(x, axis=1) < 1e-6
+    x[degenerate] = np.cross(z[degenerate], np.array([1.0, 0.0, 0.0]))
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    out = np.tile(np.eye(4), (len(z), 1, 1))
+    out[:, :3, 0], out[:, :3, 1], out[:, :3, 2], out[:, :3, 3] = x, np.cross(z, x), z, eyes
+    return out
+
+
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
     """world_from_camera (4, 4) of an OpenCV camera at `eye` looking at `target`, with the
     image's up (-y) as close to `up` as possible."""

@@ -85,14 +85,39 @@ class MeshRenderer:
         origin = np.asarray(world_from_camera[:3, 3], dtype=np.float32)
         rays = np.empty((len(rays_camera), 6), dtype=np.float32)
         rays[:, :3] = origin
-        # einsum, not matmul: OpenBLAS threads spin badly on a busy machine for (P, 3) x (3, 3)
-        rays[:, 3:] = np.einsum("pi,ji->pj", rays_camera, rot)
+        # matmul into the ray buffer (callers run with one BLAS thread: CLIs set
+        # OPENBLAS_NUM_THREADS=1, the service limits its threads): 2.7 ms where einsum took 7
+        np.matmul(rays_camera, rot.T, out=rays[:, 3:])
         ans = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
         t_hit = ans["t_hit"].numpy()
         tri = ans["primitive_ids"].numpy().astype(np.int64)
         tri[~np.isfinite(t_hit)] = -1
         return {"depth": t_hit, "triangle": tri, "uv": ans["primitive_uvs"].numpy(),
                 "normal": ans["primitive_normals"].numpy()}
+
+    def cast_many(self, world_from_camera: np.ndarray, rays_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Many small views in one ray-casting call: poses (V, 4, 4), camera rays (P, 3) with
+        z = 1 -> z-depth (V, P) float32 (0 = miss) and colour (V, P, 3) float32 0-255
+        (barycentric mix of the vertex colours; 0 without colours)."""
+        poses = np.asarray(world_from_camera, np.float32)
+        v, p = len(poses), len(rays_camera)
+        rays = np.empty((v, p, 6), np.float32)
+        rays[:, :, :3] = poses[:, None, :3, 3]
+        # batched matmul, not einsum: a (V, P, 3) einsum here costs as much as the ray cast
+        np.matmul(np.asarray(rays_camera, np.float32)[None], poses[:, :3, :3].transpose(0, 2, 1), out=rays[:, :, 3:])
+        ans = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays.reshape(-1, 6)))
+        t_hit = ans["t_hit"].numpy()
+        hit = np.isfinite(t_hit)
+        depth = np.where(hit, t_hit, 0.0).astype(np.float32).reshape(v, p)  # z = 1 rays: t is z
+        color = np.zeros((v * p, 3), np.float32)
+        if self._face_colors is not None and hit.any():
+            idx = np.flatnonzero(hit)
+            tri = ans["primitive_ids"].numpy()[idx].astype(np.int64)
+            uv = ans["primitive_uvs"].numpy()[idx]
+            fc = np.take(self._face_colors, tri, axis=0).astype(np.float32)  # (H, 3 corners, 3)
+            u, w = uv[:, :1], uv[:, 1:]
+            color[idx] = fc[:, 0] + u * (fc[:, 1] - fc[:, 0]) + w * (fc[:, 2] - fc[:, 0])
+        return depth, color.reshape(v, p, 3)
 
     def first_hit(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
         """(N,) float32 hit parameter t along origins (N, 3) + t * directions (N, 3), world

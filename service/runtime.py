@@ -25,6 +25,7 @@ from service.pipeline.encoders import DEFAULT_MODEL, ModelBundle, available_mode
 from service.pipeline.localize import LocalizeConfig, localize
 from service.scene.load import load_scene_mesh
 from service.scene.registration import PreparedScene, prepare_scene
+from service.scene.views import ViewIndexConfig
 from service.settings import Settings
 from service.store.base import SceneStore, StoreUnavailable, VersionConflict
 from service.store.cache import SceneCache
@@ -55,7 +56,9 @@ class Runtime:
         self.localize_queue = Admission(settings.queue_size, "localisations", settings.retry_after_s)
         self.register_queue = Admission(2, "registrations", settings.retry_after_s)
         self.localize_config = LocalizeConfig(confidence_threshold=settings.confidence_threshold,
-                                              min_valid_depth=settings.min_valid_depth_fraction)
+                                              min_valid_depth=settings.min_valid_depth_fraction,
+                                              method=settings.localize_method)
+        self.view_config = ViewIndexConfig(positions=settings.view_positions) if settings.view_positions else None
         self.metrics.gauge("reloc_localize_queue_depth", "localisations pending or running in this worker",
                            lambda: self.localize_queue.inside)
         self.metrics.gauge("reloc_scene_cache_entries", "prepared scenes cached by this worker", lambda: len(self.cache))
@@ -132,7 +135,8 @@ class Runtime:
         steps: dict[str, float] = {}
         record = prepare_scene(scene_mesh.vertices, scene_mesh.faces, scene_mesh.colors,
                                scene_mesh.semantic_colors, scene_mesh.movable, scene_mesh.up, bundle,
-                               scene_id=scene_id, model_name=model or self.default_model, timing_ms=steps)
+                               scene_id=scene_id, model_name=model or self.default_model, timing_ms=steps,
+                               views=self.view_config)
         version, replaced = self.store.put(record, if_absent=if_absent)
         log.info("scene registered", extra={
             "scene_id": scene_id, "version": version, "replaced": replaced, "vertices": len(record.vertices),

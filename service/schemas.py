@@ -38,6 +38,7 @@ class SceneInfo(BaseModel):
     model: str = Field(..., description="name of the model whose mesh encoder embedded the scene")
     up: list[float] | None = Field(None, min_length=3, max_length=3, description="the mesh's up direction")
     embedding_dim: int | None = Field(None, description="width of the stored vertex embeddings")
+    views: int | None = Field(None, ge=0, description="rendered views in the scene's view index (0: none)")
 
 
 class SceneList(BaseModel):

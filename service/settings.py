@@ -51,6 +51,10 @@ class Settings(BaseSettings):
     confidence_threshold: float = Field(0.5, ge=0.0, le=1.0, description="below it a pose is 'limited'")
     min_valid_depth_fraction: float = Field(0.05, ge=0.0, le=1.0)
     cache_scenes: int = Field(8, ge=1, description="prepared scenes each worker keeps (LRU)")
+    localize_method: Literal["views", "paper", "hybrid"] = Field(
+        "views", description="views: view retrieval + ICP; paper: GATs-Loc routing; hybrid: both")
+    view_positions: int = Field(160, ge=0, le=2000, description="camera positions of a scene's view index "
+                                "(x 16 yaws x 3 pitches); 0 = no view index")
 
     models_dir: Path = REPO_ROOT / "models"
     default_model: str | None = Field(None, description="model used when registration names none")

@@ -19,6 +19,11 @@ from PIL import Image
 
 from service.geometry import Intrinsics, look_at
 
+# Services started by the tests (in process and as subprocesses) render a smaller view index
+# than the default 160 positions, so that the many registrations stay quick; the tests of the
+# view index itself and of localisation accuracy set their own sizes.
+os.environ.setdefault("RELOC_VIEW_POSITIONS", "24")
+
 ROOM_EXTENTS = (4.0, 3.0, 2.5)
 MOVABLE_COLOR = (200, 30, 30)
 WALL_COLOR = (90, 90, 200)

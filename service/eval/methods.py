@@ -1,7 +1,10 @@
 """The localisation methods `reloc eval` compares, behind one small interface.
 
-- 'ours': the GATs-Loc pipeline (`service.pipeline.localize.localize` after
-  `service.scene.registration.prepare_scene`), exactly what the HTTP route runs.
+- 'ours': the service's pipeline (`service.pipeline.localize.localize` after
+  `service.scene.registration.prepare_scene`), exactly what the HTTP route runs: its default
+  method, view retrieval + verified ICP.
+- 'paper': the same with the GATs-Loc routing as published; 'hybrid': both (the paper's pose
+  as one more ICP candidate).
 - 'oracle': ground-truth correspondences (optionally noisy, with outliers) -> solve_pose ->
   ICP -> confidence: the solver measured apart from the network.
 - 'fpfh': open3d FPFH + RANSAC global registration + ICP.
@@ -125,11 +128,11 @@ def solve_and_refine(camera_points: np.ndarray, world_points: np.ndarray, static
 
 
 class OursMethod:
-    """The GATs-Loc pipeline, through the same `localize` as the HTTP service."""
+    """The service's pipeline, through the same `localize` as the HTTP service; `pipeline`
+    picks its method ('views' is the default, named 'ours')."""
 
-    name = "ours"
-
-    def __init__(self, model: str | None = None, models_root: str = "models", seed: int = 0) -> None:
+    def __init__(self, model: str | None = None, models_root: str = "models", seed: int = 0,
+                 pipeline: str = "views") -> None:
         try:
             from service.pipeline.encoders import DEFAULT_MODEL, ModelBundle, available_models
             from service.pipeline.localize import LocalizeConfig, localize
@@ -144,7 +147,9 @@ class OursMethod:
         self.model_name = name
         self.model_dir = models[name]
         self.bundle = ModelBundle.load(models[name])
-        self._localize, self._config = localize, LocalizeConfig(seed=seed)
+        self._localize, self._config = localize, LocalizeConfig(seed=seed, method=pipeline)
+        self.pipeline = pipeline
+        self.name = {"views": "ours"}.get(pipeline, pipeline)
         self._prepare_scene, self._prepared_cls = prepare_scene, PreparedScene
         self.scene = None
         self.seed = seed
@@ -158,7 +163,15 @@ class OursMethod:
         files = sorted((f, os.path.getsize(os.path.join(self.model_dir, f)), int(os.path.getmtime(os.path.join(self.model_dir, f))))
                        for f in os.listdir(self.model_dir) if os.path.isfile(os.path.join(self.model_dir, f)))
         stamp = hashlib.sha1(repr(files).encode()).hexdigest()[:10]
-        return f"ours:model={self.model_name}:version={meta.get('version', '')}:files={stamp}:seed={self.seed}"
+        from dataclasses import asdict
+
+        from service.pipeline.retrieve import RetrieveConfig
+        from service.scene.views import ViewIndexConfig
+
+        settings = hashlib.sha1(repr((sorted(asdict(RetrieveConfig()).items()), sorted(asdict(ViewIndexConfig()).items())
+                                      )).encode()).hexdigest()[:10]
+        return (f"{self.name}:model={self.model_name}:version={meta.get('version', '')}:files={stamp}:seed={self.seed}"
+                f":views={settings}")
 
     def prepare(self, assets: SceneAssets) -> None:
         m = assets.mesh
@@ -224,4 +237,4 @@ class RetrievalMethod:
         return out
 
 
-METHOD_NAMES = ("ours", "oracle", "fpfh", "retrieval")
+METHOD_NAMES = ("ours", "paper", "hybrid", "oracle", "fpfh", "retrieval")

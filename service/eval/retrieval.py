@@ -21,7 +21,7 @@ import numpy as np
 from PIL import Image
 from scipy.spatial import cKDTree
 
-from service.geometry import Intrinsics, look_at
+from service.geometry import Intrinsics, look_along
 from service.render import MeshRenderer
 from service.pipeline.icp import COARSE_ICP, IcpTarget, icp_source_points, refine_icp
 from service.progress import Progress
@@ -117,14 +117,13 @@ def virtual_poses(vertices: np.ndarray, up: np.ndarray, cfg: RetrievalConfig, re
         if len(eyes) >= cfg.positions:
             break
     eyes_arr = np.asarray(eyes[: cfg.positions]).reshape(-1, 3)
-    poses = []
-    for eye in eyes_arr:
-        for yaw in np.linspace(0, 2 * np.pi, cfg.yaws, endpoint=False):
-            horiz = np.cos(yaw) * e1 + np.sin(yaw) * e2
-            for pitch in np.radians(cfg.pitches_deg):
-                fwd = np.cos(pitch) * horiz + np.sin(pitch) * u
-                poses.append(look_at(eye, eye + fwd, u))
-    return np.asarray(poses).reshape(-1, 4, 4)
+    yaw = np.linspace(0, 2 * np.pi, cfg.yaws, endpoint=False)
+    pitch = np.radians(np.asarray(cfg.pitches_deg, np.float64))
+    horiz = np.cos(yaw)[:, None] * e1 + np.sin(yaw)[:, None] * e2                      # (Y, 3)
+    fwd = np.cos(pitch)[None, :, None] * horiz[:, None] + np.sin(pitch)[None, :, None] * u  # (Y, P, 3)
+    n_dir = len(yaw) * len(pitch)
+    # eye-major, then yaw, then pitch: the order of the nested loops this replaced
+    return look_along(np.repeat(eyes_arr, n_dir, axis=0), np.tile(fwd.reshape(-1, 3), (len(eyes_arr), 1)), u)
 
 
 def _mesh_key(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray, intr: Intrinsics, cfg: RetrievalConfig) -> str:

@@ -70,9 +70,10 @@ def _make_methods(args: argparse.Namespace) -> list:
     names = list(args.methods) if explicit else ["ours"] + (["oracle"] if args.oracle else []) + list(args.baseline)
     methods = []
     for name in dict.fromkeys(names):
-        if name == "ours":
+        if name in ("ours", "paper", "hybrid"):
             try:
-                methods.append(OursMethod(args.model, args.models_root, args.seed))
+                methods.append(OursMethod(args.model, args.models_root, args.seed,
+                                          {"ours": "views"}.get(name, name)))
             except RuntimeError as exc:
                 if explicit or args.model:
                     raise

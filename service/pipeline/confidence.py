@@ -18,6 +18,9 @@ import numpy as np
 
 FEATURES = ("log_inliers", "inlier_ratio", "inlier_rmse", "icp_fitness", "icp_rmse", "depth_coverage")
 DEFAULT_PATH = os.path.join(os.path.dirname(__file__), "confidence.json")
+# The 'views' method's poses come from ICP alone: the same features, filled from the ICP fit
+# (inliers = source points within the fit threshold), with their own fitted parameters.
+VIEWS_PATH = os.path.join(os.path.dirname(__file__), "confidence_views.json")
 
 
 @dataclass

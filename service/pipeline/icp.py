@@ -62,23 +62,119 @@ class IcpResult:
     iterations: int = 0
 
 
-class IcpTarget:
-    """Static mesh vertices with unit normals and a k-d tree, built once per scene."""
+def luminance(rgb: np.ndarray) -> np.ndarray:
+    """(..., 3) colours -> (...,) Rec. 601 luma, same units."""
+    return rgb @ np.array([0.299, 0.587, 0.114], np.float32)
 
-    def __init__(self, points: np.ndarray, normals: np.ndarray) -> None:
+
+def photometric_agreement(world_from_camera: np.ndarray, camera_points: np.ndarray, point_luma: np.ndarray,
+                          target: IcpTarget, threshold: float) -> float:
+    """Correlation in [-1, 1] between the luminance of the frame's points (M,) and of the mesh
+    vertices they land on, over the points within `threshold` of the surface; 0 when the
+    target has no colours or fewer than 20 points fit. A pose of a near-symmetric room can fit
+    the depth as well as the true one, but not the posters and textures."""
+    if target.luminance is None or len(camera_points) == 0:
+        return 0.0
+    world = transform_points(world_from_camera, camera_points)
+    idx, res = _match(target, world, threshold * 2)
+    ok = np.abs(res) < threshold
+    if ok.sum() < 20:
+        return 0.0
+    a, b = point_luma[ok], target.luminance[idx[ok]]
+    a, b = a - a.mean(), b - b.mean()
+    denom = float(np.sqrt((a * a).sum() * (b * b).sum()))
+    return float((a * b).sum() / denom) if denom > 1e-9 else 0.0
+
+
+class NearestGrid:
+    """Nearest target vertex by table look-up: a voxel grid over the target (plus a margin)
+    whose every cell holds the index of the vertex nearest to it (exact to the voxel size, via
+    a Euclidean distance transform). A k-d tree query costs about 1 microsecond per point
+    here; the look-up costs a few tens of nanoseconds, which is what lets ICP run from many
+    candidate poses per frame. Point-to-plane residuals are computed against the vertex found,
+    so the voxel size mostly moves the match along the surface, where it matters least."""
+
+    def __init__(self, points: np.ndarray, voxel: float = 0.03, margin: float = 0.6) -> None:
+        from scipy import ndimage
+
+        self.voxel = float(voxel)
+        self.origin = points.min(axis=0) - margin
+        self.shape = tuple(int(x) for x in np.ceil((points.max(axis=0) + margin - self.origin) / voxel) + 1)
+        keys = np.floor((points - self.origin) / voxel).astype(np.int64)
+        flat = np.ravel_multi_index(keys.T, self.shape)
+        centre_dist = np.einsum("nd,nd->n", *(2 * [points - (self.origin + (keys + 0.5) * voxel)]))
+        order = np.lexsort((centre_dist, flat))
+        cells, first = np.unique(flat[order], return_index=True)
+        occupied = np.ones(self.shape, dtype=bool)
+        occupied.flat[cells] = False           # distance_transform_edt measures to the zeros
+        rep = np.full(int(np.prod(self.shape)), -1, dtype=np.int32)
+        rep[cells] = order[first]
+        nearest = ndimage.distance_transform_edt(occupied, return_distances=False, return_indices=True)
+        self.table = rep[np.ravel_multi_index(tuple(nearest), self.shape)].reshape(-1)
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.table.nbytes)
+
+    @staticmethod
+    def voxel_for(points: np.ndarray, voxel: float, margin: float = 0.6, max_cells: int = 12_000_000,
+                  max_voxel: float = 0.06) -> float | None:
+        """The voxel size to use for `points`: `voxel`, coarsened so that the grid has at most
+        max_cells cells; None (use the k-d tree) when that would need more than max_voxel."""
+        if len(points) == 0:
+            return None
+        extent = points.max(axis=0) - points.min(axis=0) + 2 * margin
+        v = max(voxel, float(np.prod(extent) / max_cells) ** (1.0 / 3.0))
+        return v if v <= max_voxel else None
+
+    def lookup(self, world: np.ndarray) -> np.ndarray:
+        """(M,) int64 vertex index of each (M, 3) point, -1 outside the grid."""
+        keys = np.floor((world - self.origin) / self.voxel).astype(np.int64)
+        inside = ((keys >= 0) & (keys < np.asarray(self.shape))).all(axis=1)
+        flat = np.ravel_multi_index(np.where(inside[:, None], keys, 0).T, self.shape)
+        return np.where(inside, self.table[flat], -1)
+
+
+class IcpTarget:
+    """Static mesh vertices with unit normals, a k-d tree and optionally a NearestGrid, built
+    once per scene."""
+
+    def __init__(self, points: np.ndarray, normals: np.ndarray, grid_voxel: float | None = None,
+                 colors: np.ndarray | None = None) -> None:
         self.points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        # (N,) float32 luminance of each vertex, for the photometric check of candidate poses
+        self.luminance = None if colors is None else luminance(np.asarray(colors, np.float32))
         nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
         length = np.linalg.norm(nrm, axis=1, keepdims=True)
         self.normals = np.where(length > 1e-12, nrm / np.maximum(length, 1e-12), 0.0)
         self.tree = cKDTree(self.points) if len(self.points) else None
+        voxel = NearestGrid.voxel_for(self.points, grid_voxel) if grid_voxel else None
+        self.grid = NearestGrid(self.points, voxel) if voxel else None
 
     @classmethod
-    def from_arrays(cls, points: np.ndarray, normals: np.ndarray) -> "IcpTarget":
-        """points, normals: (N, 3) world frame (normals need not be unit length)."""
-        return cls(points, normals)
+    def from_arrays(cls, points: np.ndarray, normals: np.ndarray, grid_voxel: float | None = None,
+                    colors: np.ndarray | None = None) -> "IcpTarget":
+        """points, normals: (N, 3) world frame (normals need not be unit length); grid_voxel:
+        metres, build a NearestGrid of that voxel size for fast matching; colors: (N, 3)
+        vertex colours 0-255."""
+        return cls(points, normals, grid_voxel, colors)
+
+    def nearest(self, world: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest target vertex of each (M, 3) point within radius: (M,) index and (M,)
+        distance, inf (index undefined, clipped to 0) where there is none."""
+        if self.grid is not None:
+            idx = self.grid.lookup(world)
+            safe = np.maximum(idx, 0)
+            diff = world - self.points[safe]
+            dist = np.sqrt(np.einsum("md,md->m", diff, diff))
+            dist = np.where((idx >= 0) & (dist <= radius), dist, np.inf)
+            return safe, dist
+        dist, idx = self.tree.query(world, k=1, distance_upper_bound=radius)
+        return np.where(np.isfinite(dist), idx, 0), dist
 
     @classmethod
-    def from_mesh(cls, vertices: np.ndarray, faces: np.ndarray, static: np.ndarray | None = None) -> "IcpTarget":
+    def from_mesh(cls, vertices: np.ndarray, faces: np.ndarray, static: np.ndarray | None = None,
+                  grid_voxel: float | None = None, colors: np.ndarray | None = None) -> "IcpTarget":
         """Target from a triangle mesh: vertex normals from the faces, only `static` vertices
         ((N,) bool, default all) kept."""
         import open3d as o3d
@@ -88,17 +184,19 @@ class IcpTarget:
         mesh.compute_vertex_normals()
         normals = np.asarray(mesh.vertex_normals)
         keep = np.ones(len(vertices), dtype=bool) if static is None else np.asarray(static, dtype=bool)
-        return cls(np.asarray(vertices)[keep], normals[keep])
+        return cls(np.asarray(vertices)[keep], normals[keep], grid_voxel,
+                   None if colors is None else np.asarray(colors)[keep])
 
     def __len__(self) -> int:
         return len(self.points)
 
 
 def icp_source_points(depth: np.ndarray, intr: Intrinsics, config: IcpConfig | None = None,
-                      rng: np.random.Generator | None = None) -> np.ndarray:
+                      rng: np.random.Generator | None = None, color: np.ndarray | None = None):
     """Down-sampled camera-frame points of a (H, W) metric depth map (0 = invalid).
 
-    Returns (M, 3) float64, M <= config.max_points, voxel-filtered at config.voxel.
+    Returns (M, 3) float64, M <= config.max_points, voxel-filtered at config.voxel; with
+    `color` ((H, W, 3) uint8 registered to depth) also the (M, 3) float32 colour of each point.
     """
     cfg = config or IcpConfig()
     rng = rng if rng is not None else np.random.default_rng(0)
@@ -106,23 +204,28 @@ def icp_source_points(depth: np.ndarray, intr: Intrinsics, config: IcpConfig | N
     step = max(1, int(np.sqrt(depth.size / (6 * cfg.max_points))))
     sub = depth[::step, ::step]
     sub_intr = Intrinsics(intr.fx / step, intr.fy / step, intr.cx / step, intr.cy / step, sub.shape[1], sub.shape[0])
-    pts, _ = backproject_depth(sub, sub_intr)
-    return voxel_downsample(pts.astype(np.float64), cfg.voxel, cfg.max_points, rng)
+    pts, valid = backproject_depth(sub, sub_intr)
+    keep = voxel_downsample(pts.astype(np.float64), cfg.voxel, cfg.max_points, rng)
+    if color is None:
+        return pts[keep].astype(np.float64)
+    rgb = np.asarray(color)[::step, ::step][valid][keep].astype(np.float32)
+    return pts[keep].astype(np.float64), rgb
 
 
 def voxel_downsample(points: np.ndarray, voxel: float, max_points: int, rng: np.random.Generator) -> np.ndarray:
-    """(N, 3) -> (M, 3): one point (the first) per voxel, then a random subset of max_points."""
+    """(N, 3) -> sorted indices of the points kept: one (the first) per voxel, then a random
+    subset of max_points."""
     if len(points) == 0:
-        return points.reshape(0, 3)
+        return np.zeros(0, np.int64)
     keys = np.floor(points / voxel).astype(np.int64)
     keys -= keys.min(axis=0)
     span = keys.max(axis=0) + 1
     flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
     _, first = np.unique(flat, return_index=True)
-    out = points[np.sort(first)]
-    if len(out) > max_points:
-        out = out[np.sort(rng.choice(len(out), size=max_points, replace=False))]
-    return out
+    keep = np.sort(first)
+    if len(keep) > max_points:
+        keep = keep[np.sort(rng.choice(len(keep), size=max_points, replace=False))]
+    return keep
 
 
 def _rotation_from_vector(omega: np.ndarray) -> np.ndarray:
@@ -138,11 +241,10 @@ def _match(target: IcpTarget, world: np.ndarray, radius: float) -> tuple[np.ndar
     """Nearest target vertex within `radius` of each (M, 3) world point.
     Returns (M,) int64 index (len(target) where none) and (M,) point-to-plane residuals
     (inf where none)."""
-    dist, idx = target.tree.query(world, k=1, distance_upper_bound=radius)
+    safe, dist = target.nearest(world, radius)
     found = np.isfinite(dist)
-    safe = np.where(found, idx, 0)
     res = np.einsum("md,md->m", world - target.points[safe], target.normals[safe])
-    return np.where(found, idx, len(target)), np.where(found, res, np.inf)
+    return np.where(found, safe, len(target)), np.where(found, res, np.inf)
 
 
 def fit_cost(world_from_camera: np.ndarray, camera_points: np.ndarray, target: IcpTarget,

@@ -1,7 +1,16 @@
 """One RGB-D frame + a prepared scene -> a pose, its confidence and status.
 
-A short list of timed stages, shared by the HTTP route and `reloc eval`:
-preprocess -> encode -> route -> correspond -> solve_pose -> refine_icp -> confidence.
+A short list of timed stages, shared by the HTTP route and `reloc eval`. Three methods:
+
+- 'views' (default): the scene's view index gives the nearest rendered views, ICP from their
+  poses gives the pose (`service.pipeline.retrieve`): thumbnail -> retrieve -> verify ->
+  refine -> confidence. It needs no network and transfers to any mesh.
+- 'paper': GATs-Loc as published: preprocess -> encode -> route -> correspond -> solve_pose ->
+  refine_icp -> confidence.
+- 'hybrid': the paper's RANSAC pose joins the retrieved views as one more ICP candidate.
+
+`reloc eval` decides the default (the model card has the figures of all three). A scene
+registered without a view index is localised with 'paper'.
 """
 from __future__ import annotations
 
@@ -11,11 +20,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.geometry import Intrinsics
-from service.pipeline.confidence import pose_confidence
+from service.pipeline.confidence import VIEWS_PATH, confidence_features, load_model, pose_confidence
 from service.pipeline.correspond import correspondences
 from service.pipeline.encoders import ModelBundle
 from service.pipeline.icp import IcpConfig, icp_source_points, refine_icp
 from service.pipeline.ransac import RansacConfig, solve_pose
+from service.pipeline.retrieve import RetrieveConfig, localize_by_views
 from service.pipeline.routing import RoutingConfig, route
 from service.scene.registration import PreparedScene
 
@@ -29,6 +39,8 @@ class LocalizeConfig:
     min_valid_depth: float = 0.05
     icp: bool = True
     seed: int = 0
+    method: str = "views"
+    retrieve: RetrieveConfig | None = None
     routing: RoutingConfig | None = None
     ransac: RansacConfig | None = None
     icp_config: IcpConfig | None = None
@@ -47,6 +59,7 @@ class LocalizeOutcome:
     timing_ms: dict[str, float] = field(default_factory=dict)
     correspondences: int = 0
     icp_fitness: float | None = None
+    confidence_features: list[float] | None = None
 
 
 class _Clock:
@@ -58,6 +71,11 @@ class _Clock:
         now = time.perf_counter()
         self.times[stage] = round((now - self._t) * 1000.0, 3)
         self._t = now
+
+    def merge(self, times: dict[str, float]) -> None:
+        """Stages timed elsewhere (up to now)."""
+        self.times.update(times)
+        self._t = time.perf_counter()
 
 
 def _failed(reason: str, clock: _Clock, inliers: int = 0, n_corr: int = 0) -> LocalizeOutcome:
@@ -73,6 +91,11 @@ def localize(bundle: ModelBundle, scene: PreparedScene, color: np.ndarray, depth
     coverage = float(np.count_nonzero(depth > 0)) / max(depth.size, 1)
     if coverage < cfg.min_valid_depth:
         return _failed("depth_mostly_missing", clock)
+    method = cfg.method if scene.views is not None else "paper"
+    if method == "views":
+        return _localize_views(scene, color, depth, intr, cfg, clock, coverage)
+    if method not in ("paper", "hybrid"):
+        raise ValueError(f"unknown localisation method {method!r}")
     record = scene.record
 
     netframe = bundle.prepare(color, depth, intr)
@@ -86,6 +109,9 @@ def localize(bundle: ModelBundle, scene: PreparedScene, color: np.ndarray, depth
     estimate = solve_pose(corr.camera_points, corr.world_points, corr.static, corr.weights, cfg.ransac,
                           np.random.default_rng(cfg.seed))
     clock.lap("solve_pose")
+    if method == "hybrid":
+        extra = None if estimate.world_from_camera is None else estimate.world_from_camera[None]
+        return _localize_views(scene, color, depth, intr, cfg, clock, coverage, extra, len(corr))
     if estimate.world_from_camera is None:
         return _failed(estimate.reason or "no_hypothesis", clock, estimate.inliers, len(corr))
 
@@ -98,10 +124,28 @@ def localize(bundle: ModelBundle, scene: PreparedScene, color: np.ndarray, depth
         if refined.improved:
             world_from_camera = refined.world_from_camera
     clock.lap("refine_icp")
-    confidence = pose_confidence(estimate.inliers, estimate.static_count, estimate.inlier_rmse,
-                                 icp_fitness, icp_rmse, coverage)
+    stats = (estimate.inliers, estimate.static_count, estimate.inlier_rmse, icp_fitness, icp_rmse, coverage)
+    confidence = pose_confidence(*stats)
     confidence = float(np.clip(confidence, 0.0, 1.0)) if np.isfinite(confidence) else 0.0
     clock.lap("confidence")
     status, reason = ("ok", None) if confidence >= cfg.confidence_threshold else ("limited", "low_confidence")
     return LocalizeOutcome(world_from_camera, confidence, status, reason, int(estimate.inliers),
-                           clock.times, len(corr), icp_fitness)
+                           clock.times, len(corr), icp_fitness, confidence_features(*stats).tolist())
+
+
+def _localize_views(scene: PreparedScene, color: np.ndarray, depth: np.ndarray, intr: Intrinsics,
+                    cfg: LocalizeConfig, clock: _Clock, coverage: float, extra_poses: np.ndarray | None = None,
+                    n_corr: int = 0) -> LocalizeOutcome:
+    """The 'views' method (and the end of 'hybrid'): retrieval + verified ICP + confidence."""
+    out = localize_by_views(scene.views, scene.icp_target, color, depth, intr, np.random.default_rng(cfg.seed),
+                            cfg.retrieve, extra_poses)
+    clock.merge(out.timing_ms)
+    if out.world_from_camera is None:
+        return _failed("no_hypothesis", clock, 0, n_corr)
+    stats = (out.inliers, out.source_points, out.rmse, out.fitness, out.rmse, coverage)
+    confidence = pose_confidence(*stats, model=load_model(VIEWS_PATH))
+    confidence = float(np.clip(confidence, 0.0, 1.0)) if np.isfinite(confidence) else 0.0
+    clock.lap("confidence")
+    status, reason = ("ok", None) if confidence >= cfg.confidence_threshold else ("limited", "low_confidence")
+    return LocalizeOutcome(out.world_from_camera, confidence, status, reason, out.inliers, clock.times,
+                           n_corr, out.fitness, confidence_features(*stats).tolist())

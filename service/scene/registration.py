@@ -2,7 +2,8 @@
 PreparedScene that localisation uses (record + ICP target, built once per scene version).
 
 Steps: vertex normals, normalisation into [-1, 1], neighbour lists, the 12 vertex features,
-the mesh encoder (ONNX, float16 output), the static mask from the movable classes.
+the mesh encoder (ONNX, float16 output), the static mask from the movable classes, and the
+view index (a few thousand small renders, `service.scene.views`).
 """
 from __future__ import annotations
 
@@ -15,19 +16,26 @@ import numpy as np
 from scenes.dataset import SceneMesh
 from service.pipeline.encoders import ModelBundle
 from service.pipeline.icp import IcpTarget
+from service.pipeline.retrieve import PreparedViews
 from service.scene.features import neighbour_lists, normalisation, vertex_features, vertex_normals
+from service.scene.views import ViewIndex, ViewIndexConfig, build_view_index
 from service.store.base import SceneRecord
+
+GRID_VOXEL = 0.03  # metres; the nearest-vertex table of the ICP target (service.pipeline.icp.NearestGrid)
 
 
 def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray,
                   semantic_colors: np.ndarray | None, movable: np.ndarray | None, up: np.ndarray,
                   bundle: ModelBundle, scene_id: str = "scene", model_name: str | None = None,
-                  timing_ms: dict[str, float] | None = None) -> SceneRecord:
+                  timing_ms: dict[str, float] | None = None,
+                  views: ViewIndexConfig | None = ViewIndexConfig()) -> SceneRecord:
     """Everything the store keeps of one scene version.
 
     mesh_vertices: (N, 3) float32 metres, world frame; faces: (M, 3) int32; colors: (N, 3) uint8;
     semantic_colors: (N, 3) uint8 or None (unknown class, zero features); movable: (N,) bool or
     None (all static); up: (3,) world up. timing_ms, when given, receives the time per step.
+    views: how to render the view index; None registers the scene without one (then only the
+    network's correspondences can localise in it).
     """
     t = time.perf_counter()
     times = timing_ms if timing_ms is not None else {}
@@ -50,6 +58,8 @@ def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarr
     embeddings = np.ascontiguousarray(bundle.embed_mesh(features, neighbours), dtype=np.float16)
     lap("mesh_encoder")
     static = np.ones(n, dtype=bool) if movable is None else ~np.asarray(movable, dtype=bool)
+    index = build_view_index(vertices, faces, colors, up, views) if views is not None else ViewIndex.empty()
+    lap("views")
     record = SceneRecord(
         scene_id=scene_id, model=model_name or bundle.name, vertices=vertices, faces=faces,
         normals=normals.astype(np.float32), colors=np.ascontiguousarray(colors, dtype=np.uint8),
@@ -57,6 +67,7 @@ def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarr
         up=np.asarray(up, np.float64),
         registered_at=datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ"),
         extra={"model_version": str(bundle.meta.get("version", "")), "neighbours": int(bundle.neighbours)},
+        **index.arrays(),
     )
     record.check()
     return record
@@ -66,13 +77,15 @@ def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarr
 class PreparedScene:
     """One scene version ready for localisation in this worker.
 
-    record: the stored arrays (shared, read-only); icp_target: static vertices + normals with
-    their k-d tree; static_count: number of static vertices.
+    record: the stored arrays (shared, read-only); icp_target: static vertices + normals +
+    luminance with their k-d tree and nearest-vertex grid; static_count: number of static vertices; views: the view index ready for
+    comparison (None when the scene was registered without one).
     """
 
     record: SceneRecord
     icp_target: IcpTarget
     static_count: int
+    views: PreparedViews | None = None
     built_ms: float = 0.0
     extra: dict = field(default_factory=dict)
 
@@ -96,5 +109,9 @@ class PreparedScene:
     def from_record(cls, record: SceneRecord) -> "PreparedScene":
         t0 = time.perf_counter()
         static = np.asarray(record.static, dtype=bool)
-        target = IcpTarget.from_arrays(record.vertices[static], record.normals[static])
-        return cls(record, target, int(static.sum()), (time.perf_counter() - t0) * 1000.0)
+        target = IcpTarget.from_arrays(record.vertices[static], record.normals[static], grid_voxel=GRID_VOXEL,
+                                       colors=record.colors[static])
+        views = None
+        if len(record.view_poses):
+            views = PreparedViews.from_index(ViewIndex(record.view_poses, record.view_depth, record.view_color))
+        return cls(record, target, int(static.sum()), views, (time.perf_counter() - t0) * 1000.0)

@@ -24,7 +24,19 @@ ARRAY_SPECS: dict[str, tuple[str, tuple[int, ...] | None]] = {
     "colors": ("uint8", (3,)),
     "static": ("bool", ()),
     "embeddings": ("float16", None),
+    # the view index (service/scene/views.py), one row per rendered view; empty when none
+    "view_poses": ("float32", (4, 4)),
+    "view_depth": ("float16", None),
+    "view_color": ("int8", None),
 }
+PER_VERTEX = ("vertices", "normals", "colors", "static", "embeddings")
+PER_VIEW = ("view_poses", "view_depth", "view_color")
+
+
+def no_views() -> dict[str, np.ndarray]:
+    """The empty view index of a record registered without one."""
+    return {"view_poses": np.zeros((0, 4, 4), np.float32), "view_depth": np.zeros((0, 0), np.float16),
+            "view_color": np.zeros((0, 0, 3), np.int8)}
 
 
 class StoreUnavailable(RuntimeError):
@@ -48,7 +60,9 @@ class SceneRecord:
     static: (N,) bool, False for vertices of movable classes (they never vote for a pose);
     embeddings: (N, D) float16 mesh-encoder output (D = 768 for the full model);
     center (3,) float64 and scale (metres per unit) of the [-1, 1] normalisation;
-    up (3,) float64 unit, against gravity, world frame.
+    up (3,) float64 unit, against gravity, world frame;
+    view_poses (V, 4, 4), view_depth (V, P), view_color (V, P, 3): the view index
+    (`service.scene.views.ViewIndex`), V = 0 when the scene has none.
     version is 0 until the store assigns one.
     """
 
@@ -66,6 +80,9 @@ class SceneRecord:
     registered_at: str
     version: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
+    view_poses: np.ndarray = field(default_factory=lambda: no_views()["view_poses"])
+    view_depth: np.ndarray = field(default_factory=lambda: no_views()["view_depth"])
+    view_color: np.ndarray = field(default_factory=lambda: no_views()["view_color"])
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {name: getattr(self, name) for name in ARRAY_SPECS}
@@ -82,6 +99,7 @@ class SceneRecord:
             "model": self.model,
             "up": [float(x) for x in self.up],
             "embedding_dim": int(self.embeddings.shape[1]) if self.embeddings.ndim == 2 else 0,
+            "views": int(len(self.view_poses)),
         }
 
     def meta(self) -> dict[str, Any]:
@@ -107,8 +125,12 @@ class SceneRecord:
                 raise ValueError(f"{name} must be {dtype}, got {arr.dtype}")
             if tail is not None and arr.shape[1:] != tail:
                 raise ValueError(f"{name} must have trailing shape {tail}, got {arr.shape}")
-            if name != "faces" and len(arr) != n:
+            if name in PER_VERTEX and len(arr) != n:
                 raise ValueError(f"{name} has {len(arr)} rows, vertices {n}")
+        v = len(self.view_poses)
+        for name in PER_VIEW:
+            if len(getattr(self, name)) != v:
+                raise ValueError(f"{name} has {len(getattr(self, name))} rows, view_poses {v}")
 
 
 class SceneStore(abc.ABC):

@@ -58,7 +58,7 @@ def test_source_points_shape_and_voxel(scene):
 def test_voxel_downsample_keeps_one_per_voxel():
     pts = np.array([[0.0, 0, 0], [0.01, 0.01, 0.01], [0.5, 0, 0]])
     out = voxel_downsample(pts, 0.1, 10, np.random.default_rng(0))
-    assert len(out) == 2
+    np.testing.assert_array_equal(out, [0, 2])
 
 
 def test_perturbed_good_pose_gets_better(scene):

@@ -129,7 +129,8 @@ def test_localize_answers_contract(make_client, room, frame):
         assert pose.shape == (4, 4) and np.allclose(pose[3], [0, 0, 0, 1])
         np.testing.assert_allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-6)
         assert (body["status"] == "ok") == (body["reason"] is None)
-    assert {"decode", "preprocess", "encode", "route", "total"} <= set(body["timing_ms"])
+    # the default method's stages (view retrieval + verified ICP)
+    assert {"decode", "thumbnail", "retrieve", "verify", "refine", "total"} <= set(body["timing_ms"])
     assert r.headers["x-request-id"] == "client-req-42" and body["request_id"] == "client-req-42"
 
 
@@ -173,7 +174,7 @@ def test_metrics_count_requests_and_outcomes(make_client, room, frame):
     assert 'reloc_http_requests_total{method="GET",route="/scenes/{scene_id}",status="404"} 1' in text
     assert "reloc_http_request_duration_seconds_bucket" in text
     assert "reloc_localize_outcomes_total{status=" in text
-    assert 'reloc_localize_stage_seconds_count{stage="encode"} 1' in text
+    assert 'reloc_localize_stage_seconds_count{stage="retrieve"} 1' in text
 
 
 # ---------------------------------------------------------------------- errors

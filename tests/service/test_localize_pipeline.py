@@ -9,6 +9,8 @@ from service.pipeline.localize import LocalizeConfig, localize
 from service.scene.registration import PreparedScene, prepare_scene
 
 STAGES = ["preprocess", "encode", "route", "correspond", "solve_pose"]
+VIEW_STAGES = ["thumbnail", "retrieve", "verify", "refine", "confidence"]
+PAPER = LocalizeConfig(method="paper")
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +46,7 @@ def test_localize_outcome_and_stages(prepared, frame):
     bundle, _, scene = prepared
     f = decode_frame(frame.color_png, frame.depth_png, *(frame.intrinsics.fx, frame.intrinsics.fy,
                                                           frame.intrinsics.cx, frame.intrinsics.cy))
-    out = localize(bundle, scene, f.color, f.depth, f.intrinsics)
+    out = localize(bundle, scene, f.color, f.depth, f.intrinsics, PAPER)
     assert list(out.timing_ms)[: len(STAGES)] == STAGES
     assert out.status in ("ok", "limited", "failed")
     assert (out.world_from_camera is None) == (out.status == "failed")
@@ -52,8 +54,32 @@ def test_localize_outcome_and_stages(prepared, frame):
         assert out.world_from_camera.shape == (4, 4) and list(out.timing_ms)[-2:] == ["refine_icp", "confidence"]
     else:
         assert out.reason in ("too_few_correspondences", "no_hypothesis", "low_inliers")
-    again = localize(bundle, scene, f.color, f.depth, f.intrinsics)
+    again = localize(bundle, scene, f.color, f.depth, f.intrinsics, PAPER)
     assert again.status == out.status and again.inliers == out.inliers  # seeded: reproducible
+
+
+def test_default_method_is_views_and_reproducible(prepared, frame):
+    bundle, _, scene = prepared
+    f = decode_frame(frame.color_png, frame.depth_png, frame.intrinsics.fx, frame.intrinsics.fy,
+                     frame.intrinsics.cx, frame.intrinsics.cy)
+    out = localize(bundle, scene, f.color, f.depth, f.intrinsics)
+    assert list(out.timing_ms) == VIEW_STAGES and out.world_from_camera is not None
+    assert len(out.confidence_features) == 6 and 0.0 <= out.confidence <= 1.0
+    again = localize(bundle, scene, f.color, f.depth, f.intrinsics)
+    np.testing.assert_array_equal(again.world_from_camera, out.world_from_camera)
+
+
+def test_scene_without_view_index_uses_the_paper_method(bundles, room, frame):
+    bundle = next(iter(bundles.values()))
+    record = prepare_scene(room.vertices, room.faces, room.colors, room.semantic, room.movable,
+                           np.array([0.0, 0.0, 1.0]), bundle, scene_id="room", views=None)
+    record.version = 1
+    scene = PreparedScene.from_record(record)
+    assert scene.views is None and len(record.view_poses) == 0
+    f = decode_frame(frame.color_png, frame.depth_png, frame.intrinsics.fx, frame.intrinsics.fy,
+                     frame.intrinsics.cx, frame.intrinsics.cy)
+    out = localize(bundle, scene, f.color, f.depth, f.intrinsics)
+    assert list(out.timing_ms)[: len(STAGES)] == STAGES
 
 
 def test_localize_missing_depth(prepared, frame):
@@ -95,7 +121,7 @@ def test_oracle_routing_recovers_the_true_pose(prepared, frame, monkeypatch):
     monkeypatch.setattr(localize_module, "route", oracle_route)
     f = decode_frame(frame.color_png, frame.depth_png, frame.intrinsics.fx, frame.intrinsics.fy,
                      frame.intrinsics.cx, frame.intrinsics.cy)
-    out = localize(bundle, scene, f.color, f.depth, f.intrinsics)
+    out = localize(bundle, scene, f.color, f.depth, f.intrinsics, PAPER)
     assert out.world_from_camera is not None, out
     assert out.status in ("ok", "limited") and out.inliers > 50
     err_t = np.linalg.norm(out.world_from_camera[:3, 3] - frame.world_from_camera[:3, 3])

@@ -1,0 +1,402 @@
+"""Pose from the view index: nearest rendered views of the query, then ICP from their poses.
+
+1. The query's depth and colour are resampled into the canonical view camera
+   (`service.scene.views.VIEW_INTRINSICS`): every query pixel falls into one thumbnail pixel
+   (same camera centre and axes, only the intrinsics differ), thumbnail pixels the query's
+   field of view does not cover are `unknown` and left out of the comparison.
+2. Distance to every view: clipped squared depth error where both see a surface, a penalty
+   for pixels that only one of them sees, and the normalised colour error. A first pass on
+   8 x 6 thumbnails over the whole index, the full 32 x 24 comparison on a shortlist.
+3. The nearest views, thinned so that no two are almost the same pose, are verified by a few
+   coarse ICP iterations run for all of them at once (one k-d tree query per iteration); the
+   best ones get the full ICP, and the pose that fits the static mesh best is the answer.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service.geometry import Intrinsics, transform_points
+from service.pipeline.icp import (IcpConfig, IcpTarget, fit_cost, icp_source_points, luminance, photometric_agreement,
+                                 refine_icp)
+from service.scene.views import (COARSE_FACTOR, COLOR_SCALE, THUMB_HEIGHT, THUMB_WIDTH, VIEW_INTRINSICS, ViewIndex,
+                                 box_down, normalised_color)
+
+# From a retrieved view (within ~0.3 m and ~15 degrees): a wide capture range for every
+# candidate, then a narrower one for the better half.
+VERIFY_SCHEDULE = (0.5, 0.35, 0.25)
+NARROW_SCHEDULE = (0.18, 0.12, 0.08, 0.06)
+REFINE_ICP = IcpConfig(max_distances=(0.08, 0.06, 0.05, 0.04, 0.03, 0.03, 0.02, 0.02, 0.02), max_points=1200)
+
+
+@dataclass
+class RetrieveConfig:
+    """depth_sigma (m): weight of depth against colour; shortlist: views compared in full after
+    the coarse pass; candidates: distinct poses verified; separation: two views closer than
+    this (m, degrees) count as one; refine: verified poses given the full ICP;
+    verify_points: source points of the verification ICP."""
+
+    depth_sigma: float = 0.3
+    color_weight: float = 1.0
+    shortlist: int = 300
+    candidates: int = 20
+    separation: tuple[float, float] = (0.3, 20.0)
+    refine: int = 3
+    photometric: float = 0.5   # weight of (1 - luminance correlation) / 2 beside the fit cost
+    verify_points: int = 300
+    verify_schedule: tuple[float, ...] = VERIFY_SCHEDULE
+    narrow_keep: int = 8
+    narrow_schedule: tuple[float, ...] = NARROW_SCHEDULE
+    icp: IcpConfig = field(default_factory=lambda: REFINE_ICP)
+
+
+@dataclass
+class QueryThumbnail:
+    """depth (P,) metres (0 = no surface), color (P, 3) normalised x COLOR_SCALE, known (P,)
+    bool: inside the query's field of view. P = THUMB_HEIGHT * THUMB_WIDTH."""
+
+    depth: np.ndarray
+    color: np.ndarray | None
+    known: np.ndarray
+
+
+@dataclass
+class RetrieveOutcome:
+    """world_from_camera None when nothing could be verified; fitness / rmse of the chosen
+    pose against the static mesh (refine config's threshold); views: indices of the verified
+    views, best first; timing_ms per step."""
+
+    world_from_camera: np.ndarray | None
+    fitness: float
+    rmse: float
+    cost: float
+    inliers: int
+    views: np.ndarray
+    source_points: int = 0
+    timing_ms: dict[str, float] = field(default_factory=dict)
+
+
+def query_thumbnail(depth: np.ndarray, color: np.ndarray | None, intr: Intrinsics) -> QueryThumbnail:
+    """Resample a (H, W) metric depth (0 = invalid) and (H, W, 3) uint8 colour of camera
+    `intr` into the canonical view camera, box-filtered: about 4 x 4 query samples per pixel."""
+    view = VIEW_INTRINSICS
+    step = max(1, int(min(intr.fx, intr.fy) / view.fx / 4))
+    d = np.asarray(depth, np.float32)[::step, ::step]
+    h, w = d.shape
+    x = ((np.arange(w, dtype=np.float32) * step + 0.5 * step - intr.cx) / intr.fx) * view.fx + view.cx
+    y = ((np.arange(h, dtype=np.float32) * step + 0.5 * step - intr.cy) / intr.fy) * view.fy + view.cy
+    col = np.floor(x).astype(np.int64)
+    row = np.floor(y).astype(np.int64)
+    cin, rin = (col >= 0) & (col < view.width), (row >= 0) & (row < view.height)
+    cell = (row[rin][:, None] * view.width + col[cin][None, :]).reshape(-1)
+    dsub = d[np.ix_(rin, cin)].reshape(-1)
+    valid = np.isfinite(dsub) & (dsub > 0)
+    p = view.width * view.height
+    total = np.bincount(cell, minlength=p).astype(np.float32)
+    nvalid = np.bincount(cell, weights=valid, minlength=p)
+    dsum = np.bincount(cell, weights=np.where(valid, dsub, 0.0), minlength=p)
+    expected = (intr.fx / view.fx / step) * (intr.fy / view.fy / step)
+    known = total >= 0.5 * expected
+    has = known & (nvalid >= 0.5 * np.maximum(total, 1))
+    qd = np.where(has, dsum / np.maximum(nvalid, 1), 0.0).astype(np.float32)
+    qc = None
+    if color is not None:
+        c = np.asarray(color)[::step, ::step][np.ix_(rin, cin)].reshape(-1, 3).astype(np.float64)
+        csum = np.stack([np.bincount(cell, weights=c[:, k] * valid, minlength=p) for k in range(3)], axis=1)
+        mean = (csum / np.maximum(nvalid, 1)[:, None]).astype(np.float32)
+        qc = (normalised_color(mean, has) * COLOR_SCALE).astype(np.float32)
+    return QueryThumbnail(qd, qc, known)
+
+
+@dataclass
+class CoarseTerms:
+    """Per-view sums that turn the coarse comparison into matrix-vector products: with query
+    weights w (P,), sum_p w * mask * (a - b)^2 = (mask * a^2) @ w - 2 a @ (w * b) + mask @ (w * b^2).
+    mask: (V, P) 1 where the view sees a surface; depth, depth2: (V, P) z and z^2 (0 where
+    none); color: (V, 3P) normalised colour (0 where none); color2: (V, P) its squared norm."""
+
+    mask: np.ndarray
+    depth: np.ndarray
+    depth2: np.ndarray
+    color: np.ndarray
+    color2: np.ndarray
+
+    @classmethod
+    def of(cls, depth: np.ndarray, color: np.ndarray) -> "CoarseTerms":
+        mask = (depth > 0).astype(np.float32)
+        return cls(mask, depth, depth * depth, np.ascontiguousarray(color.reshape(len(color), -1)),
+                   (color * color).sum(axis=2))
+
+
+@dataclass
+class PreparedViews:
+    """A ViewIndex with what the comparison needs, made once per scene per worker."""
+
+    index: ViewIndex
+    poses: np.ndarray          # (V, 4, 4) float64
+    depth: np.ndarray          # (V, P) float16, as stored (the shortlist is converted per query)
+    color: np.ndarray          # (V, P, 3) int8, as stored
+    coarse: CoarseTerms        # of the 8 x 6 thumbnails, float32
+    centers: np.ndarray        # (V, 3) camera centres
+    forward: np.ndarray        # (V, 3) viewing directions
+
+    @classmethod
+    def from_index(cls, index: ViewIndex) -> "PreparedViews":
+        cd, cc = _coarse(index.depth.astype(np.float32), index.color.astype(np.float32) / COLOR_SCALE)
+        poses = index.world_from_camera.astype(np.float64)
+        return cls(index, poses, index.depth, index.color, CoarseTerms.of(cd, cc), poses[:, :3, 3].copy(),
+                   poses[:, :3, 2].copy())
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    @property
+    def nbytes(self) -> int:
+        c = self.coarse
+        return int(self.index.nbytes + self.poses.nbytes + sum(x.nbytes for x in (c.mask, c.depth, c.depth2, c.color,
+                                                                                  c.color2)))
+
+
+def coarse_cost(terms: CoarseTerms, q_depth: np.ndarray, q_color: np.ndarray | None, known: np.ndarray,
+                cfg: RetrieveConfig) -> np.ndarray:
+    """(V,) distance of a coarse query thumbnail to all views, as `view_cost` but with an
+    unclipped depth error (the clipped one needs the elementwise pass), by matrix products."""
+    kn = known.astype(np.float32)
+    if kn.sum() == 0:
+        return np.full(len(terms.mask), np.inf)
+    w = kn * (q_depth > 0)
+    qd = q_depth.astype(np.float32)
+    n_both = np.maximum(terms.mask @ w, 1.0)
+    dsq = terms.depth2 @ w - 2.0 * (terms.depth @ (w * qd)) + terms.mask @ (w * qd * qd)
+    mismatch = terms.mask @ kn + w.sum() - 2.0 * (terms.mask @ w)
+    inv_s2 = 1.0 / cfg.depth_sigma ** 2
+    cost = np.maximum(dsq, 0.0) / n_both * inv_s2 + mismatch / kn.sum() * inv_s2
+    if q_color is not None and cfg.color_weight > 0:
+        qc = q_color.astype(np.float32) / COLOR_SCALE
+        csq = terms.color2 @ w - 2.0 * (terms.color @ (w[:, None] * qc).reshape(-1)) + \
+            terms.mask @ (w * (qc * qc).sum(axis=1))
+        cost += (cfg.color_weight / 3.0) * np.maximum(csq, 0.0) / n_both
+    return cost
+
+
+def _coarse(depth: np.ndarray, color: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+    f = COARSE_FACTOR
+    d = depth.reshape(len(depth), THUMB_HEIGHT, THUMB_WIDTH)
+    c = None if color is None else color.reshape(len(color), THUMB_HEIGHT, THUMB_WIDTH, 3)
+    return box_down(d, c, f, THUMB_HEIGHT // f, THUMB_WIDTH // f)
+
+
+def _coarse_known(known: np.ndarray) -> np.ndarray:
+    f = COARSE_FACTOR
+    k = known.reshape(THUMB_HEIGHT // f, f, THUMB_WIDTH // f, f).astype(np.float32)
+    return k.mean(axis=(1, 3)).reshape(-1) >= 0.5
+
+
+def view_cost(db_depth: np.ndarray, db_color: np.ndarray | None, q_depth: np.ndarray, q_color: np.ndarray | None,
+              known: np.ndarray, cfg: RetrieveConfig) -> np.ndarray:
+    """(V,) distance of a query thumbnail to views (db_depth (V, P) float32 metres, db_color
+    (V, P, 3) int8 as stored), over the `known` pixels only: the clipped squared depth error
+    where both see a surface, the share of pixels only one of them sees, and the normalised
+    colour error where both see a surface."""
+    kn = known.astype(np.float32)
+    n_known = kn.sum()
+    if n_known == 0:
+        return np.full(len(db_depth), np.inf)
+    qd = q_depth.astype(np.float32)
+    mdb = db_depth > 0
+    w = kn * (qd > 0)                                   # query weights: known and seen
+    mask = mdb.astype(np.float32)
+    n_both = np.maximum(mask @ w, 1.0)
+    diff = db_depth - qd[None]
+    np.abs(diff, out=diff)
+    np.minimum(diff, 1.0, out=diff)
+    diff *= diff
+    diff *= mask
+    inv_s2 = 1.0 / cfg.depth_sigma ** 2
+    cost = (diff @ w) / n_both * inv_s2
+    cost += (mask @ kn + w.sum() - 2.0 * (mask @ w)) / n_known * inv_s2
+    if db_color is not None and q_color is not None and cfg.color_weight > 0:
+        a = db_color.astype(np.float32).reshape(len(db_color), -1)
+        a2 = np.einsum("vpc,vpc->vp", *(2 * [a.reshape(len(a), -1, 3)]))
+        qc = q_color.astype(np.float32)
+        csq = a2 @ w - 2.0 * (a @ (w[:, None] * qc).reshape(-1)) + mask @ (w * (qc * qc).sum(axis=1))
+        cost += (cfg.color_weight / (3.0 * COLOR_SCALE ** 2)) * np.maximum(csq, 0.0) / n_both
+    return cost
+
+
+def nearest_views(views: PreparedViews, query: QueryThumbnail, cfg: RetrieveConfig) -> np.ndarray:
+    """Indices of the shortlisted views ordered by full distance, nearest first."""
+    if len(views) == 0:
+        return np.zeros(0, np.int64)
+    qcd, qcc = _coarse(query.depth[None], None if query.color is None else query.color[None])
+    coarse = coarse_cost(views.coarse, qcd[0], None if qcc is None else qcc[0], _coarse_known(query.known), cfg)
+    n = min(cfg.shortlist, len(coarse))
+    short = np.argpartition(coarse, n - 1)[:n]
+    fine = view_cost(views.depth[short].astype(np.float32), views.color[short] if query.color is not None else None,
+                     query.depth, query.color, query.known, cfg)
+    return short[np.argsort(fine, kind="stable")]
+
+
+def distinct(views: PreparedViews, order: np.ndarray, k: int, separation: tuple[float, float]) -> np.ndarray:
+    """The first k of `order` such that no two are within `separation` (metres, degrees) in
+    both camera centre and viewing direction."""
+    max_d, max_deg = separation
+    cos_max = np.cos(np.radians(max_deg))
+    chosen: list[int] = []
+    for i in order:
+        if chosen:
+            c = np.asarray(chosen)
+            near = (np.linalg.norm(views.centers[c] - views.centers[i], axis=1) < max_d) & \
+                   (views.forward[c] @ views.forward[i] > cos_max)
+            if near.any():
+                continue
+        chosen.append(int(i))
+        if len(chosen) == k:
+            break
+    return np.asarray(chosen, np.int64)
+
+
+def _rotations(omega: np.ndarray) -> np.ndarray:
+    """(K, 3) rotation vectors -> (K, 3, 3) rotation matrices (Rodrigues)."""
+    angle = np.linalg.norm(omega, axis=1)
+    k = omega / np.maximum(angle, 1e-12)[:, None]
+    kx = np.zeros((len(omega), 3, 3))
+    kx[:, 0, 1], kx[:, 0, 2], kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    kx[:, 1, 0], kx[:, 2, 0], kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(angle)[:, None, None], (1.0 - np.cos(angle))[:, None, None]
+    return np.eye(3)[None] + s * kx + c * (kx @ kx)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.cross over the last axis of (..., 3) arrays, without its axis bookkeeping."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
+def _transform_many(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(K, 4, 4) poses applied to one (M, 3) cloud -> (K, M, 3)."""
+    return np.matmul(points[None], poses[:, :3, :3].transpose(0, 2, 1)) + poses[:, None, :3, 3]
+
+
+def batch_icp(poses: np.ndarray, source: np.ndarray, target: IcpTarget, schedule: tuple[float, ...],
+              huber: float = 0.01, min_points: int = 30) -> np.ndarray:
+    """Point-to-plane ICP of one source cloud (M, 3) from K initial poses (K, 4, 4) at once;
+    one Gauss-Newton step per entry of `schedule` (the residual gate, metres). A pose whose
+    matches fall below min_points keeps its last value. Returns (K, 4, 4)."""
+    pose = np.array(poses, dtype=np.float64)
+    kk, m = len(pose), len(source)
+    if kk == 0 or m < min_points or target.tree is None:
+        return pose
+    jac = np.empty((kk, m, 6))
+    for max_d in schedule:
+        world = _transform_many(pose, source)
+        safe, dist = target.nearest(world.reshape(-1, 3), max_d)
+        nrm = target.normals[safe].reshape(kk, m, 3)
+        res = ((world - target.points[safe].reshape(kk, m, 3)) * nrm).sum(axis=2)
+        ok = np.isfinite(dist).reshape(kk, m) & (np.abs(res) < max_d)
+        hub = max(huber, 0.2 * max_d)
+        ares = np.abs(res)
+        w = np.where(ok, np.minimum(1.0, hub / np.maximum(ares, 1e-12)), 0.0)
+        jac[..., :3] = _cross(world, nrm)
+        jac[..., 3:] = nrm
+        jw = jac * w[..., None]
+        hess = np.matmul(jw.transpose(0, 2, 1), jac) + 1e-6 * np.eye(6)[None]
+        grad = np.matmul(jw.transpose(0, 2, 1), res[..., None])
+        step = -np.linalg.solve(hess, grad)[..., 0]
+        step[ok.sum(axis=1) < min_points] = 0.0
+        update = np.tile(np.eye(4), (kk, 1, 1))
+        update[:, :3, :3] = _rotations(step[:, :3])
+        update[:, :3, 3] = step[:, 3:]
+        pose = update @ pose
+    return pose
+
+
+def batch_score(poses: np.ndarray, source: np.ndarray, luma: np.ndarray | None, target: IcpTarget, threshold: float,
+                radius: float, photometric: float) -> np.ndarray:
+    """(K,) score of K poses (K, 4, 4) for one source cloud (M, 3), lower is better, with one
+    nearest-vertex query for all: the truncated point-to-plane cost (as `icp.fit_cost`) plus
+    photometric * (1 - r) / 2, r the correlation of the points' luminance (M,) with the mesh's
+    at the points that fit (as `icp.photometric_agreement`)."""
+    kk, m = len(poses), len(source)
+    world = _transform_many(poses, source).reshape(-1, 3)
+    safe, dist = target.nearest(world, radius)
+    res = ((world - target.points[safe]) * target.normals[safe]).sum(axis=1)
+    res = np.where(np.isfinite(dist), res, np.inf).reshape(kk, m)
+    score = np.minimum(res * res, threshold ** 2).mean(axis=1) / threshold ** 2
+    if luma is None or target.luminance is None or photometric <= 0:
+        return score
+    ok = (np.abs(res) < threshold).astype(np.float64)
+    n = np.maximum(ok.sum(axis=1), 1.0)
+    a = np.broadcast_to(luma.astype(np.float64), (kk, m))
+    b = target.luminance[safe].reshape(kk, m).astype(np.float64)
+    ma, mb = (a * ok).sum(axis=1) / n, (b * ok).sum(axis=1) / n
+    da, db = (a - ma[:, None]) * ok, (b - mb[:, None]) * ok
+    denom = np.sqrt((da * da).sum(axis=1) * (db * db).sum(axis=1))
+    r = np.where((denom > 1e-9) & (ok.sum(axis=1) >= 20), (da * db).sum(axis=1) / np.maximum(denom, 1e-12), 0.0)
+    return score + photometric * (1.0 - r) / 2.0
+
+
+def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray | None, depth: np.ndarray,
+                      intr: Intrinsics, rng: np.random.Generator, config: RetrieveConfig | None = None,
+                      extra_poses: np.ndarray | None = None) -> RetrieveOutcome:
+    """The pose of one RGB-D frame from the scene's views (and any extra candidate poses,
+    (E, 4, 4), e.g. from correspondences), verified against the static mesh."""
+    import time
+
+    cfg = config or RetrieveConfig()
+    times: dict[str, float] = {}
+    t = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal t
+        now = time.perf_counter()
+        times[name] = round((now - t) * 1000.0, 3)
+        t = now
+
+    query = query_thumbnail(depth, color, intr)
+    lap("thumbnail")
+    order = nearest_views(views, query, cfg)
+    chosen = distinct(views, order, cfg.candidates, cfg.separation)
+    lap("retrieve")
+    init = views.poses[chosen]
+    if extra_poses is not None and len(extra_poses):
+        init = np.concatenate([init, np.asarray(extra_poses, np.float64).reshape(-1, 4, 4)])
+    if color is not None:
+        source, source_rgb = icp_source_points(depth, intr, cfg.icp, rng, color)
+        source_luma = luminance(source_rgb)
+    else:
+        source, source_luma = icp_source_points(depth, intr, cfg.icp, rng), None
+    if len(init) == 0 or len(source) < cfg.icp.min_points:
+        return RetrieveOutcome(None, 0.0, float("nan"), 1.0, 0, chosen, len(source), times)
+    pick = np.arange(len(source)) if len(source) <= cfg.verify_points else \
+        np.sort(rng.choice(len(source), cfg.verify_points, replace=False))
+    small, small_luma = source[pick], None if source_luma is None else source_luma[pick]
+    verified = batch_icp(init, small, target, cfg.verify_schedule)
+    costs = batch_score(verified, small, small_luma, target, 2.0 * cfg.icp.fit_threshold, cfg.icp.search_radius,
+                        cfg.photometric)
+    keep = np.argsort(costs, kind="stable")[: cfg.narrow_keep]
+    verified = batch_icp(verified[keep], small, target, cfg.narrow_schedule)
+    costs = batch_score(verified, small, small_luma, target, cfg.icp.fit_threshold, cfg.icp.search_radius,
+                        cfg.photometric)
+    candidate_of = keep
+    lap("verify")
+    best = None
+    for i in np.argsort(costs, kind="stable")[: cfg.refine]:
+        res = refine_icp(verified[i], source, target, cfg.icp)
+        score = min(res.cost_before, res.cost_after)
+        if source_luma is not None and cfg.photometric > 0:
+            agree = photometric_agreement(res.world_from_camera, source, source_luma, target, cfg.icp.fit_threshold)
+            score += cfg.photometric * (1.0 - agree) / 2.0
+        if best is None or score < best[2]:
+            best = (int(i), res, score)
+    lap("refine")
+    i, res, _ = best
+    pose = res.world_from_camera
+    cost, fitness, rmse = fit_cost(pose, source, target, cfg.icp.fit_threshold, cfg.icp.search_radius)
+    ranked = candidate_of[np.argsort(costs, kind="stable")]
+    return RetrieveOutcome(pose, fitness, rmse, cost, int(round(fitness * len(source))),
+                           chosen[ranked[ranked < len(chosen)]], len(source), times)

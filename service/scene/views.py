@@ -1,0 +1,154 @@
+"""The view index of a registered scene: small depth + colour renders of the mesh from a few
+thousand virtual poses, made once at registration.
+
+A query is compared with these thumbnails to find the views it most resembles (a level-0 gate
+that needs no training and transfers to any mesh); their poses seed the ICP that gives the
+answer (`service.pipeline.retrieve`). All views use one canonical camera
+(`VIEW_INTRINSICS`, 72 x 57 degrees), wider than the usual depth cameras, so one index serves
+queries of any intrinsics: a query is resampled into the canonical camera, and the canonical
+pixels it does not cover are left out of the comparison.
+
+The renders are ray cast in batches of many views (one open3d call each), which is what makes
+a few thousand views cost a few seconds.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from service.geometry import Intrinsics, pixel_rays
+from service.render import MeshRenderer
+
+THUMB_WIDTH, THUMB_HEIGHT = 32, 24
+VIEW_INTRINSICS = Intrinsics(22.0, 22.0, 16.0, 12.0, THUMB_WIDTH, THUMB_HEIGHT)
+RENDER_SCALE = 1            # views are point-sampled at the thumbnail pixel centres
+COARSE_FACTOR = 4           # the first retrieval pass compares 8 x 6 thumbnails
+
+
+@dataclass
+class ViewIndexConfig:
+    """positions x yaws x pitches candidate views (those that see too little are dropped);
+    heights in metres above the floor along the scene's up direction."""
+
+    positions: int = 160
+    yaws: int = 16
+    pitches_deg: tuple[float, ...] = (-30.0, -12.0, 8.0)
+    height_range: tuple[float, float] = (0.8, 1.8)
+    min_clearance: float = 0.3
+    min_valid: float = 0.6      # fraction of a view's pixels that must hit the mesh
+    batch_views: int = 256      # views per ray-casting call
+    seed: int = 0
+
+
+@dataclass
+class ViewIndex:
+    """world_from_camera: (V, 4, 4) float32; depth: (V, P) float16 metres (0 = no surface),
+    P = THUMB_HEIGHT * THUMB_WIDTH row-major; color: (V, P, 3) int8, each view's colour
+    normalised per channel (zero mean, unit std over its valid pixels) times 32."""
+
+    world_from_camera: np.ndarray
+    depth: np.ndarray
+    color: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.world_from_camera)
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.world_from_camera.nbytes + self.depth.nbytes + self.color.nbytes)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"view_poses": self.world_from_camera, "view_depth": self.depth, "view_color": self.color}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "ViewIndex":
+        return cls(arrays["view_poses"], arrays["view_depth"], arrays["view_color"])
+
+    @classmethod
+    def empty(cls) -> "ViewIndex":
+        p = THUMB_WIDTH * THUMB_HEIGHT
+        return cls(np.zeros((0, 4, 4), np.float32), np.zeros((0, p), np.float16), np.zeros((0, p, 3), np.int8))
+
+
+COLOR_SCALE = 32.0
+
+
+def normalised_color(color: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(..., P, 3) float colours -> float32, normalised per image and channel over `valid`
+    (..., P) pixels and 0 elsewhere: a global change of light level or white balance matters
+    less."""
+    c = np.asarray(color, np.float32)
+    w = valid.astype(np.float32)[..., None]
+    n = np.maximum(w.sum(axis=-2, keepdims=True), 1.0)
+    cw = c * w
+    mean = cw.sum(axis=-2, keepdims=True) / n
+    var = np.maximum((cw * c).sum(axis=-2, keepdims=True) / n - mean * mean, 0.0)
+    out = c - mean
+    out *= w / (np.sqrt(var) + 1.0)
+    return out
+
+
+def box_down(depth: np.ndarray, color: np.ndarray | None, factor: int, height: int, width: int
+             ) -> tuple[np.ndarray, np.ndarray | None]:
+    """(B, height*factor, width*factor) depth (0 = none) and optional (..., 3) colour -> the
+    (B, height*width) mean over each factor x factor block of its valid pixels; depth 0 where
+    fewer than half are valid."""
+    b = len(depth)
+    d = depth.reshape(b, height, factor, width, factor)
+    valid = (d > 0).astype(np.float32)
+    vsum = valid.sum(axis=(2, 4))
+    dmean = np.where(vsum >= 0.5 * factor * factor, (d * valid).sum(axis=(2, 4)) / np.maximum(vsum, 1e-6), 0.0)
+    cmean = None
+    if color is not None:
+        c = color.reshape(b, height, factor, width, factor, 3).astype(np.float32)
+        cmean = (c * valid[..., None]).sum(axis=(2, 4)) / np.maximum(vsum, 1e-6)[..., None]
+        cmean = cmean.reshape(b, height * width, 3)
+    return dmean.reshape(b, height * width).astype(np.float32), cmean
+
+
+def render_views(renderer: MeshRenderer, poses: np.ndarray, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """(V, P) float32 z-depth (0 = miss) and (V, P, 3) float32 colour thumbnails of `poses`
+    (V, 4, 4) world_from_camera in the canonical view camera, cast `batch` views at a time."""
+    fine = VIEW_INTRINSICS.scaled(THUMB_WIDTH * RENDER_SCALE, THUMB_HEIGHT * RENDER_SCALE)
+    rays_cam = pixel_rays(fine).reshape(-1, 3)                       # z = 1
+    depths, colors = [], []
+    for start in range(0, len(poses), batch):
+        chunk = np.asarray(poses[start:start + batch], np.float32)
+        d, c = renderer.cast_many(chunk, rays_cam)
+        d = d.reshape(len(chunk), fine.height, fine.width)
+        c = c.reshape(len(chunk), fine.height, fine.width, 3)
+        dd, cc = box_down(d, c, RENDER_SCALE, THUMB_HEIGHT, THUMB_WIDTH)
+        depths.append(dd)
+        colors.append(cc)
+    p = THUMB_WIDTH * THUMB_HEIGHT
+    if not depths:
+        return np.zeros((0, p), np.float32), np.zeros((0, p, 3), np.float32)
+    return np.concatenate(depths), np.concatenate(colors)
+
+
+def build_view_index(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None, up: np.ndarray,
+                     config: ViewIndexConfig | None = None, renderer: MeshRenderer | None = None) -> ViewIndex:
+    """Render the view index of a mesh (world frame, metres; up (3,) against gravity)."""
+    from service.eval.retrieval import RetrievalConfig, virtual_poses
+
+    cfg = config or ViewIndexConfig()
+    renderer = renderer or MeshRenderer(vertices, faces, colors)
+    rc = RetrievalConfig(positions=cfg.positions, yaws=cfg.yaws, pitches_deg=cfg.pitches_deg,
+                         height_range=cfg.height_range, min_clearance=cfg.min_clearance, seed=cfg.seed)
+    poses = virtual_poses(vertices, up, rc, renderer)
+    if len(poses) == 0:
+        return ViewIndex.empty()
+    depth, color = render_views(renderer, poses, cfg.batch_views)
+    valid = depth > 0
+    keep = valid.mean(axis=1) >= cfg.min_valid
+    depth, color, valid, poses = depth[keep], color[keep], valid[keep], poses[keep]
+    norm = normalised_color(color, valid)
+    norm *= COLOR_SCALE
+    np.rint(norm, out=norm)
+    np.clip(norm, -127, 127, out=norm)
+    return ViewIndex(poses.astype(np.float32), depth.astype(np.float16), norm.astype(np.int8))
+
+
+def config_json(cfg: ViewIndexConfig) -> dict:
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()}
