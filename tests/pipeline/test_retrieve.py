@@ -1,0 +1,200 @@
+"""The view index (service/scene/views.py) and localisation from it (service/pipeline/retrieve.py)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from service.geometry import Intrinsics, look_at, rotation_error_deg
+from service.pipeline.icp import IcpTarget, NearestGrid, icp_source_points
+from service.pipeline.retrieve import (PreparedViews, RetrieveConfig, batch_icp, batch_score, localize_by_views,
+                                       nearest_views, query_thumbnail, view_cost)
+from service.render import MeshRenderer
+from service.scene.views import THUMB_HEIGHT, THUMB_WIDTH, VIEW_INTRINSICS, ViewIndexConfig, build_view_index
+
+UP = np.array([0.0, 0.0, 1.0])
+SAMPLE = Path(__file__).resolve().parents[2] / "scenes" / "sample"
+
+
+def painted_room():
+    """A 5 x 4 x 2.6 m box room whose geometry is symmetric under a half turn about the
+    vertical axis, but whose colours are not (one red wall, a dark floor stripe): only
+    appearance tells the true pose from its half-turned twin. Plus a static table."""
+    import trimesh
+
+    walls = trimesh.creation.box(extents=(5.0, 4.0, 2.6))
+    walls.invert()
+    table = trimesh.creation.box(extents=(1.2, 0.8, 0.75))
+    table.apply_translation((0.0, 0.0, -1.3 + 0.375))
+    table2 = trimesh.creation.box(extents=(1.2, 0.8, 0.75))
+    table2.apply_translation((0.0, 0.0, -1.3 + 0.375))
+    parts = [trimesh.remesh.subdivide_to_size(m.vertices, m.faces, max_edge=0.1) for m in (walls, table)]
+    v = np.concatenate([parts[0][0], parts[1][0]]).astype(np.float32)
+    f = np.concatenate([parts[0][1], parts[1][1] + len(parts[0][0])]).astype(np.int32)
+    c = np.full((len(v), 3), 180, np.uint8)
+    c[v[:, 0] > 2.49] = (200, 40, 40)                                    # the red wall
+    c[(v[:, 2] < -1.29) & (np.abs(v[:, 1]) < 0.5) & (v[:, 0] > 0.5)] = (30, 30, 30)
+    c[np.sin(v[:, 0] * 9) * np.sin(v[:, 1] * 7 + v[:, 2] * 5) > 0.6] += np.uint8(40)  # texture
+    return v, f, c
+
+
+@pytest.fixture(scope="module")
+def room():
+    v, f, c = painted_room()
+    renderer = MeshRenderer(v, f, c)
+    index = build_view_index(v, f, c, UP, ViewIndexConfig(positions=60), renderer)
+    target = IcpTarget.from_arrays(v, _normals(v, f), grid_voxel=0.03, colors=c)
+    return v, f, c, renderer, index, PreparedViews.from_index(index), target
+
+
+def _normals(v, f):
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v.astype(np.float64)), o3d.utility.Vector3iVector(f))
+    m.compute_vertex_normals()
+    return np.asarray(m.vertex_normals)
+
+
+def test_view_index_matches_single_renders(room):
+    v, f, c, renderer, index, views, _ = room
+    assert len(index) > 1000 and index.depth.shape == (len(index), THUMB_WIDTH * THUMB_HEIGHT)
+    assert ((index.depth > 0).mean(axis=1) >= 0.6).all()
+    for i in (0, len(index) // 2, len(index) - 1):
+        r = renderer.render(index.world_from_camera[i].astype(np.float64), VIEW_INTRINSICS)
+        np.testing.assert_allclose(index.depth[i].astype(np.float32), r.depth.reshape(-1), atol=3e-3 * 6)
+
+
+def test_query_thumbnail_resamples_any_intrinsics(room):
+    """A 640x480 frame with its own focal length, resampled into the canonical camera, sees
+    the same depths as the view rendered from the same pose, where it covers the view."""
+    v, f, c, renderer, index, views, _ = room
+    pose = index.world_from_camera[len(index) // 3].astype(np.float64)
+    intr = Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)   # 65 x 51 degrees, narrower than the view
+    r = renderer.render(pose, intr)
+    q = query_thumbnail(r.depth, r.color, intr)
+    assert 0.5 < q.known.mean() < 1.0                          # the canonical camera is wider
+    view_depth = index.depth[len(index) // 3].astype(np.float32)
+    both = q.known & (q.depth > 0) & (view_depth > 0)
+    assert both.sum() > 300
+    assert np.median(np.abs(q.depth[both] - view_depth[both])) < 0.02
+
+
+def test_a_rendered_view_retrieves_itself(room):
+    v, f, c, renderer, index, views, _ = room
+    cfg = RetrieveConfig()
+    for i in (5, len(index) // 2):
+        pose = index.world_from_camera[i].astype(np.float64)
+        r = renderer.render(pose, VIEW_INTRINSICS.scaled(320, 240))
+        order = nearest_views(views, query_thumbnail(r.depth, r.color, VIEW_INTRINSICS.scaled(320, 240)), cfg)
+        assert i in order[:3]
+
+
+def test_view_cost_counts_only_known_pixels():
+    db = np.array([[1.0, 2.0, 0.0, 3.0]], np.float32)
+    q = np.array([1.0, 2.5, 2.0, 9.0], np.float32)
+    known = np.array([True, True, True, False])
+    cfg = RetrieveConfig(depth_sigma=1.0)
+    # both seen: pixels 0, 1 -> mean clipped squared error 0.125; seen by one only: pixel 2 -> 1/3
+    np.testing.assert_allclose(view_cost(db, None, q, None, known, cfg), [0.125 + 1 / 3], rtol=1e-5)
+
+
+def test_nearest_grid_agrees_with_kdtree():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 2, (5000, 3))
+    grid = NearestGrid(pts, voxel=0.03)
+    q = rng.uniform(-0.2, 2.2, (2000, 3))
+    got = grid.lookup(q)
+    true_d, _ = cKDTree(pts).query(q)
+    grid_d = np.linalg.norm(q - pts[got], axis=1)
+    assert (got >= 0).all()
+    assert (grid_d <= true_d + 0.03 * np.sqrt(3) + 1e-9).all()
+    assert np.mean(grid_d - true_d < 1e-9) > 0.5
+    assert (grid.lookup(np.array([[50.0, 0, 0]])) == -1).all()
+
+
+@pytest.mark.parametrize("grid", [True, False])
+def test_batch_icp_recovers_perturbed_poses(room, grid):
+    v, f, c, renderer, index, views, target = room
+    if not grid:
+        target = IcpTarget.from_arrays(target.points, target.normals)
+    intr = Intrinsics(300.0, 300.0, 160.0, 120.0, 320, 240)
+    pose = look_at(np.array([-1.2, -0.8, 0.3]), np.array([1.5, 0.7, -0.6]), UP)
+    r = renderer.render(pose, intr)
+    src = icp_source_points(r.depth, intr, rng=np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    src = src[rng.choice(len(src), 300, replace=False)]
+    starts = []
+    for _ in range(6):
+        p = pose.copy()
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        angle = np.radians(rng.uniform(3, 8))
+        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        p[:3, :3] = (np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k) @ p[:3, :3]
+        p[:3, 3] += rng.uniform(-0.12, 0.12, 3)
+        starts.append(p)
+    out = batch_icp(np.asarray(starts), src, target, (0.5, 0.35, 0.25, 0.18, 0.12, 0.08, 0.06, 0.04, 0.03, 0.02))
+    for p in out:
+        assert np.linalg.norm(p[:3, 3] - pose[:3, 3]) < 0.03
+        assert rotation_error_deg(p[:3, :3], pose[:3, :3]) < 1.5
+
+
+def test_photometric_score_tells_the_half_turned_twin(room):
+    v, f, c, renderer, index, views, target = room
+    intr = Intrinsics(300.0, 300.0, 160.0, 120.0, 320, 240)
+    pose = look_at(np.array([-1.5, -0.3, 0.4]), np.array([2.5, 0.5, -0.4]), UP)   # facing the red wall
+    half_turn = np.diag([-1.0, -1.0, 1.0, 1.0])
+    twin = half_turn @ pose
+    r = renderer.render(pose, intr)
+    src, rgb = icp_source_points(r.depth, intr, rng=np.random.default_rng(0), color=r.color)
+    luma = rgb @ np.array([0.299, 0.587, 0.114], np.float32)
+    geometric = batch_score(np.stack([pose, twin]), src, None, target, 0.03, 0.12, 0.0)
+    assert abs(geometric[0] - geometric[1]) < 0.05                  # depth alone cannot tell them apart
+    scored = batch_score(np.stack([pose, twin]), src, luma, target, 0.03, 0.12, 0.5)
+    assert scored[0] + 0.1 < scored[1]
+
+
+def test_localize_by_views_in_the_symmetric_room(room):
+    v, f, c, renderer, index, views, target = room
+    intr = Intrinsics(300.0, 300.0, 160.0, 120.0, 320, 240)
+    rng = np.random.default_rng(3)
+    hits = 0
+    poses = [look_at(np.array([x, y, 0.35]), np.array([tx, ty, -0.5]), UP)
+             for x, y, tx, ty in rng.uniform([-1.8, -1.4, -2.4, -1.9], [1.8, 1.4, 2.4, 1.9], (8, 4))]
+    for pose in poses:
+        r = renderer.render(pose, intr)
+        out = localize_by_views(views, target, r.color, r.depth, intr, np.random.default_rng(0))
+        assert out.world_from_camera is not None and len(out.views) > 0
+        hits += (np.linalg.norm(out.world_from_camera[:3, 3] - pose[:3, 3]) < 0.05
+                 and rotation_error_deg(out.world_from_camera[:3, :3], pose[:3, :3]) < 5)
+    assert hits >= 7
+
+
+def test_localize_by_views_without_depth_gives_no_pose(room):
+    _, _, _, _, _, views, target = room
+    intr = Intrinsics(300.0, 300.0, 160.0, 120.0, 320, 240)
+    out = localize_by_views(views, target, None, np.zeros((240, 320), np.float32), intr, np.random.default_rng(0))
+    assert out.world_from_camera is None
+
+
+def test_sample_scene_frames_localise():
+    """The committed sample: the reference mesh of a generated room, queried with frames of a
+    changed configuration (moved objects, new lighting), through registration's defaults."""
+    from scenes import open_dataset
+    from service.scene.registration import GRID_VOXEL
+
+    ds = open_dataset(str(SAMPLE))
+    mesh = ds.reference_mesh("sample")
+    static = ~np.asarray(mesh.movable, bool)
+    views = PreparedViews.from_index(build_view_index(mesh.vertices, mesh.faces, mesh.colors, mesh.up))
+    target = IcpTarget.from_mesh(mesh.vertices, mesh.faces, static, GRID_VOXEL, mesh.colors)
+    good = n = 0
+    for fr in ds.frames(ds.sequences()[0]):
+        out = localize_by_views(views, target, fr.color, fr.depth, fr.intrinsics, np.random.default_rng(0))
+        n += 1
+        good += out.world_from_camera is not None and \
+            np.linalg.norm(out.world_from_camera[:3, 3] - fr.world_from_camera[:3, 3]) < 0.05 and \
+            rotation_error_deg(out.world_from_camera[:3, :3], fr.world_from_camera[:3, :3]) < 5
+    assert n >= 10 and good >= n - 2, f"{good} of {n} frames within 5 cm, 5 degrees"
