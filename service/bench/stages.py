@@ -1,8 +1,10 @@
 """`reloc bench stages`: where the time of one localisation goes, stage by stage.
 
 Each frame goes through the worker's own path without HTTP (`Runtime.localize_sync`: scene
-cache, decode of the uploaded JPEG + 16-bit PNG, preprocess, image encoder, routing, back-
-projection, RANSAC, ICP, confidence) and the response model's JSON serialisation. Routing is
+cache, decode of the uploaded JPEG + 16-bit PNG, then the method's stages: for 'views' (the
+default) query thumbnail, view retrieval, batched ICP from the candidate views, full ICP and
+confidence; for 'paper' preprocess, image encoder, routing, back-projection, RANSAC, ICP,
+confidence) and the response model's JSON serialisation. Routing is
 split per level by timing the routing module's own level functions (level 0 = in-image
 classifier over all vertices, levels 1..6 = descent + confidence head, offset head). Baselines
 measured in the same run: the image encoder alone, and the FPFH baseline of service/eval.
@@ -20,8 +22,10 @@ import numpy as np
 from service.bench import common
 
 STAGE_ORDER = ("scene", "decode", "preprocess", "encode", "route", "correspond", "solve_pose", "refine_icp",
-               "confidence", "serialise")
+               "thumbnail", "retrieve", "verify", "refine", "confidence", "serialise")
 STAGE_LABELS = {"scene": "scene lookup (cache)", "decode": "decode (JPEG + PNG)", "preprocess": "resize / preprocess",
+                "thumbnail": "query thumbnail (resample)", "retrieve": "view retrieval",
+                "verify": "batched ICP from candidate views", "refine": "full ICP + photometric check",
                 "encode": "image encoder", "route": "routing (all levels)", "correspond": "back-projection",
                 "solve_pose": "RANSAC + Kabsch", "refine_icp": "ICP", "confidence": "confidence",
                 "serialise": "serialisation (JSON)"}
@@ -34,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fpfh-runs", type=int, default=5, help="frames for the FPFH baseline (0 = skip it)")
     p.add_argument("--profile", help="also write a cProfile of the timed localisations here (.pstats)")
     p.add_argument("--route-chunk", type=int, help="RoutingConfig.chunk for this run (default: the routing default)")
+    p.add_argument("--method", choices=("views", "paper", "hybrid"), default="views",
+                   help="localisation method (service.pipeline.localize); default the service's default")
 
 
 class RoutingTimer:
@@ -106,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
           f"model {bundle.name} ({n_threads} onnxruntime threads, level-0 classifier in "
           f"{'ONNX (in_image.onnx)' if bundle._in_image is not None else 'numpy (no in_image.onnx)'})")
     runtime = _runtime(bundle, args.models_dir)
+    runtime.localize_config.method = args.method
     if args.route_chunk:
         from service.pipeline.routing import RoutingConfig
 
@@ -127,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
                                         "frame_size": [int(bench.frames[0].color.shape[1]),
                                                        int(bench.frames[0].color.shape[0])]},
                    model=bundle.name, onnx_threads=n_threads, encoder_alone_ms=encoder, fpfh_ms=fpfh,
-                   in_image_onnx=bundle._in_image is not None, route_chunk=args.route_chunk)
+                   in_image_onnx=bundle._in_image is not None, route_chunk=args.route_chunk, method=args.method)
     _report(figures)
     common.write_json(args.out, figures)
     return 0
@@ -174,14 +181,14 @@ def _time_stages(args, runtime, bench, uploads, result_model, progress_cls) -> d
         profile.dump_stats(args.profile)
         print(f"cProfile written to {args.profile} (python -m pstats {args.profile})")
     stages = {name: common.summarise(v) for name, v in samples.items()}
-    encode = np.asarray(samples["encode"])
+    encode = np.asarray(samples.get("encode", np.zeros(len(total))))  # 'views' runs no image encoder
     share = encode / np.asarray(total) if len(encode) == len(total) else np.zeros(0)
     cpu_ms = common.summarise(cpu)
     cores = common.machine_info()["cores"]
     return {"frames": args.frames, "stages_ms": stages, "total_ms": common.summarise(total), "cpu_ms": cpu_ms,
             "cpu_bound_localisations_per_s": cores * 1000.0 / cpu_ms["median"] if cpu_ms["n"] else float("nan"),
             "statuses": dict(statuses), "encoder_share_median": float(np.median(share)) if len(share) else float("nan"),
-            "encoder_share_of_medians": common.ratio(stages["encode"]["median"], float(np.median(total)))}
+            "encoder_share_of_medians": common.ratio(float(np.median(encode)), float(np.median(total)))}
 
 
 def _stage_rows(figures: dict) -> list[list]:
@@ -219,7 +226,8 @@ def _report(figures: dict) -> None:
         print(f"baseline FPFH (service/eval/fpfh.py): median {fp['median']:.1f} ms over {fp['n']} frames "
               f"(x{common.ratio(figures['total_ms']['median'], fp['median']):.2f} ours / FPFH)")
     print(f"image-encoder share of one localisation: {100 * figures['encoder_share_of_medians']:.0f}% of the median "
-          f"(median per-frame share {100 * figures['encoder_share_median']:.0f}%; target >= 40%)")
+          f"(median per-frame share {100 * figures['encoder_share_median']:.0f}%; target >= 40%)"
+          + ("; method 'views' runs no image encoder" if figures.get("method") == "views" else ""))
     cpu = figures["cpu_ms"]
     print(f"CPU time of one localisation (all threads of this process): median {cpu['median']:.1f} ms -> at most "
           f"{figures['cpu_bound_localisations_per_s']:.1f} localisations/s on {figures['machine']['cores']} idle cores "

@@ -39,6 +39,7 @@ class SceneAssets:
     static: np.ndarray
     icp_target: IcpTarget
     intrinsics: Intrinsics
+    keyframes: list | None = None   # [(colour, depth, intrinsics, world_from_camera)] of mapping frames
 
     @classmethod
     def build(cls, name: str, mesh: SceneMesh, intr: Intrinsics) -> "SceneAssets":
@@ -132,7 +133,7 @@ class OursMethod:
     picks its method ('views' is the default, named 'ours')."""
 
     def __init__(self, model: str | None = None, models_root: str = "models", seed: int = 0,
-                 pipeline: str = "views") -> None:
+                 pipeline: str = "views", keyframes: str = "") -> None:
         try:
             from service.pipeline.encoders import DEFAULT_MODEL, ModelBundle, available_models
             from service.pipeline.localize import LocalizeConfig, localize
@@ -149,7 +150,8 @@ class OursMethod:
         self.bundle = ModelBundle.load(models[name])
         self._localize, self._config = localize, LocalizeConfig(seed=seed, method=pipeline)
         self.pipeline = pipeline
-        self.name = {"views": "ours"}.get(pipeline, pipeline)
+        self.keyframes = keyframes    # e.g. 'train/5': every 5th frame of the train split as views
+        self.name = {"views": "ours"}.get(pipeline, pipeline) + ("+keyframes" if keyframes else "")
         self._prepare_scene, self._prepared_cls = prepare_scene, PreparedScene
         self.scene = None
         self.seed = seed
@@ -171,12 +173,12 @@ class OursMethod:
         settings = hashlib.sha1(repr((sorted(asdict(RetrieveConfig()).items()), sorted(asdict(ViewIndexConfig()).items())
                                       )).encode()).hexdigest()[:10]
         return (f"{self.name}:model={self.model_name}:version={meta.get('version', '')}:files={stamp}:seed={self.seed}"
-                f":views={settings}")
+                f":views={settings}:keyframes={self.keyframes}")
 
     def prepare(self, assets: SceneAssets) -> None:
         m = assets.mesh
         record = self._prepare_scene(m.vertices, m.faces, m.colors, m.semantic_colors, m.movable, m.up, self.bundle,
-                                     scene_id=assets.name, model_name=self.model_name)
+                                     scene_id=assets.name, model_name=self.model_name, keyframes=assets.keyframes)
         self.scene = self._prepared_cls.from_record(record)
 
     def localize(self, frame: Frame) -> dict:
@@ -187,6 +189,7 @@ class OursMethod:
         feats = getattr(out, "confidence_features", None)
         if feats is not None:
             result["features"] = [float(x) for x in feats]
+            result["feature_names"] = list(out.feature_names)
         return result
 
 

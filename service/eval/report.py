@@ -26,23 +26,25 @@ def method_summary(records: list[dict]) -> dict:
 
 def table(summaries: dict[str, dict]) -> str:
     """RIO10's columns, one row per method."""
-    head = (f"{'method':<10} {'Pose(5cm,5deg)':>14} {'med t (m)':>10} {'med r (deg)':>11} {'DCRE(0.05)':>10} "
+    w = max([10] + [len(n) for n in summaries])
+    head = (f"{'method':<{w}} {'Pose(5cm,5deg)':>14} {'med t (m)':>10} {'med r (deg)':>11} {'DCRE(0.05)':>10} "
             f"{'DCRE(0.15)':>10} {'Outlier(0.5)':>12} {'NaN':>6} {'Score':>6} {'frames':>6} {'s/frame':>8}")
     lines = [head, "-" * len(head)]
     for name, s in summaries.items():
-        lines.append(f"{name:<10} {_f(s['pose_5cm_5deg']):>14} {_f(s['median_translation_m']):>10} "
+        lines.append(f"{name:<{w}} {_f(s['pose_5cm_5deg']):>14} {_f(s['median_translation_m']):>10} "
                      f"{_f(s['median_rotation_deg'], 2):>11} {_f(s['dcre_05']):>10} {_f(s['dcre_15']):>10} "
                      f"{_f(s['outlier_05']):>12} {_f(s['nan']):>6} {_f(s['score']):>6} {s['frames']:>6} "
-                     f"{_f(s.get('median_seconds_per_frame', float('nan')), 2):>8}")
+                     f"{_f(s.get('median_seconds_per_frame', float('nan')), 3):>8}")
     return "\n".join(lines)
 
 
 def timing_table(summaries: dict[str, dict]) -> str:
     """Median milliseconds per stage, one line per method."""
     lines = ["median ms per stage:"]
+    w = max([10] + [len(n) for n in summaries])
     for name, s in summaries.items():
         stages = s.get("median_stage_ms", {})
-        lines.append(f"  {name:<10} " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()))
+        lines.append(f"  {name:<{w}} " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()))
     return "\n".join(lines)
 
 

@@ -60,6 +60,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-icp", action="store_true", help="oracle: skip the ICP refinement")
     p.add_argument("--min-confidence", type=float, default=0.0,
                    help="report poses below this confidence as NaN (RIO10 penalises wrong poses, not NaN)")
+    p.add_argument("--keyframes", metavar="SPLIT[/STRIDE]",
+                   help="also run 'ours' with every STRIDE-th frame (default 5) of SPLIT of the same scene added "
+                        "to its view index as keyframes (per-scene refinement), reported as 'ours+keyframes'")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cache-dir", default="data/cache", help="render-and-retrieve databases")
     p.add_argument("--fresh", action="store_true", help="ignore cached per-frame results")
@@ -69,6 +72,8 @@ def _make_methods(args: argparse.Namespace) -> list:
     explicit = args.methods is not None
     names = list(args.methods) if explicit else ["ours"] + (["oracle"] if args.oracle else []) + list(args.baseline)
     methods = []
+    if args.keyframes:
+        names.append("ours+keyframes")
     for name in dict.fromkeys(names):
         if name in ("ours", "paper", "hybrid"):
             try:
@@ -78,6 +83,8 @@ def _make_methods(args: argparse.Namespace) -> list:
                 if explicit or args.model:
                     raise
                 print(f"warning: skipping 'ours': {exc}", file=sys.stderr)
+        elif name == "ours+keyframes":
+            methods.append(OursMethod(args.model, args.models_root, args.seed, "views", args.keyframes))
         elif name == "oracle":
             from service.pipeline.ransac import RansacConfig
 
@@ -96,6 +103,20 @@ def _make_methods(args: argparse.Namespace) -> list:
     if not methods:
         raise SystemExit("no method to evaluate (no model installed for 'ours'; add --oracle or --baseline)")
     return methods
+
+
+def _keyframes(ds, scene: str, spec: str) -> list[tuple]:
+    """(colour, depth, intrinsics, world_from_camera) of every STRIDE-th frame of SPLIT of a scene."""
+    split, _, stride = spec.partition("/")
+    out = []
+    for seq in ds.sequences(split):
+        if seq.scene == scene:
+            out.extend((f.color, f.depth, f.intrinsics, f.world_from_camera)
+                       for f in ds.frames(seq, stride=int(stride or 5)) if f.world_from_camera is not None)
+    if not out:
+        raise SystemExit(f"--keyframes {spec}: no frames with poses in split {split!r} of scene {scene!r}")
+    print(f"  {len(out)} keyframes of {scene} from split {split}", file=sys.stderr)
+    return out
 
 
 def _select_frames(ds, seqs, stride: int, max_frames: int | None) -> list[tuple]:
@@ -157,7 +178,8 @@ def frame_record(method_name: str, signature: str, seq, frame_key: str, frame, r
         "translation_error_m": t_err, "rotation_error_deg": r_err, "dcre": d,
         "correct": bool(t_err < POSE_T and r_err < POSE_R) if pose is not None else False,
         "timing_ms": {k: round(float(v), 3) for k, v in (result.get("timing_ms") or {}).items()},
-        "features": result.get("features"), "icp_fitness": result.get("icp_fitness"),
+        "features": result.get("features"), "feature_names": result.get("feature_names"),
+        "icp_fitness": result.get("icp_fitness"),
         "has_ground_truth": gt is not None,
     }
 
@@ -213,6 +235,8 @@ def evaluate(args: argparse.Namespace) -> dict:
                 if assets is None:
                     t0 = time.perf_counter()
                     assets = SceneAssets.build(scene, ds.reference_mesh(scene), frame.intrinsics)
+                    if args.keyframes:
+                        assets.keyframes = _keyframes(ds, scene, args.keyframes)
                     print(f"scene {scene}: {len(assets.mesh.vertices)} vertices, {int(assets.static.sum())} static, "
                           f"{len(todo)} frames to do ({time.perf_counter() - t0:.1f} s to load)", file=sys.stderr)
                 for m in methods:
@@ -273,7 +297,7 @@ def evaluate(args: argparse.Namespace) -> dict:
 def calibrate(records: dict[str, list[dict]], primary: str, args: argparse.Namespace) -> dict:
     """Fit the confidence model on the frames of the first method (primary first) that
     reports confidence features; print and return AUCs (prior, fitted, 2-fold)."""
-    from service.pipeline.confidence import ConfidenceModel, fit_model, roc_auc, save_model
+    from service.pipeline.confidence import FEATURES, VIEW_FEATURES, ConfidenceModel, fit_model, prior, roc_auc, save_model
 
     order = [primary] + [n for n in records if n != primary]
     name = next((n for n in order if any(r.get("features") for r in records[n])), None)
@@ -281,20 +305,22 @@ def calibrate(records: dict[str, list[dict]], primary: str, args: argparse.Names
         print("calibrate: no method reports confidence features", file=sys.stderr)
         return {"error": "no features"}
     recs = [r for r in records[name] if r.get("features") and r.get("world_from_camera") is not None]
+    names = tuple(recs[0].get("feature_names") or FEATURES) if recs else FEATURES
+    recs = [r for r in recs if tuple(r.get("feature_names") or FEATURES) == names]
     x = np.array([r["features"] for r in recs], dtype=np.float64)
     y = np.array([r["correct"] for r in recs], dtype=bool)
     if len(np.unique(y)) < 2:
         print(f"calibrate: {name}'s {len(y)} frames with a pose are all {'correct' if y.all() else 'wrong'}; "
               "need both (use harder frames or more outliers)", file=sys.stderr)
         return {"error": "one class", "method": name, "frames": len(y)}
-    prior_auc = roc_auc(ConfidenceModel().predict(x), y)
-    model = fit_model(x, y)
+    prior_auc = roc_auc(prior(names).predict(x), y)
+    model = fit_model(x, y, names)
     fitted_auc = roc_auc(model.predict(x), y)
     idx = np.random.default_rng(args.seed).permutation(len(y))
     halves, cv_scores = (idx[: len(y) // 2], idx[len(y) // 2:]), np.zeros(len(y))
     for a, b in (halves, halves[::-1]):
         try:
-            cv_scores[b] = fit_model(x[a], y[a]).predict(x[b])
+            cv_scores[b] = fit_model(x[a], y[a], names).predict(x[b])
         except ValueError:
             cv_scores[b] = model.predict(x[b])
     cv_auc = roc_auc(cv_scores, y)

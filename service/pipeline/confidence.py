@@ -17,6 +17,10 @@ from typing import Sequence
 import numpy as np
 
 FEATURES = ("log_inliers", "inlier_ratio", "inlier_rmse", "icp_fitness", "icp_rmse", "depth_coverage")
+# The 'views' method has no correspondences: its features describe the ICP fit of the answer,
+# how well the frame's luminance agrees with the mesh colours there, and by how much the
+# answer beat the best candidate pose far from it (an ambiguous room has a small margin).
+VIEW_FEATURES = ("icp_fitness", "icp_rmse", "photometric", "margin", "depth_coverage", "log_points")
 DEFAULT_PATH = os.path.join(os.path.dirname(__file__), "confidence.json")
 # The 'views' method's poses come from ICP alone: the same features, filled from the ICP fit
 # (inliers = source points within the fit threshold), with their own fitted parameters.
@@ -25,12 +29,14 @@ VIEWS_PATH = os.path.join(os.path.dirname(__file__), "confidence_views.json")
 
 @dataclass
 class ConfidenceModel:
-    """p = sigmoid(bias + weights . features); features in FEATURES order."""
+    """p = sigmoid(bias + weights . features), features in the order of `features` (FEATURES
+    or VIEW_FEATURES)."""
 
     weights: list[float] = field(default_factory=lambda: [1.5, 2.0, -2.0, 3.0, -2.0, 1.0])
     bias: float = -7.0
     calibrated: bool = False
     meta: dict = field(default_factory=dict)
+    features: tuple[str, ...] = FEATURES
 
     def predict(self, features: np.ndarray) -> np.ndarray:
         """(N, F) or (F,) features -> (N,) or scalar probabilities."""
@@ -38,28 +44,39 @@ class ConfidenceModel:
         return 1.0 / (1.0 + np.exp(-np.clip(z, -50, 50)))
 
     def to_json(self) -> dict:
-        return {"features": list(FEATURES), "weights": list(map(float, self.weights)), "bias": float(self.bias),
+        return {"features": list(self.features), "weights": list(map(float, self.weights)), "bias": float(self.bias),
                 "calibrated": self.calibrated, "meta": self.meta}
 
     @classmethod
     def from_json(cls, data: dict) -> "ConfidenceModel":
-        if list(data.get("features", [])) != list(FEATURES):
-            raise ValueError(f"confidence parameters are for features {data.get('features')}, expected {FEATURES}")
-        return cls(list(data["weights"]), float(data["bias"]), bool(data.get("calibrated", True)), data.get("meta", {}))
+        names = tuple(data.get("features", []))
+        if names not in (FEATURES, VIEW_FEATURES):
+            raise ValueError(f"confidence parameters are for features {list(names)}, expected {FEATURES} or "
+                             f"{VIEW_FEATURES}")
+        return cls(list(data["weights"]), float(data["bias"]), bool(data.get("calibrated", True)), data.get("meta", {}),
+                   names)
+
+
+def prior(features: tuple[str, ...] = FEATURES) -> ConfidenceModel:
+    """The unfitted model of a feature set (monotone in the obvious directions)."""
+    if tuple(features) == VIEW_FEATURES:
+        return ConfidenceModel([6.0, -2.0, 3.0, 4.0, 0.5, 0.3], -6.0, False, {}, VIEW_FEATURES)
+    return ConfidenceModel()
 
 
 _cache: dict[str, ConfidenceModel] = {}
 
 
-def load_model(path: str | None = None) -> ConfidenceModel:
-    """The stored model at `path` (default: confidence.json beside this file), else the prior."""
+def load_model(path: str | None = None, features: tuple[str, ...] = FEATURES) -> ConfidenceModel:
+    """The stored model at `path` (default: confidence.json beside this file), else the prior
+    of `features`."""
     path = path or DEFAULT_PATH
     if path not in _cache:
         if os.path.exists(path):
             with open(path) as f:
                 _cache[path] = ConfidenceModel.from_json(json.load(f))
         else:
-            _cache[path] = ConfidenceModel()
+            _cache[path] = prior(features)
     return _cache[path]
 
 
@@ -93,6 +110,19 @@ def confidence_features(inliers: int, static_count: int, inlier_rmse: float, icp
     ])
 
 
+def view_confidence_features(fitness: float, rmse: float, photometric: float, margin: float, depth_coverage: float,
+                             points: int) -> np.ndarray:
+    """(F,) float64 in VIEW_FEATURES order: ICP fitness in [0, 1] and rmse (metres) of the
+    answer, luminance correlation in [-1, 1], score margin over the best distant candidate
+    (clipped to [0, 1]), fraction of pixels with depth, number of source points."""
+    def finite(x: float | None, fallback: float) -> float:
+        return float(x) if x is not None and math.isfinite(x) else fallback
+
+    return np.array([finite(fitness, 0.0), min(finite(rmse, 0.05), 0.05) / 0.03, finite(photometric, 0.0),
+                     float(np.clip(finite(margin, 0.0), 0.0, 1.0)), finite(depth_coverage, 0.0),
+                     math.log1p(max(points, 0)) / 7.0])
+
+
 def pose_confidence(inliers: int, static_count: int, inlier_rmse: float, icp_fitness: float | None = None,
                     icp_rmse: float | None = None, depth_coverage: float = 1.0,
                     model: ConfidenceModel | None = None) -> float:
@@ -103,7 +133,8 @@ def pose_confidence(inliers: int, static_count: int, inlier_rmse: float, icp_fit
     return float((model or load_model()).predict(feats))
 
 
-def fit_model(features: np.ndarray, labels: np.ndarray, l2: float = 1e-3, iterations: int = 50) -> ConfidenceModel:
+def fit_model(features: np.ndarray, labels: np.ndarray, names: tuple[str, ...] = FEATURES, l2: float = 1e-3,
+              iterations: int = 50) -> ConfidenceModel:
     """Logistic regression by Newton's method (IRLS) with a small L2 penalty on the weights.
 
     features: (N, F); labels: (N,) bool (pose correct). Needs both classes present.
@@ -124,7 +155,7 @@ def fit_model(features: np.ndarray, labels: np.ndarray, l2: float = 1e-3, iterat
         beta -= step
         if np.abs(step).max() < 1e-8:
             break
-    return ConfidenceModel(list(beta[:-1]), float(beta[-1]), True)
+    return ConfidenceModel(list(beta[:-1]), float(beta[-1]), True, {}, tuple(names))
 
 
 def roc_auc(scores: Sequence[float], labels: Sequence[bool]) -> float:

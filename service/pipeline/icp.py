@@ -38,6 +38,7 @@ class IcpConfig:
     anchor_keep: float = 0.95
     converge_translation: float = 2e-4
     converge_rotation_deg: float = 0.02
+    exact: bool = False               # nearest vertices from the k-d tree even when a grid exists
 
 
 # From a coarse initial pose (a retrieved render, a global registration): a wide capture
@@ -159,10 +160,11 @@ class IcpTarget:
         vertex colours 0-255."""
         return cls(points, normals, grid_voxel, colors)
 
-    def nearest(self, world: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    def nearest(self, world: np.ndarray, radius: float, exact: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Nearest target vertex of each (M, 3) point within radius: (M,) index and (M,)
-        distance, inf (index undefined, clipped to 0) where there is none."""
-        if self.grid is not None:
+        distance, inf (index undefined, clipped to 0) where there is none. The grid answers
+        unless `exact` (then the k-d tree)."""
+        if self.grid is not None and not exact:
             idx = self.grid.lookup(world)
             safe = np.maximum(idx, 0)
             diff = world - self.points[safe]
@@ -237,18 +239,18 @@ def _rotation_from_vector(omega: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * kx + (1.0 - np.cos(angle)) * (kx @ kx)
 
 
-def _match(target: IcpTarget, world: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+def _match(target: IcpTarget, world: np.ndarray, radius: float, exact: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Nearest target vertex within `radius` of each (M, 3) world point.
     Returns (M,) int64 index (len(target) where none) and (M,) point-to-plane residuals
     (inf where none)."""
-    safe, dist = target.nearest(world, radius)
+    safe, dist = target.nearest(world, radius, exact)
     found = np.isfinite(dist)
     res = np.einsum("md,md->m", world - target.points[safe], target.normals[safe])
     return np.where(found, safe, len(target)), np.where(found, res, np.inf)
 
 
 def fit_cost(world_from_camera: np.ndarray, camera_points: np.ndarray, target: IcpTarget,
-             threshold: float, radius: float = 0.12) -> tuple[float, float, float]:
+             threshold: float, radius: float = 0.12, exact: bool = False) -> tuple[float, float, float]:
     """Truncated point-to-plane fit of camera points (M, 3) placed by world_from_camera.
 
     Returns (cost = mean(min(r^2, threshold^2)) / threshold^2 in [0, 1], fitness = fraction
@@ -257,7 +259,7 @@ def fit_cost(world_from_camera: np.ndarray, camera_points: np.ndarray, target: I
     if len(camera_points) == 0 or target.tree is None:
         return 1.0, 0.0, float("nan")
     world = transform_points(world_from_camera, camera_points)
-    _, res = _match(target, world, radius)
+    _, res = _match(target, world, radius, exact)
     return _fit_of_residuals(res, threshold)
 
 
@@ -298,17 +300,17 @@ def refine_icp(world_from_camera: np.ndarray, camera_points: np.ndarray, target:
         return IcpResult(init, fit0, rmse0, False, cost0, cost0, 0)
     # The first iteration's nearest neighbours also give the input pose's fit when the radii agree.
     first_radius = max(cfg.search_radius, cfg.max_distances[0])
-    first = _match(target, transform_points(init, src), first_radius)
+    first = _match(target, transform_points(init, src), first_radius, cfg.exact)
     if first_radius == cfg.search_radius:
         cost0, fit0, rmse0 = _fit_of_residuals(first[1], cfg.fit_threshold)
     else:
-        cost0, fit0, rmse0 = fit_cost(init, src, target, cfg.fit_threshold, cfg.search_radius)
+        cost0, fit0, rmse0 = fit_cost(init, src, target, cfg.fit_threshold, cfg.search_radius, cfg.exact)
 
     pose = init.copy()
     it = 0
     for it, max_d in enumerate(cfg.max_distances, start=1):
         world = transform_points(pose, src)
-        idx, res = first if it == 1 else _match(target, world, max(cfg.search_radius, max_d))
+        idx, res = first if it == 1 else _match(target, world, max(cfg.search_radius, max_d), cfg.exact)
         ok = np.abs(res) < max_d
         if ok.sum() < cfg.min_points:
             break
@@ -328,7 +330,7 @@ def refine_icp(world_from_camera: np.ndarray, camera_points: np.ndarray, target:
                 and np.degrees(np.linalg.norm(step[:3])) < cfg.converge_rotation_deg
                 and max_d <= min(cfg.max_distances)):
             break
-    cost1, fit1, rmse1 = fit_cost(pose, src, target, cfg.fit_threshold, cfg.search_radius)
+    cost1, fit1, rmse1 = fit_cost(pose, src, target, cfg.fit_threshold, cfg.search_radius, cfg.exact)
     consistent = True
     if anchor_camera is not None and anchor_world is not None and len(anchor_camera):
         a_cam = np.asarray(anchor_camera, dtype=np.float64).reshape(-1, 3)

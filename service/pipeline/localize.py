@@ -20,7 +20,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.geometry import Intrinsics
-from service.pipeline.confidence import VIEWS_PATH, confidence_features, load_model, pose_confidence
+from service.pipeline.confidence import (FEATURES, VIEW_FEATURES, VIEWS_PATH, confidence_features, load_model,
+                                         pose_confidence, view_confidence_features)
 from service.pipeline.correspond import correspondences
 from service.pipeline.encoders import ModelBundle
 from service.pipeline.icp import IcpConfig, icp_source_points, refine_icp
@@ -60,6 +61,7 @@ class LocalizeOutcome:
     correspondences: int = 0
     icp_fitness: float | None = None
     confidence_features: list[float] | None = None
+    feature_names: tuple[str, ...] = FEATURES
 
 
 class _Clock:
@@ -142,10 +144,10 @@ def _localize_views(scene: PreparedScene, color: np.ndarray, depth: np.ndarray, 
     clock.merge(out.timing_ms)
     if out.world_from_camera is None:
         return _failed("no_hypothesis", clock, 0, n_corr)
-    stats = (out.inliers, out.source_points, out.rmse, out.fitness, out.rmse, coverage)
-    confidence = pose_confidence(*stats, model=load_model(VIEWS_PATH))
+    feats = view_confidence_features(out.fitness, out.rmse, out.photometric, out.margin, coverage, out.source_points)
+    confidence = float(load_model(VIEWS_PATH, VIEW_FEATURES).predict(feats))
     confidence = float(np.clip(confidence, 0.0, 1.0)) if np.isfinite(confidence) else 0.0
     clock.lap("confidence")
     status, reason = ("ok", None) if confidence >= cfg.confidence_threshold else ("limited", "low_confidence")
     return LocalizeOutcome(out.world_from_camera, confidence, status, reason, out.inliers, clock.times,
-                           n_corr, out.fitness, confidence_features(*stats).tolist())
+                           n_corr, out.fitness, feats.tolist(), VIEW_FEATURES)

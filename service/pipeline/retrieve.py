@@ -20,8 +20,8 @@ import numpy as np
 from service.geometry import Intrinsics, transform_points
 from service.pipeline.icp import (IcpConfig, IcpTarget, fit_cost, icp_source_points, luminance, photometric_agreement,
                                  refine_icp)
-from service.scene.views import (COARSE_FACTOR, COLOR_SCALE, THUMB_HEIGHT, THUMB_WIDTH, VIEW_INTRINSICS, ViewIndex,
-                                 box_down, normalised_color)
+from service.scene.views import (COARSE_FACTOR, COLOR_SCALE, THUMB_HEIGHT, THUMB_WIDTH, QueryThumbnail, ViewIndex,
+                                 box_down, query_thumbnail)
 
 # From a retrieved view (within ~0.3 m and ~15 degrees): a wide capture range for every
 # candidate, then a narrower one for the better half.
@@ -40,25 +40,17 @@ class RetrieveConfig:
     depth_sigma: float = 0.3
     color_weight: float = 1.0
     shortlist: int = 300
-    candidates: int = 20
+    candidates: int = 24
     separation: tuple[float, float] = (0.3, 20.0)
     refine: int = 3
     photometric: float = 0.5   # weight of (1 - luminance correlation) / 2 beside the fit cost
     verify_points: int = 300
     verify_schedule: tuple[float, ...] = VERIFY_SCHEDULE
-    narrow_keep: int = 8
+    slide_steps: tuple[float, ...] = (0.04, 0.08, 0.12, 0.18, 0.25)  # metres, see slide_search
+    slide_ratio: float = 0.1
+    narrow_keep: int = 10
     narrow_schedule: tuple[float, ...] = NARROW_SCHEDULE
     icp: IcpConfig = field(default_factory=lambda: REFINE_ICP)
-
-
-@dataclass
-class QueryThumbnail:
-    """depth (P,) metres (0 = no surface), color (P, 3) normalised x COLOR_SCALE, known (P,)
-    bool: inside the query's field of view. P = THUMB_HEIGHT * THUMB_WIDTH."""
-
-    depth: np.ndarray
-    color: np.ndarray | None
-    known: np.ndarray
 
 
 @dataclass
@@ -74,39 +66,9 @@ class RetrieveOutcome:
     inliers: int
     views: np.ndarray
     source_points: int = 0
+    photometric: float = 0.0   # luminance correlation of the frame with the mesh under the answer
+    margin: float = 1.0        # score of the best verified candidate far from the answer minus the answer's
     timing_ms: dict[str, float] = field(default_factory=dict)
-
-
-def query_thumbnail(depth: np.ndarray, color: np.ndarray | None, intr: Intrinsics) -> QueryThumbnail:
-    """Resample a (H, W) metric depth (0 = invalid) and (H, W, 3) uint8 colour of camera
-    `intr` into the canonical view camera, box-filtered: about 4 x 4 query samples per pixel."""
-    view = VIEW_INTRINSICS
-    step = max(1, int(min(intr.fx, intr.fy) / view.fx / 4))
-    d = np.asarray(depth, np.float32)[::step, ::step]
-    h, w = d.shape
-    x = ((np.arange(w, dtype=np.float32) * step + 0.5 * step - intr.cx) / intr.fx) * view.fx + view.cx
-    y = ((np.arange(h, dtype=np.float32) * step + 0.5 * step - intr.cy) / intr.fy) * view.fy + view.cy
-    col = np.floor(x).astype(np.int64)
-    row = np.floor(y).astype(np.int64)
-    cin, rin = (col >= 0) & (col < view.width), (row >= 0) & (row < view.height)
-    cell = (row[rin][:, None] * view.width + col[cin][None, :]).reshape(-1)
-    dsub = d[np.ix_(rin, cin)].reshape(-1)
-    valid = np.isfinite(dsub) & (dsub > 0)
-    p = view.width * view.height
-    total = np.bincount(cell, minlength=p).astype(np.float32)
-    nvalid = np.bincount(cell, weights=valid, minlength=p)
-    dsum = np.bincount(cell, weights=np.where(valid, dsub, 0.0), minlength=p)
-    expected = (intr.fx / view.fx / step) * (intr.fy / view.fy / step)
-    known = total >= 0.5 * expected
-    has = known & (nvalid >= 0.5 * np.maximum(total, 1))
-    qd = np.where(has, dsum / np.maximum(nvalid, 1), 0.0).astype(np.float32)
-    qc = None
-    if color is not None:
-        c = np.asarray(color)[::step, ::step][np.ix_(rin, cin)].reshape(-1, 3).astype(np.float64)
-        csum = np.stack([np.bincount(cell, weights=c[:, k] * valid, minlength=p) for k in range(3)], axis=1)
-        mean = (csum / np.maximum(nvalid, 1)[:, None]).astype(np.float32)
-        qc = (normalised_color(mean, has) * COLOR_SCALE).astype(np.float32)
-    return QueryThumbnail(qd, qc, known)
 
 
 @dataclass
@@ -340,6 +302,60 @@ def batch_score(poses: np.ndarray, source: np.ndarray, luma: np.ndarray | None, 
     return score + photometric * (1.0 - r) / 2.0
 
 
+def slide_directions(pose: np.ndarray, source: np.ndarray, target: IcpTarget, threshold: float,
+                     ratio: float) -> np.ndarray:
+    """(D, 3) world-frame unit translations along which the depth barely constrains `pose`:
+    eigenvectors of the points' normal scatter sum(n n^T) whose eigenvalue is below `ratio`
+    times the largest (a camera facing one wall may slide along it, and along a floor-wall
+    edge)."""
+    world = transform_points(pose, source)
+    safe, dist = target.nearest(world, 2 * threshold)
+    nrm = target.normals[safe[np.isfinite(dist)]]
+    if len(nrm) < 20:
+        return np.zeros((0, 3))
+    vals, vecs = np.linalg.eigh(nrm.T @ nrm / len(nrm))
+    return vecs[:, vals < ratio * vals[-1]].T
+
+
+def slide_search(pose: np.ndarray, source: np.ndarray, luma: np.ndarray, target: IcpTarget,
+                 cfg: RetrieveConfig) -> np.ndarray:
+    """Depth alone cannot place a view of one or two planes along them, so ICP stops wherever
+    it arrived; the mesh's colours can. Shift the pose along its weakly constrained directions
+    by +-cfg.slide_steps, score every shift (fit + photometric, as the candidates), and when
+    one beats the pose, refine it again with ICP."""
+    dirs = slide_directions(pose, source, target, cfg.icp.fit_threshold, cfg.slide_ratio)
+    if len(dirs) == 0:
+        return pose
+    steps = np.asarray(cfg.slide_steps)
+    shifts = (np.concatenate([steps, -steps])[None, :, None] * dirs[:, None, :]).reshape(-1, 3)
+    shifted = np.repeat(pose[None], len(shifts) + 1, axis=0)
+    shifted[1:, :3, 3] += shifts
+    scores = batch_score(shifted, source, luma, target, cfg.icp.fit_threshold, cfg.icp.search_radius, cfg.photometric)
+    j, score = int(np.argmin(scores)), float(scores[0])
+    if j == 0:
+        return pose
+    res = refine_icp(shifted[j], source, target, cfg.icp)
+    again = batch_score(res.world_from_camera[None], source, luma, target, cfg.icp.fit_threshold,
+                        cfg.icp.search_radius, cfg.photometric)[0]
+    return res.world_from_camera if again < score else pose
+
+
+def _margin(pose: np.ndarray, candidates: np.ndarray, scores: np.ndarray, source: np.ndarray,
+            luma: np.ndarray | None, target: IcpTarget, cfg: RetrieveConfig) -> float:
+    """How much better the answer scores than the best verified candidate that is a different
+    place (further than cfg.separation): 1 when every candidate agrees with the answer."""
+    from service.geometry import rotation_error_deg
+
+    far = [i for i, c in enumerate(candidates)
+           if np.linalg.norm(c[:3, 3] - pose[:3, 3]) > cfg.separation[0]
+           or rotation_error_deg(c[:3, :3], pose[:3, :3]) > cfg.separation[1]]
+    if not far:
+        return 1.0
+    own = batch_score(pose[None], source, luma, target, cfg.icp.fit_threshold, cfg.icp.search_radius,
+                      cfg.photometric)[0]
+    return float(np.clip(np.min(scores[far]) - own, 0.0, 1.0))
+
+
 def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray | None, depth: np.ndarray,
                       intr: Intrinsics, rng: np.random.Generator, config: RetrieveConfig | None = None,
                       extra_poses: np.ndarray | None = None) -> RetrieveOutcome:
@@ -393,10 +409,15 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
             score += cfg.photometric * (1.0 - agree) / 2.0
         if best is None or score < best[2]:
             best = (int(i), res, score)
-    lap("refine")
     i, res, _ = best
     pose = res.world_from_camera
-    cost, fitness, rmse = fit_cost(pose, source, target, cfg.icp.fit_threshold, cfg.icp.search_radius)
+    if source_luma is not None and cfg.photometric > 0 and cfg.slide_steps:
+        pose = slide_search(pose, source, source_luma, target, cfg)
+    lap("refine")
+    cost, fitness, rmse = fit_cost(pose, source, target, cfg.icp.fit_threshold, cfg.icp.search_radius, exact=True)
+    agree = 0.0 if source_luma is None else \
+        photometric_agreement(pose, source, source_luma, target, cfg.icp.fit_threshold)
     ranked = candidate_of[np.argsort(costs, kind="stable")]
     return RetrieveOutcome(pose, fitness, rmse, cost, int(round(fitness * len(source))),
-                           chosen[ranked[ranked < len(chosen)]], len(source), times)
+                           chosen[ranked[ranked < len(chosen)]], len(source),
+                           agree, _margin(pose, verified, costs, small, small_luma, target, cfg), times)

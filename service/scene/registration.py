@@ -18,7 +18,7 @@ from service.pipeline.encoders import ModelBundle
 from service.pipeline.icp import IcpTarget
 from service.pipeline.retrieve import PreparedViews
 from service.scene.features import neighbour_lists, normalisation, vertex_features, vertex_normals
-from service.scene.views import ViewIndex, ViewIndexConfig, build_view_index
+from service.scene.views import ViewIndex, ViewIndexConfig, build_view_index, concatenate, keyframe_index
 from service.store.base import SceneRecord
 
 GRID_VOXEL = 0.03  # metres; the nearest-vertex table of the ICP target (service.pipeline.icp.NearestGrid)
@@ -28,14 +28,17 @@ def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarr
                   semantic_colors: np.ndarray | None, movable: np.ndarray | None, up: np.ndarray,
                   bundle: ModelBundle, scene_id: str = "scene", model_name: str | None = None,
                   timing_ms: dict[str, float] | None = None,
-                  views: ViewIndexConfig | None = ViewIndexConfig()) -> SceneRecord:
+                  views: ViewIndexConfig | None = ViewIndexConfig(),
+                  keyframes: list | None = None) -> SceneRecord:
     """Everything the store keeps of one scene version.
 
     mesh_vertices: (N, 3) float32 metres, world frame; faces: (M, 3) int32; colors: (N, 3) uint8;
     semantic_colors: (N, 3) uint8 or None (unknown class, zero features); movable: (N,) bool or
     None (all static); up: (3,) world up. timing_ms, when given, receives the time per step.
     views: how to render the view index; None registers the scene without one (then only the
-    network's correspondences can localise in it).
+    network's correspondences can localise in it). keyframes: real frames of the scene with
+    known poses, [(colour, depth, intrinsics, world_from_camera)], added to the view index
+    (the per-scene refinement of the 'views' method).
     """
     t = time.perf_counter()
     times = timing_ms if timing_ms is not None else {}
@@ -59,6 +62,8 @@ def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarr
     lap("mesh_encoder")
     static = np.ones(n, dtype=bool) if movable is None else ~np.asarray(movable, dtype=bool)
     index = build_view_index(vertices, faces, colors, up, views) if views is not None else ViewIndex.empty()
+    if keyframes:
+        index = concatenate(index, keyframe_index(keyframes))
     lap("views")
     record = SceneRecord(
         scene_id=scene_id, model=model_name or bundle.name, vertices=vertices, faces=faces,

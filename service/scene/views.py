@@ -150,5 +150,68 @@ def build_view_index(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray
     return ViewIndex(poses.astype(np.float32), depth.astype(np.float16), norm.astype(np.int8))
 
 
+@dataclass
+class QueryThumbnail:
+    """depth (P,) metres (0 = no surface), color (P, 3) normalised x COLOR_SCALE, known (P,)
+    bool: inside the query's field of view. P = THUMB_HEIGHT * THUMB_WIDTH."""
+
+    depth: np.ndarray
+    color: np.ndarray | None
+    known: np.ndarray
+
+
+def query_thumbnail(depth: np.ndarray, color: np.ndarray | None, intr: Intrinsics) -> QueryThumbnail:
+    """Resample a (H, W) metric depth (0 = invalid) and (H, W, 3) uint8 colour of camera
+    `intr` into the canonical view camera, box-filtered: about 4 x 4 query samples per pixel."""
+    view = VIEW_INTRINSICS
+    step = max(1, int(min(intr.fx, intr.fy) / view.fx / 4))
+    d = np.asarray(depth, np.float32)[::step, ::step]
+    h, w = d.shape
+    x = ((np.arange(w, dtype=np.float32) * step + 0.5 * step - intr.cx) / intr.fx) * view.fx + view.cx
+    y = ((np.arange(h, dtype=np.float32) * step + 0.5 * step - intr.cy) / intr.fy) * view.fy + view.cy
+    col = np.floor(x).astype(np.int64)
+    row = np.floor(y).astype(np.int64)
+    cin, rin = (col >= 0) & (col < view.width), (row >= 0) & (row < view.height)
+    cell = (row[rin][:, None] * view.width + col[cin][None, :]).reshape(-1)
+    dsub = d[np.ix_(rin, cin)].reshape(-1)
+    valid = np.isfinite(dsub) & (dsub > 0)
+    p = view.width * view.height
+    total = np.bincount(cell, minlength=p).astype(np.float32)
+    nvalid = np.bincount(cell, weights=valid, minlength=p)
+    dsum = np.bincount(cell, weights=np.where(valid, dsub, 0.0), minlength=p)
+    expected = (intr.fx / view.fx / step) * (intr.fy / view.fy / step)
+    known = total >= 0.5 * expected
+    has = known & (nvalid >= 0.5 * np.maximum(total, 1))
+    qd = np.where(has, dsum / np.maximum(nvalid, 1), 0.0).astype(np.float32)
+    qc = None
+    if color is not None:
+        c = np.asarray(color)[::step, ::step][np.ix_(rin, cin)].reshape(-1, 3).astype(np.float64)
+        csum = np.stack([np.bincount(cell, weights=c[:, k] * valid, minlength=p) for k in range(3)], axis=1)
+        mean = (csum / np.maximum(nvalid, 1)[:, None]).astype(np.float32)
+        qc = (normalised_color(mean, has) * COLOR_SCALE).astype(np.float32)
+    return QueryThumbnail(qd, qc, known)
+
+
+def keyframe_index(frames: list[tuple[np.ndarray | None, np.ndarray, Intrinsics, np.ndarray]]) -> ViewIndex:
+    """Real RGB-D frames with known poses (colour (H, W, 3) uint8 or None, depth (H, W) metres,
+    intrinsics, world_from_camera (4, 4)) as views: their thumbnails in the canonical camera.
+    Pixels outside a keyframe's field of view read as 'no surface'; a query from the same
+    camera leaves the same pixels out, so this costs nothing there."""
+    if not frames:
+        return ViewIndex.empty()
+    thumbs = [query_thumbnail(d, c, i) for c, d, i, _ in frames]
+    p = THUMB_WIDTH * THUMB_HEIGHT
+    color = np.stack([t.color if t.color is not None else np.zeros((p, 3), np.float32) for t in thumbs])
+    return ViewIndex(np.stack([np.asarray(pose, np.float32) for *_, pose in frames]),
+                     np.stack([t.depth for t in thumbs]).astype(np.float16),
+                     np.clip(np.rint(color), -127, 127).astype(np.int8))
+
+
+def concatenate(*indices: ViewIndex) -> ViewIndex:
+    """One index holding the views of all."""
+    return ViewIndex(np.concatenate([i.world_from_camera for i in indices]), np.concatenate([i.depth for i in indices]),
+                     np.concatenate([i.color for i in indices]))
+
+
 def config_json(cfg: ViewIndexConfig) -> dict:
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()}
