@@ -18,9 +18,12 @@ def test_bench_registration_reports_time_and_memory(model_root, tmp_path, monkey
     for s in sizes:
         assert abs(s["vertices"] - s["requested_vertices"]) <= 0.05 * s["requested_vertices"]
         assert s["total_ms"] >= s["prepare_ms"] > 0 and s["parse_ms"] > 0
-        assert {"normals", "neighbours", "mesh_encoder"} <= set(s["steps_ms"])
+        assert {"normals", "neighbours", "mesh_encoder", "views"} <= set(s["steps_ms"])
+        assert s["views"] > 1000 and 0 < s["view_index_mb"] < s["record_arrays_mb"]
         assert s["record_arrays_mb"] > 0 and s["rss_peak_mb"] >= 0
         assert s["fpfh_prepare_ms"] > 0
-    # a worker holds the arrays of the record
-    assert sizes[1]["record_arrays_mb"] > 1.5 * sizes[0]["record_arrays_mb"]
+    # a worker holds the arrays of the record: the per-vertex ones grow with the mesh, the view
+    # index does not
+    per_vertex = [s["record_arrays_mb"] - s["view_index_mb"] for s in sizes]
+    assert per_vertex[1] > 1.5 * per_vertex[0]
     assert "registration per scene" in capsys.readouterr().out

@@ -13,22 +13,31 @@ def bench_cache(tmp_path, monkeypatch):
     monkeypatch.setenv("RELOC_BENCH_CACHE", str(tmp_path / "cache"))
 
 
-def test_bench_stages_reports_every_stage(model_root, bench_cache, tmp_path, capsys):
+PAPER_STAGES = ("scene", "decode", "preprocess", "encode", "route", "correspond", "solve_pose", "serialise",
+                "route.level0", "route.level6")
+VIEW_STAGES = ("scene", "decode", "thumbnail", "retrieve", "verify", "refine", "confidence", "serialise")
+
+
+@pytest.mark.parametrize("method,expected", [("paper", PAPER_STAGES), ("views", VIEW_STAGES)])
+def test_bench_stages_reports_every_stage(model_root, bench_cache, tmp_path, capsys, method, expected):
     out = tmp_path / "stages.json"
     assert main(["bench", "stages", "--data", "scenes/sample", "--vertices", "3000", "--models-dir", str(model_root),
-                 "--frames", "3", "--warmup", "1", "--fpfh-runs", "1", "--threads", "1", "--out", str(out)]) == 0
+                 "--frames", "3", "--warmup", "1", "--fpfh-runs", "1", "--threads", "1", "--method", method,
+                 "--out", str(out)]) == 0
     f = json.loads(out.read_text())
-    assert f["machine"]["cores"] >= 1 and f["machine"]["cpu_model"]
+    assert f["machine"]["cores"] >= 1 and f["machine"]["cpu_model"] and f["method"] == method
     assert abs(f["scene"]["vertices"] - 3000) <= 0.05 * 3000 and f["scene"]["frame_size"] == [640, 480]
     stages = f["stages_ms"]
-    for name in ("scene", "decode", "preprocess", "encode", "route", "correspond", "solve_pose", "serialise",
-                 "route.level0", "route.level6"):
+    for name in expected:
         assert stages[name]["n"] == 3 and stages[name]["median"] >= 0, name
     assert f["total_ms"]["n"] == 3 and f["total_ms"]["p95"] >= f["total_ms"]["median"] > 0
     # the stages add up to no more than the whole
     parts = sum(stages[k]["median"] for k in stages if "." not in k)
     assert parts <= 1.5 * f["total_ms"]["max"]
-    assert 0 < f["encoder_share_of_medians"] < 1
+    if method == "paper":
+        assert 0 < f["encoder_share_of_medians"] < 1
+    else:
+        assert f["encoder_share_of_medians"] == 0
     assert f["encoder_alone_ms"]["n"] >= 3 and f["fpfh_ms"]["n"] == 1
     assert sum(f["statuses"].values()) == 3
     printed = capsys.readouterr().out
