@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import contextvars
+import functools
 import json
 import logging
 import time
@@ -50,7 +51,10 @@ class Runtime:
                  metrics: Metrics | None = None) -> None:
         self.settings, self.store, self.bundles = settings, store, bundles
         self.metrics = metrics or Metrics()
-        self.cache: SceneCache[PreparedScene] = SceneCache(store, PreparedScene.from_record, settings.cache_scenes)
+        keep = settings.localize_method != "views"   # only the network methods read the vertex embeddings
+        self.cache: SceneCache[PreparedScene] = SceneCache(
+            store, functools.partial(PreparedScene.from_record, keep_embeddings=keep), settings.cache_scenes,
+            skip=() if keep else ("embeddings",))
         self.localize_pool = ThreadPoolExecutor(settings.localize_threads, thread_name_prefix="localize")
         self.register_pool = ThreadPoolExecutor(1, thread_name_prefix="register")
         self.localize_queue = Admission(settings.queue_size, "localisations", settings.retry_after_s)

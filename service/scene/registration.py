@@ -7,6 +7,7 @@ view index (a few thousand small renders, `service.scene.views`).
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -111,8 +112,12 @@ class PreparedScene:
         return cls.from_record(record)
 
     @classmethod
-    def from_record(cls, record: SceneRecord) -> "PreparedScene":
+    def from_record(cls, record: SceneRecord, keep_embeddings: bool = True) -> "PreparedScene":
+        """keep_embeddings=False drops the vertex embeddings (768 float16 per vertex, most of a
+        record) from this worker's copy: only the 'paper' and 'hybrid' methods read them."""
         t0 = time.perf_counter()
+        if not keep_embeddings and record.embeddings.size:
+            record = dataclasses.replace(record, embeddings=np.zeros((len(record.vertices), 0), np.float16))
         static = np.asarray(record.static, dtype=bool)
         target = IcpTarget.from_arrays(record.vertices[static], record.normals[static], grid_voxel=GRID_VOXEL,
                                        colors=record.colors[static])

@@ -150,9 +150,11 @@ class SceneStore(abc.ABC):
         """SceneInfo of the current version (one cheap read), None when absent."""
 
     @abc.abstractmethod
-    def get(self, scene_id: str, version: int | None = None) -> SceneRecord | None:
+    def get(self, scene_id: str, version: int | None = None, skip: tuple[str, ...] = ()) -> SceneRecord | None:
         """The whole record of `version` (default: the current one). When that version was
-        replaced meanwhile, the current one is returned instead; None when the scene is gone."""
+        replaced meanwhile, the current one is returned instead; None when the scene is gone.
+        skip: per-vertex arrays of free width (the embeddings) the caller does not need; a store
+        may return them empty ((N, 0)) instead of reading them."""
 
     @abc.abstractmethod
     def list(self) -> list[dict[str, Any]]:

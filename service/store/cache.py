@@ -24,8 +24,11 @@ class SceneCache(Generic[T]):
     stale is True when the store was unreachable and the newest cached version was served.
     """
 
-    def __init__(self, store: SceneStore, build: Callable[[SceneRecord], T], capacity: int = 8) -> None:
+    def __init__(self, store: SceneStore, build: Callable[[SceneRecord], T], capacity: int = 8,
+                 skip: tuple[str, ...] = ()) -> None:
+        """skip: arrays the builder does not need (see SceneStore.get)."""
         self.store, self.build, self.capacity = store, build, max(1, int(capacity))
+        self.skip = tuple(skip)
         self._lock = threading.Lock()
         self._items: OrderedDict[tuple[str, int], T] = OrderedDict()
         self._building: dict[tuple[str, int], threading.Lock] = {}
@@ -62,7 +65,7 @@ class SceneCache(Generic[T]):
                         self.hits += 1
                         return self._items[key], key[1], False
                 self.misses += 1
-                record = self.store.get(scene_id, key[1])
+                record = self.store.get(scene_id, key[1], skip=self.skip)
                 if record is None:
                     return None
                 prepared = self.build(record)

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import redis
 
-from service.store.base import (ARRAY_SPECS, SceneRecord, SceneStore, StoreUnavailable, VersionConflict,
+from service.store.base import (ARRAY_SPECS, PER_VERTEX, SceneRecord, SceneStore, StoreUnavailable, VersionConflict,
                                 valid_scene_id)
 
 # Lua helpers shared by both scripts: the keys of one version, from its manifest.
@@ -138,7 +138,7 @@ class RedisStore(SceneStore):
             raw = self._r.get(self._ptr(scene_id))
         return None if raw is None else json.loads(raw)
 
-    def get(self, scene_id: str, version: int | None = None) -> SceneRecord | None:
+    def get(self, scene_id: str, version: int | None = None, skip: tuple[str, ...] = ()) -> SceneRecord | None:
         # A version can expire between reading the pointer and reading its chunks (it was
         # replaced more than grace_s ago); then follow the pointer again.
         for _ in range(4):
@@ -147,13 +147,13 @@ class RedisStore(SceneStore):
                 if info is None:
                     return None
                 version = int(info["version"])
-            record = self._read_version(scene_id, version)
+            record = self._read_version(scene_id, version, skip)
             if record is not None:
                 return record
             version = None
         raise StoreUnavailable(f"scene {scene_id!r} kept changing while it was read")
 
-    def _read_version(self, scene_id: str, version: int) -> SceneRecord | None:
+    def _read_version(self, scene_id: str, version: int, skip: tuple[str, ...] = ()) -> SceneRecord | None:
         self._ptr(scene_id)
         base = self._base(scene_id, version)
         with _unavailable_as_error():
@@ -164,6 +164,9 @@ class RedisStore(SceneStore):
             arrays: dict[str, np.ndarray] = {}
             for name, spec in meta["manifest"].items():
                 if name not in ARRAY_SPECS:
+                    continue
+                if name in skip and name in PER_VERTEX and ARRAY_SPECS[name][1] is None:
+                    arrays[name] = np.zeros((spec["shape"][0], 0), dtype=spec["dtype"])
                     continue
                 arr = self._read_array(f"{base}a:{name}:", spec)
                 if arr is None:

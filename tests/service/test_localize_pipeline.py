@@ -128,3 +128,14 @@ def test_oracle_routing_recovers_the_true_pose(prepared, frame, monkeypatch):
     cos = (np.trace(out.world_from_camera[:3, :3].T @ frame.world_from_camera[:3, :3]) - 1) / 2
     assert err_t < 0.05 and np.degrees(np.arccos(np.clip(cos, -1, 1))) < 2.0
     assert "refine_icp" in out.timing_ms and "confidence" in out.timing_ms
+
+
+def test_a_views_worker_holds_no_embeddings(prepared, frame):
+    bundle, record, _ = prepared
+    scene = PreparedScene.from_record(record, keep_embeddings=False)
+    assert scene.record.embeddings.shape == (len(record.vertices), 0)
+    assert record.embeddings.shape[1] == sum(bundle.level_dims)   # the stored record keeps them
+    f = decode_frame(frame.color_png, frame.depth_png, frame.intrinsics.fx, frame.intrinsics.fy,
+                     frame.intrinsics.cx, frame.intrinsics.cy)
+    out = localize(bundle, scene, f.color, f.depth, f.intrinsics)
+    assert out.world_from_camera is not None
