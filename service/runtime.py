@@ -142,11 +142,22 @@ class Runtime:
                                scene_id=scene_id, model_name=model or self.default_model, timing_ms=steps,
                                views=self.view_config)
         version, replaced = self.store.put(record, if_absent=if_absent)
+        t_stored = time.perf_counter()
+        # This worker's first localisation in the new version should not pay for its ICP target,
+        # grid and view arrays (about a second): build them now, while registration is waiting anyway.
+        self._warm(scene_id)
         log.info("scene registered", extra={
             "scene_id": scene_id, "version": version, "replaced": replaced, "vertices": len(record.vertices),
             "load_ms": round((t_load - t0) * 1000, 1), "steps_ms": steps,
+            "warm_ms": round((time.perf_counter() - t_stored) * 1000, 1),
             "total_ms": round((time.perf_counter() - t0) * 1000, 1)})
         return record.info(), replaced
+
+    def _warm(self, scene_id: str) -> None:
+        try:
+            self.cache.get(scene_id)
+        except StoreUnavailable as exc:  # registration succeeded; the first localisation builds it then
+            log.warning("scene not warmed", extra={"scene_id": scene_id, "error": str(exc)})
 
     def register_directory(self, scene_id: str, directory: Path) -> tuple[dict, bool]:
         """Register a scene folder laid out like scenes/sample (mesh.ply, semantic.ply, scene.json)."""

@@ -82,6 +82,7 @@ def test_redis_stops_and_freezes_under_load(persistent_redis, bundles, room, fra
         cold_of = {"stopped": "cold-a", "frozen": "cold-b"}
         for sid in ("cold-a", "cold-b", "spare"):
             assert _put(url, room.mesh_ply, sid).status_code == 201
+            app.state.runtime.cache.forget(sid)   # registration warmed it; as if another worker had
         assert _localize(url, frame, "hot").status_code == 200  # this worker now holds "hot"
         cold_before = store.get("cold-a")
 

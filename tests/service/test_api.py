@@ -379,3 +379,12 @@ def test_405_lists_every_allowed_method(make_client):
     r = c.options("/admin/scenes/x")
     assert_error(r, 405)
     assert set(r.headers["allow"].split(", ")) == {"PUT", "DELETE"}
+
+
+def test_registration_warms_the_worker_cache(make_client, room, frame):
+    c = make_client()
+    register(c, room)
+    runtime = c.app.state.runtime
+    assert runtime.cache.misses == 1 and len(runtime.cache) == 1
+    r = localize(c, frame)
+    assert r.status_code == 200 and runtime.cache.misses == 1 and runtime.cache.hits >= 1

@@ -23,6 +23,7 @@ def test_redis_down_then_back(own_redis, bundles, room, frame):
     with app_on(own_redis.url, bundles) as c:
         c.put("/admin/scenes/cached", headers=ADMIN, files={"mesh": ("m.ply", room.mesh_ply)})
         c.put("/admin/scenes/cold", headers=ADMIN, files={"mesh": ("m.ply", room.mesh_ply)})
+        c.app.state.runtime.cache.forget("cold")   # as if another worker had registered it
         assert c.post("/scenes/cached/localize", files=frame.files(), data=frame.form()).status_code == 200
         own_redis.stop()
         t0 = time.monotonic()
