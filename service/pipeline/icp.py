@@ -112,6 +112,8 @@ class NearestGrid:
         rep[cells] = order[first]
         nearest = ndimage.distance_transform_edt(occupied, return_distances=False, return_indices=True)
         self.table = rep[np.ravel_multi_index(tuple(nearest), self.shape)].reshape(-1)
+        self._shape = np.asarray(self.shape, np.int64)
+        self._strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1], np.int64)
 
     @property
     def nbytes(self) -> int:
@@ -130,10 +132,11 @@ class NearestGrid:
 
     def lookup(self, world: np.ndarray) -> np.ndarray:
         """(M,) int64 vertex index of each (M, 3) point, -1 outside the grid."""
-        keys = np.floor((world - self.origin) / self.voxel).astype(np.int64)
-        inside = ((keys >= 0) & (keys < np.asarray(self.shape))).all(axis=1)
-        flat = np.ravel_multi_index(np.where(inside[:, None], keys, 0).T, self.shape)
-        return np.where(inside, self.table[flat], -1)
+        rel = (world - self.origin) * (1.0 / self.voxel)
+        keys = rel.astype(np.int64)                      # truncation: exact floor where rel >= 0
+        inside = (rel >= 0).all(axis=1) & (keys < self._shape).all(axis=1)
+        flat = keys @ self._strides
+        return np.where(inside, self.table[np.where(inside, flat, 0)], -1)
 
 
 class IcpTarget:

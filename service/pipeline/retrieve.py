@@ -42,12 +42,12 @@ class RetrieveConfig:
     shortlist: int = 300
     candidates: int = 24
     separation: tuple[float, float] = (0.3, 20.0)
-    refine: int = 3
+    refine: int = 2
     photometric: float = 0.5   # weight of (1 - luminance correlation) / 2 beside the fit cost
     verify_points: int = 300
     verify_schedule: tuple[float, ...] = VERIFY_SCHEDULE
     slide_steps: tuple[float, ...] = (0.04, 0.08, 0.12, 0.18, 0.25)  # metres, see slide_search
-    slide_ratio: float = 0.1
+    slide_ratio: float = 0.25
     narrow_keep: int = 10
     narrow_schedule: tuple[float, ...] = NARROW_SCHEDULE
     icp: IcpConfig = field(default_factory=lambda: REFINE_ICP)
