@@ -85,12 +85,12 @@ class RoutingTimer:
             del heads.confidence, heads.offset  # back to the class methods
 
 
-def _runtime(bundle, models_dir: str):
+def _runtime(bundle, models_dir: str, method: str = "views"):
     from service.runtime import Runtime
     from service.settings import Settings
     from service.store.memory import MemoryStore
 
-    settings = Settings(store="memory", sample_scene=False, models_dir=models_dir, workers=1)
+    settings = Settings(store="memory", sample_scene=False, models_dir=models_dir, workers=1, localize_method=method)
     return Runtime(settings, MemoryStore(), {bundle.name: bundle})
 
 
@@ -111,8 +111,7 @@ def run(args: argparse.Namespace) -> int:
           f"{len(bench.frames)} query frames {bench.frames[0].color.shape[1]}x{bench.frames[0].color.shape[0]}; "
           f"model {bundle.name} ({n_threads} onnxruntime threads, level-0 classifier in "
           f"{'ONNX (in_image.onnx)' if bundle._in_image is not None else 'numpy (no in_image.onnx)'})")
-    runtime = _runtime(bundle, args.models_dir)
-    runtime.localize_config.method = args.method
+    runtime = _runtime(bundle, args.models_dir, args.method)
     if args.route_chunk:
         from service.pipeline.routing import RoutingConfig
 
