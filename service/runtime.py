@@ -23,7 +23,7 @@ from service.api.errors import NotReady, Saturated, SceneNotFound, UnknownModel
 from service.api.metrics import Metrics
 from service.pipeline.decode import decode_frame
 from service.pipeline.encoders import DEFAULT_MODEL, ModelBundle, available_models
-from service.pipeline.localize import LocalizeConfig, localize
+from service.pipeline.localize import LocalizeConfig, localize, reads_embeddings
 from service.scene.load import load_scene_mesh
 from service.scene.registration import PreparedScene, prepare_scene
 from service.scene.views import ViewIndexConfig
@@ -51,7 +51,7 @@ class Runtime:
                  metrics: Metrics | None = None) -> None:
         self.settings, self.store, self.bundles = settings, store, bundles
         self.metrics = metrics or Metrics()
-        keep = settings.localize_method != "views"   # only the network methods read the vertex embeddings
+        keep = reads_embeddings(settings.localize_method)
         self.cache: SceneCache[PreparedScene] = SceneCache(
             store, functools.partial(PreparedScene.from_record, keep_embeddings=keep), settings.cache_scenes,
             skip=() if keep else ("embeddings",))

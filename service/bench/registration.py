@@ -118,10 +118,11 @@ def hold_once(model_path: str, threads: int, record_path: str) -> dict:
     with np.load(record_path) as z:
         meta = json.loads(str(z["meta"]))
         arrays = {k: z[k] for k in z.files if k != "meta"}
+    from service.pipeline.localize import reads_embeddings
     from service.settings import Settings
 
     # as a serving worker with the default settings holds it
-    keep = Settings().localize_method != "views"
+    keep = reads_embeddings(Settings().localize_method)
     prepared = PreparedScene.from_record(SceneRecord.from_parts(meta, arrays), keep_embeddings=keep)
     ms = (time.perf_counter() - t) * 1000.0
     del arrays

@@ -19,10 +19,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 from PIL import Image
-from scipy.spatial import cKDTree
 
-from service.geometry import Intrinsics, look_along
+from service.geometry import Intrinsics
 from service.render import MeshRenderer
+from service.scene.views import virtual_poses
 from service.pipeline.icp import COARSE_ICP, IcpTarget, icp_source_points, refine_icp
 from service.progress import Progress
 
@@ -69,63 +69,6 @@ def thumbnails(color: np.ndarray | None, depth: np.ndarray, width: int, height: 
     return ((c - mean) / std).astype(np.float32), d
 
 
-def _basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    u = np.asarray(up, np.float64)
-    u = u / np.linalg.norm(u)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(u, helper)
-    e1 /= np.linalg.norm(e1)
-    return e1, np.cross(u, e1), u
-
-
-def virtual_poses(vertices: np.ndarray, up: np.ndarray, cfg: RetrievalConfig, renderer) -> np.ndarray:
-    """(P, 4, 4) world_from_camera of the database views.
-
-    Positions: uniform in the horizontal extent of the mesh plus a margin, height above the
-    floor (1st percentile along up) in cfg.height_range, at least min_clearance from every
-    vertex. A closed room (most positions inside its extent see the mesh in all 8 horizontal
-    directions) keeps only enclosed positions; an open scan, seen from outside like 7-Scenes,
-    keeps those that see it in at least 3 directions."""
-    rng = np.random.default_rng(cfg.seed)
-    e1, e2, u = _basis(up)
-    v = np.asarray(vertices, np.float64)
-    h = v @ u
-    floor, ceiling = np.percentile(h, 1), np.percentile(h, 99)
-    a, b = v @ e1, v @ e2
-    inner_lo = np.array([np.percentile(a, 2), np.percentile(b, 2)])
-    inner_hi = np.array([np.percentile(a, 98), np.percentile(b, 98)])
-    tree = cKDTree(v)
-    dirs = np.stack([np.cos(t) * e1 + np.sin(t) * e2 for t in np.linspace(0, 2 * np.pi, 8, endpoint=False)])
-    probe = rng.uniform(inner_lo, inner_hi, (200, 2))
-    probe = probe[:, :1] * e1 + probe[:, 1:] * e2 + (floor + np.mean(cfg.height_range)) * u
-    closed = renderer.ray_hits(probe, dirs).all(axis=1).mean() >= 0.5
-    need_hits = 8 if closed else 3
-    lo, hi = (inner_lo, inner_hi) if closed else (inner_lo - cfg.margin, inner_hi + cfg.margin)
-    eyes: list[np.ndarray] = []
-    for _ in range(50):
-        n = 4 * cfg.positions
-        ab = rng.uniform(lo, hi, (n, 2))
-        hh = floor + rng.uniform(*cfg.height_range, n)
-        hh = np.minimum(hh, ceiling - 0.2)
-        cand = ab[:, :1] * e1 + ab[:, 1:] * e2 + hh[:, None] * u
-        dist, _ = tree.query(cand, k=1)
-        cand = cand[dist >= cfg.min_clearance]
-        if len(cand):
-            hits = renderer.ray_hits(cand, dirs)
-            cand = cand[hits.sum(axis=1) >= need_hits]
-        eyes.extend(cand)
-        if len(eyes) >= cfg.positions:
-            break
-    eyes_arr = np.asarray(eyes[: cfg.positions]).reshape(-1, 3)
-    yaw = np.linspace(0, 2 * np.pi, cfg.yaws, endpoint=False)
-    pitch = np.radians(np.asarray(cfg.pitches_deg, np.float64))
-    horiz = np.cos(yaw)[:, None] * e1 + np.sin(yaw)[:, None] * e2                      # (Y, 3)
-    fwd = np.cos(pitch)[None, :, None] * horiz[:, None] + np.sin(pitch)[None, :, None] * u  # (Y, P, 3)
-    n_dir = len(yaw) * len(pitch)
-    # eye-major, then yaw, then pitch: the order of the nested loops this replaced
-    return look_along(np.repeat(eyes_arr, n_dir, axis=0), np.tile(fwd.reshape(-1, 3), (len(eyes_arr), 1)), u)
-
-
 def _mesh_key(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray, intr: Intrinsics, cfg: RetrievalConfig) -> str:
     h = hashlib.sha1()
     h.update(np.ascontiguousarray(vertices, np.float32).tobytes())
@@ -164,7 +107,8 @@ class RetrievalBaseline:
             return
         t0 = time.perf_counter()
         renderer = MeshRenderer(vertices, faces, colors)
-        poses = virtual_poses(vertices, up, cfg, renderer)
+        poses = virtual_poses(vertices, up, renderer, cfg.positions, cfg.yaws, cfg.pitches_deg, cfg.height_range,
+                              cfg.margin, cfg.min_clearance, cfg.seed)
         rw, rh = cfg.thumb_width * cfg.render_scale, cfg.thumb_height * cfg.render_scale
         rintr = intr.scaled(rw, rh)
         keep, cthumbs, dthumbs = [], [], []

@@ -31,6 +31,11 @@ from service.pipeline.routing import RoutingConfig, route
 from service.scene.registration import PreparedScene
 
 
+def reads_embeddings(method: str) -> bool:
+    """Whether `method` uses the vertex embeddings of a scene with a view index."""
+    return method != "views"
+
+
 @dataclass
 class LocalizeConfig:
     """confidence_threshold: below it a pose is 'limited'; min_valid_depth: fraction of pixels

@@ -8,7 +8,7 @@
    for pixels that only one of them sees, and the normalised colour error. A first pass on
    8 x 6 thumbnails over the whole index, the full 32 x 24 comparison on a shortlist.
 3. The nearest views, thinned so that no two are almost the same pose, are verified by a few
-   coarse ICP iterations run for all of them at once (one k-d tree query per iteration); the
+   coarse ICP iterations run for all of them at once (one nearest-vertex query per iteration); the
    best ones get the full ICP, and the pose that fits the static mesh best is the answer.
 """
 from __future__ import annotations

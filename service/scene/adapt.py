@@ -66,12 +66,11 @@ def image_descriptor(image: ImageEmbedding) -> np.ndarray:
 
 
 def _view_poses(vertices: np.ndarray, up: np.ndarray, cfg: ViewConfig, renderer) -> np.ndarray:
-    from service.eval.retrieval import RetrievalConfig, virtual_poses
+    from service.scene.views import virtual_poses
 
     positions = max(1, cfg.views // (cfg.yaws * len(cfg.pitches_deg)))
-    rc = RetrievalConfig(positions=positions, yaws=cfg.yaws, pitches_deg=cfg.pitches_deg,
-                         height_range=cfg.height_range, seed=cfg.seed)
-    return virtual_poses(vertices, up, rc, renderer)
+    return virtual_poses(vertices, up, renderer, positions, cfg.yaws, cfg.pitches_deg, cfg.height_range,
+                         seed=cfg.seed)
 
 
 def adapt_scene(bundle: ModelBundle, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray,

@@ -114,9 +114,10 @@ class PreparedScene:
     @classmethod
     def from_record(cls, record: SceneRecord, keep_embeddings: bool = True) -> "PreparedScene":
         """keep_embeddings=False drops the vertex embeddings (768 float16 per vertex, most of a
-        record) from this worker's copy: only the 'paper' and 'hybrid' methods read them."""
+        record) from this worker's copy: only the 'paper' and 'hybrid' methods read them, and a
+        scene without a view index, which falls back to 'paper', keeps them."""
         t0 = time.perf_counter()
-        if not keep_embeddings and record.embeddings.size:
+        if not keep_embeddings and record.embeddings.size and len(record.view_poses):
             record = dataclasses.replace(record, embeddings=np.zeros((len(record.vertices), 0), np.float16))
         static = np.asarray(record.static, dtype=bool)
         target = IcpTarget.from_arrays(record.vertices[static], record.normals[static], grid_voxel=GRID_VOXEL,

@@ -17,7 +17,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from service.geometry import Intrinsics, pixel_rays
+from scipy.spatial import cKDTree
+
+from service.geometry import Intrinsics, look_along, pixel_rays
 from service.render import MeshRenderer
 
 THUMB_WIDTH, THUMB_HEIGHT = 32, 24
@@ -127,16 +129,74 @@ def render_views(renderer: MeshRenderer, poses: np.ndarray, batch: int = 256) ->
     return np.concatenate(depths), np.concatenate(colors)
 
 
+def _basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    u = np.asarray(up, np.float64)
+    u = u / np.linalg.norm(u)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(u, helper)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(u, e1), u
+
+
+def virtual_poses(vertices: np.ndarray, up: np.ndarray, renderer: MeshRenderer, positions: int, yaws: int,
+                  pitches_deg: tuple[float, ...], height_range: tuple[float, float], margin: float = 1.0,
+                  min_clearance: float = 0.3, seed: int = 0) -> np.ndarray:
+    """(P, 4, 4) world_from_camera of virtual views of a mesh: `positions` camera centres x
+    `yaws` headings x the pitches (degrees), eye-major. Shared by the view index and the
+    render-and-retrieve baseline.
+
+    Positions: uniform in the horizontal extent of the mesh plus a margin, height above the
+    floor (1st percentile along up) in height_range, at least min_clearance from every
+    vertex. A closed room (most positions inside its extent see the mesh in all 8 horizontal
+    directions) keeps only enclosed positions; an open scan, seen from outside like 7-Scenes,
+    keeps those that see it in at least 3 directions."""
+    rng = np.random.default_rng(seed)
+    e1, e2, u = _basis(up)
+    v = np.asarray(vertices, np.float64)
+    h = v @ u
+    floor, ceiling = np.percentile(h, 1), np.percentile(h, 99)
+    a, b = v @ e1, v @ e2
+    inner_lo = np.array([np.percentile(a, 2), np.percentile(b, 2)])
+    inner_hi = np.array([np.percentile(a, 98), np.percentile(b, 98)])
+    tree = cKDTree(v)
+    dirs = np.stack([np.cos(t) * e1 + np.sin(t) * e2 for t in np.linspace(0, 2 * np.pi, 8, endpoint=False)])
+    probe = rng.uniform(inner_lo, inner_hi, (200, 2))
+    probe = probe[:, :1] * e1 + probe[:, 1:] * e2 + (floor + np.mean(height_range)) * u
+    closed = renderer.ray_hits(probe, dirs).all(axis=1).mean() >= 0.5
+    need_hits = 8 if closed else 3
+    lo, hi = (inner_lo, inner_hi) if closed else (inner_lo - margin, inner_hi + margin)
+    eyes: list[np.ndarray] = []
+    for _ in range(50):
+        n = 4 * positions
+        ab = rng.uniform(lo, hi, (n, 2))
+        hh = floor + rng.uniform(*height_range, n)
+        hh = np.minimum(hh, ceiling - 0.2)
+        cand = ab[:, :1] * e1 + ab[:, 1:] * e2 + hh[:, None] * u
+        dist, _ = tree.query(cand, k=1)
+        cand = cand[dist >= min_clearance]
+        if len(cand):
+            hits = renderer.ray_hits(cand, dirs)
+            cand = cand[hits.sum(axis=1) >= need_hits]
+        eyes.extend(cand)
+        if len(eyes) >= positions:
+            break
+    eyes_arr = np.asarray(eyes[: positions]).reshape(-1, 3)
+    yaw = np.linspace(0, 2 * np.pi, yaws, endpoint=False)
+    pitch = np.radians(np.asarray(pitches_deg, np.float64))
+    horiz = np.cos(yaw)[:, None] * e1 + np.sin(yaw)[:, None] * e2                      # (Y, 3)
+    fwd = np.cos(pitch)[None, :, None] * horiz[:, None] + np.sin(pitch)[None, :, None] * u  # (Y, P, 3)
+    n_dir = len(yaw) * len(pitch)
+    # eye-major, then yaw, then pitch: the order of the nested loops this replaced
+    return look_along(np.repeat(eyes_arr, n_dir, axis=0), np.tile(fwd.reshape(-1, 3), (len(eyes_arr), 1)), u)
+
+
 def build_view_index(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None, up: np.ndarray,
                      config: ViewIndexConfig | None = None, renderer: MeshRenderer | None = None) -> ViewIndex:
     """Render the view index of a mesh (world frame, metres; up (3,) against gravity)."""
-    from service.eval.retrieval import RetrievalConfig, virtual_poses
-
     cfg = config or ViewIndexConfig()
     renderer = renderer or MeshRenderer(vertices, faces, colors)
-    rc = RetrievalConfig(positions=cfg.positions, yaws=cfg.yaws, pitches_deg=cfg.pitches_deg,
-                         height_range=cfg.height_range, min_clearance=cfg.min_clearance, seed=cfg.seed)
-    poses = virtual_poses(vertices, up, rc, renderer)
+    poses = virtual_poses(vertices, up, renderer, cfg.positions, cfg.yaws, cfg.pitches_deg, cfg.height_range,
+                          min_clearance=cfg.min_clearance, seed=cfg.seed)
     if len(poses) == 0:
         return ViewIndex.empty()
     depth, color = render_views(renderer, poses, cfg.batch_views)

@@ -154,7 +154,8 @@ class SceneStore(abc.ABC):
         """The whole record of `version` (default: the current one). When that version was
         replaced meanwhile, the current one is returned instead; None when the scene is gone.
         skip: per-vertex arrays of free width (the embeddings) the caller does not need; a store
-        may return them empty ((N, 0)) instead of reading them."""
+        may return them empty ((N, 0)) instead of reading them, for records with a view index
+        (one without is localised by the network, which needs them)."""
 
     @abc.abstractmethod
     def list(self) -> list[dict[str, Any]]:

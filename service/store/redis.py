@@ -162,10 +162,12 @@ class RedisStore(SceneStore):
                 return None
             meta = json.loads(raw)
             arrays: dict[str, np.ndarray] = {}
+            # a record without a view index is localised by the network, which needs everything
+            has_views = meta["manifest"].get("view_poses", {}).get("shape", [0])[0] > 0
             for name, spec in meta["manifest"].items():
                 if name not in ARRAY_SPECS:
                     continue
-                if name in skip and name in PER_VERTEX and ARRAY_SPECS[name][1] is None:
+                if name in skip and name in PER_VERTEX and ARRAY_SPECS[name][1] is None and has_views:
                     arrays[name] = np.zeros((spec["shape"][0], 0), dtype=spec["dtype"])
                     continue
                 arr = self._read_array(f"{base}a:{name}:", spec)

@@ -74,8 +74,9 @@ def test_scene_without_view_index_uses_the_paper_method(bundles, room, frame):
     record = prepare_scene(room.vertices, room.faces, room.colors, room.semantic, room.movable,
                            np.array([0.0, 0.0, 1.0]), bundle, scene_id="room", views=None)
     record.version = 1
-    scene = PreparedScene.from_record(record)
+    scene = PreparedScene.from_record(record, keep_embeddings=False)   # as a views worker holds it
     assert scene.views is None and len(record.view_poses) == 0
+    assert scene.record.embeddings.shape == record.embeddings.shape
     f = decode_frame(frame.color_png, frame.depth_png, frame.intrinsics.fx, frame.intrinsics.fy,
                      frame.intrinsics.cx, frame.intrinsics.cy)
     out = localize(bundle, scene, f.color, f.depth, f.intrinsics)
