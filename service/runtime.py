@@ -11,6 +11,8 @@ import contextvars
 import functools
 import json
 import logging
+import os
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -46,6 +48,19 @@ def load_bundles(models_dir: Path, threads: int) -> dict[str, ModelBundle]:
     return bundles
 
 
+def lower_priority(nice: int) -> None:
+    """Add `nice` to the calling thread's niceness (Linux schedules threads one by one; threads
+    it starts inherit it). Registration runs in such a thread: under load, a re-registration
+    then delays localisations less. Where the OS refuses, the thread keeps its priority."""
+    if nice <= 0 or not hasattr(os, "setpriority"):
+        return
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+    except OSError as exc:
+        log.warning("registration priority unchanged", extra={"error": str(exc)})
+
+
 class Runtime:
     def __init__(self, settings: Settings, store: SceneStore, bundles: dict[str, ModelBundle],
                  metrics: Metrics | None = None) -> None:
@@ -56,7 +71,8 @@ class Runtime:
             store, functools.partial(PreparedScene.from_record, keep_embeddings=keep), settings.cache_scenes,
             skip=() if keep else ("embeddings",))
         self.localize_pool = ThreadPoolExecutor(settings.localize_threads, thread_name_prefix="localize")
-        self.register_pool = ThreadPoolExecutor(1, thread_name_prefix="register")
+        self.register_pool = ThreadPoolExecutor(1, thread_name_prefix="register", initializer=lower_priority,
+                                                initargs=(settings.register_nice,))
         self.localize_queue = Admission(settings.queue_size, "localisations", settings.retry_after_s)
         self.register_queue = Admission(2, "registrations", settings.retry_after_s)
         self.localize_config = LocalizeConfig(confidence_threshold=settings.confidence_threshold,

@@ -51,6 +51,8 @@ class Settings(BaseSettings):
     confidence_threshold: float = Field(0.5, ge=0.0, le=1.0, description="below it a pose is 'limited'")
     min_valid_depth_fraction: float = Field(0.05, ge=0.0, le=1.0)
     cache_scenes: int = Field(8, ge=1, description="prepared scenes each worker keeps (LRU)")
+    register_nice: int = Field(10, ge=0, le=19, description="niceness added to the registration thread, so that "
+                               "a registration (seconds of CPU) yields the cores to localisations")
     localize_method: Literal["views", "paper", "hybrid"] = Field(
         "views", description="views: view retrieval + ICP; paper: GATs-Loc routing; hybrid: both")
     view_positions: int = Field(160, ge=0, le=2000, description="camera positions of a scene's view index "

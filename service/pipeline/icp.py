@@ -16,6 +16,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import zlib
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -98,26 +100,78 @@ class NearestGrid:
     def __init__(self, points: np.ndarray, voxel: float = 0.03, margin: float = 0.6) -> None:
         from scipy import ndimage
 
-        self.voxel = float(voxel)
-        self.origin = points.min(axis=0) - margin
-        self.shape = tuple(int(x) for x in np.ceil((points.max(axis=0) + margin - self.origin) / voxel) + 1)
-        keys = np.floor((points - self.origin) / voxel).astype(np.int64)
-        flat = np.ravel_multi_index(keys.T, self.shape)
-        centre_dist = np.einsum("nd,nd->n", *(2 * [points - (self.origin + (keys + 0.5) * voxel)]))
+        origin, shape = self._frame(points, voxel, margin)
+        keys = np.floor((points - origin) / voxel).astype(np.int64)
+        flat = np.ravel_multi_index(keys.T, shape)
+        centre_dist = np.einsum("nd,nd->n", *(2 * [points - (origin + (keys + 0.5) * voxel)]))
         order = np.lexsort((centre_dist, flat))
         cells, first = np.unique(flat[order], return_index=True)
-        occupied = np.ones(self.shape, dtype=bool)
+        occupied = np.ones(shape, dtype=bool)
         occupied.flat[cells] = False           # distance_transform_edt measures to the zeros
-        rep = np.full(int(np.prod(self.shape)), -1, dtype=np.int32)
+        rep = np.full(int(np.prod(shape)), -1, dtype=np.int32)
         rep[cells] = order[first]
         nearest = ndimage.distance_transform_edt(occupied, return_distances=False, return_indices=True)
-        self.table = rep[np.ravel_multi_index(tuple(nearest), self.shape)].reshape(-1)
+        self._set(voxel, margin, origin, shape, rep[np.ravel_multi_index(tuple(nearest), shape)].reshape(-1),
+                  len(points))
+
+    def _set(self, voxel: float, margin: float, origin: np.ndarray, shape: tuple[int, ...], table: np.ndarray,
+             n_points: int) -> None:
+        self.voxel, self.margin, self.origin, self.shape = float(voxel), float(margin), origin, shape
+        self.table, self.n_points = table, int(n_points)
         self._shape = np.asarray(self.shape, np.int64)
         self._strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1], np.int64)
+
+    @staticmethod
+    def _frame(points: np.ndarray, voxel: float, margin: float) -> tuple[np.ndarray, tuple[int, ...]]:
+        origin = points.min(axis=0) - margin
+        shape = tuple(int(x) for x in np.ceil((points.max(axis=0) + margin - origin) / voxel) + 1)
+        return origin, shape
+
+    def pack(self) -> tuple[np.ndarray, dict]:
+        """(blob, meta) for the store: the table zlib-compressed (level 1: the 26 MB table of a
+        60k-vertex room packs into 1.5 MB in 80 ms and unpacks in 50 ms, against 0.56 s for the
+        distance transform) and what `unpack` checks it against."""
+        blob = np.frombuffer(zlib.compress(self.table.astype("<i4", copy=False).tobytes(), 1), np.uint8)
+        return blob, {"voxel": self.voxel, "margin": self.margin, "shape": list(self.shape), "points": self.n_points,
+                      "origin": [float(x) for x in self.origin], "format": "zlib-int32-le"}
+
+    @classmethod
+    def unpack(cls, blob: np.ndarray, meta: dict | None, points: np.ndarray,
+               voxel: float | None = None) -> "NearestGrid | None":
+        """The grid `pack` wrote for these `points` (N, 3) float64 (and, when given, this voxel
+        size), or None when the blob does not belong to them (another point set, another layout,
+        a damaged record): the caller then builds it again, so a bad blob costs time, never a
+        wrong match."""
+        try:
+            if not meta or meta.get("format") != "zlib-int32-le" or int(meta["points"]) != len(points) \
+                    or len(points) == 0:
+                return None
+            if voxel is not None and abs(float(meta["voxel"]) - voxel) > 1e-12:
+                return None
+            voxel, margin = float(meta["voxel"]), float(meta["margin"])
+            origin, shape = cls._frame(points, voxel, margin)
+            if tuple(int(x) for x in meta["shape"]) != shape or not np.allclose(origin, meta["origin"], rtol=0, atol=1e-9):
+                return None
+            raw = zlib.decompress(np.ascontiguousarray(blob, np.uint8).tobytes())
+            table = np.frombuffer(raw, "<i4").astype(np.int32, copy=False)
+            if table.size != int(np.prod(shape)) or table.min() < 0 or table.max() >= len(points):
+                return None
+        except (KeyError, TypeError, ValueError, zlib.error):
+            return None
+        grid = cls.__new__(cls)
+        grid._set(voxel, margin, origin, shape, table, len(points))
+        return grid
 
     @property
     def nbytes(self) -> int:
         return int(self.table.nbytes)
+
+    @classmethod
+    def for_points(cls, points: np.ndarray, voxel: float | None) -> "NearestGrid | None":
+        """The grid of `points` (N, 3) float64 at `voxel` (coarsened by `voxel_for`); None when
+        there is none to build (no voxel asked for, no points, a room too large)."""
+        v = cls.voxel_for(points, voxel) if voxel else None
+        return cls(points, v) if v else None
 
     @staticmethod
     def voxel_for(points: np.ndarray, voxel: float, margin: float = 0.6, max_cells: int = 12_000_000,
@@ -144,7 +198,7 @@ class IcpTarget:
     once per scene."""
 
     def __init__(self, points: np.ndarray, normals: np.ndarray, grid_voxel: float | None = None,
-                 colors: np.ndarray | None = None) -> None:
+                 colors: np.ndarray | None = None, grid: NearestGrid | None = None) -> None:
         self.points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         # (N,) float32 luminance of each vertex, for the photometric check of candidate poses
         self.luminance = None if colors is None else luminance(np.asarray(colors, np.float32))
@@ -152,16 +206,16 @@ class IcpTarget:
         length = np.linalg.norm(nrm, axis=1, keepdims=True)
         self.normals = np.where(length > 1e-12, nrm / np.maximum(length, 1e-12), 0.0)
         self.tree = cKDTree(self.points) if len(self.points) else None
-        voxel = NearestGrid.voxel_for(self.points, grid_voxel) if grid_voxel else None
-        self.grid = NearestGrid(self.points, voxel) if voxel else None
+        self.grid = grid if grid is not None else NearestGrid.for_points(self.points, grid_voxel)
 
     @classmethod
     def from_arrays(cls, points: np.ndarray, normals: np.ndarray, grid_voxel: float | None = None,
-                    colors: np.ndarray | None = None) -> "IcpTarget":
+                    colors: np.ndarray | None = None, grid: NearestGrid | None = None) -> "IcpTarget":
         """points, normals: (N, 3) world frame (normals need not be unit length); grid_voxel:
-        metres, build a NearestGrid of that voxel size for fast matching; colors: (N, 3)
-        vertex colours 0-255."""
-        return cls(points, normals, grid_voxel, colors)
+        metres, build a NearestGrid of that voxel size for fast matching, unless `grid` (built
+        for these points, e.g. unpacked from the store) is given; colors: (N, 3) vertex
+        colours 0-255."""
+        return cls(points, normals, grid_voxel, colors, grid)
 
     def nearest(self, world: np.ndarray, radius: float, exact: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Nearest target vertex of each (M, 3) point within radius: (M,) index and (M,)

@@ -27,6 +27,7 @@ from service.scene.views import (COARSE_FACTOR, COLOR_SCALE, THUMB_HEIGHT, THUMB
 # candidate, then a narrower one for the better half.
 VERIFY_SCHEDULE = (0.5, 0.35, 0.25)
 NARROW_SCHEDULE = (0.18, 0.12, 0.08, 0.06)
+COARSE_PIXELS = (THUMB_HEIGHT // COARSE_FACTOR) * (THUMB_WIDTH // COARSE_FACTOR)
 REFINE_ICP = IcpConfig(max_distances=(0.08, 0.06, 0.05, 0.04, 0.03, 0.03, 0.02, 0.02, 0.02), max_points=1200)
 
 
@@ -105,7 +106,13 @@ class PreparedViews:
 
     @classmethod
     def from_index(cls, index: ViewIndex) -> "PreparedViews":
-        cd, cc = _coarse(index.depth.astype(np.float32), index.color.astype(np.float32) / COLOR_SCALE)
+        # in blocks of views, converted as they go: converting all 7,680 views at once to
+        # float32 (70 MB of fresh memory) took longer than the whole comparison set-up
+        parts = [_coarse(index.depth[s:s + 512].astype(np.float32),
+                         index.color[s:s + 512].astype(np.float32) * (1.0 / COLOR_SCALE))
+                 for s in range(0, len(index.depth), 512)]
+        cd = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, COARSE_PIXELS), np.float32)
+        cc = np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, COARSE_PIXELS, 3), np.float32)
         poses = index.world_from_camera.astype(np.float64)
         return cls(index, poses, index.depth, index.color, CoarseTerms.of(cd, cc), poses[:, :3, 3].copy(),
                    poses[:, :3, 2].copy())

@@ -16,7 +16,7 @@ import numpy as np
 
 from scenes.dataset import SceneMesh
 from service.pipeline.encoders import ModelBundle
-from service.pipeline.icp import IcpTarget
+from service.pipeline.icp import IcpTarget, NearestGrid
 from service.pipeline.retrieve import PreparedViews
 from service.scene.features import neighbour_lists, normalisation, vertex_features, vertex_normals
 from service.scene.views import ViewIndex, ViewIndexConfig, build_view_index, concatenate, keyframe_index
@@ -66,14 +66,21 @@ def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarr
     if keyframes:
         index = concatenate(index, keyframe_index(keyframes))
     lap("views")
+    # the distance transform behind the ICP grid is most of what a worker spends on a scene it
+    # has not cached (0.56 s of 1 s at 60k vertices): done once here, stored packed (1.5 MB)
+    grid = NearestGrid.for_points(np.asarray(vertices[static], np.float64), GRID_VOXEL)
+    grid_blob, grid_meta = grid.pack() if grid is not None else (np.zeros(0, np.uint8), None)
+    lap("icp_grid")
+    extra = {"model_version": str(bundle.meta.get("version", "")), "neighbours": int(bundle.neighbours)}
+    if grid_meta is not None:
+        extra["icp_grid"] = grid_meta
     record = SceneRecord(
         scene_id=scene_id, model=model_name or bundle.name, vertices=vertices, faces=faces,
         normals=normals.astype(np.float32), colors=np.ascontiguousarray(colors, dtype=np.uint8),
         static=static, embeddings=embeddings, center=np.asarray(center, np.float64), scale=float(scale),
         up=np.asarray(up, np.float64),
         registered_at=datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ"),
-        extra={"model_version": str(bundle.meta.get("version", "")), "neighbours": int(bundle.neighbours)},
-        **index.arrays(),
+        extra=extra, icp_grid=grid_blob, **index.arrays(),
     )
     record.check()
     return record
@@ -120,8 +127,12 @@ class PreparedScene:
         if not keep_embeddings and record.embeddings.size and len(record.view_poses):
             record = dataclasses.replace(record, embeddings=np.zeros((len(record.vertices), 0), np.float16))
         static = np.asarray(record.static, dtype=bool)
-        target = IcpTarget.from_arrays(record.vertices[static], record.normals[static], grid_voxel=GRID_VOXEL,
-                                       colors=record.colors[static])
+        points = np.asarray(record.vertices[static], np.float64)
+        grid, voxel = None, NearestGrid.voxel_for(points, GRID_VOXEL)
+        if record.icp_grid.size and voxel:  # the stored table, when it is the one this code would build
+            grid = NearestGrid.unpack(record.icp_grid, record.extra.get("icp_grid"), points, voxel)
+        target = IcpTarget.from_arrays(points, record.normals[static], grid_voxel=GRID_VOXEL,
+                                       colors=record.colors[static], grid=grid)
         views = None
         if len(record.view_poses):
             views = PreparedViews.from_index(ViewIndex(record.view_poses, record.view_depth, record.view_color))

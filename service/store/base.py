@@ -28,6 +28,9 @@ ARRAY_SPECS: dict[str, tuple[str, tuple[int, ...] | None]] = {
     "view_poses": ("float32", (4, 4)),
     "view_depth": ("float16", None),
     "view_color": ("int8", None),
+    # the ICP target's nearest-vertex table, packed (service.pipeline.icp.NearestGrid.pack; its
+    # layout is in extra["icp_grid"]); empty when none: workers then build it themselves
+    "icp_grid": ("uint8", ()),
 }
 PER_VERTEX = ("vertices", "normals", "colors", "static", "embeddings")
 PER_VIEW = ("view_poses", "view_depth", "view_color")
@@ -62,7 +65,9 @@ class SceneRecord:
     center (3,) float64 and scale (metres per unit) of the [-1, 1] normalisation;
     up (3,) float64 unit, against gravity, world frame;
     view_poses (V, 4, 4), view_depth (V, P), view_color (V, P, 3): the view index
-    (`service.scene.views.ViewIndex`), V = 0 when the scene has none.
+    (`service.scene.views.ViewIndex`), V = 0 when the scene has none;
+    icp_grid: (B,) uint8, the packed nearest-vertex table of the static vertices (empty when
+    none; a record stored before it existed reads back without it).
     version is 0 until the store assigns one.
     """
 
@@ -83,6 +88,7 @@ class SceneRecord:
     view_poses: np.ndarray = field(default_factory=lambda: no_views()["view_poses"])
     view_depth: np.ndarray = field(default_factory=lambda: no_views()["view_depth"])
     view_color: np.ndarray = field(default_factory=lambda: no_views()["view_color"])
+    icp_grid: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint8))
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {name: getattr(self, name) for name in ARRAY_SPECS}

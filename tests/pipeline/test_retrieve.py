@@ -198,3 +198,56 @@ def test_sample_scene_frames_localise():
             np.linalg.norm(out.world_from_camera[:3, 3] - fr.world_from_camera[:3, 3]) < 0.05 and \
             rotation_error_deg(out.world_from_camera[:3, :3], fr.world_from_camera[:3, :3]) < 5
     assert n >= 10 and good >= n - 2, f"{good} of {n} frames within 5 cm, 5 degrees"
+
+
+def test_nearest_grid_pack_unpack_is_the_same_table():
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(0, 2, (4000, 3))
+    grid = NearestGrid(pts, voxel=0.04)
+    blob, meta = grid.pack()
+    assert blob.dtype == np.uint8 and blob.nbytes < grid.table.nbytes / 4   # it compresses
+    back = NearestGrid.unpack(blob, meta, pts, voxel=0.04)
+    assert back is not None and back.shape == grid.shape
+    np.testing.assert_array_equal(back.table, grid.table)
+    q = rng.uniform(-0.5, 2.5, (3000, 3))
+    np.testing.assert_array_equal(back.lookup(q), grid.lookup(q))
+
+
+def test_nearest_grid_unpack_refuses_what_is_not_its_own():
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(0, 2, (3000, 3))
+    blob, meta = NearestGrid(pts, voxel=0.04).pack()
+    moved = pts + np.array([0.05, 0.0, 0.0])
+    assert NearestGrid.unpack(blob, meta, moved) is None                      # another point set
+    assert NearestGrid.unpack(blob, meta, pts[:-1]) is None                   # another count
+    assert NearestGrid.unpack(blob, meta, pts, voxel=0.03) is None            # another voxel size
+    assert NearestGrid.unpack(blob[:-10], meta, pts) is None                  # truncated blob
+    assert NearestGrid.unpack(np.zeros(50, np.uint8), meta, pts) is None      # not zlib at all
+    assert NearestGrid.unpack(blob, {**meta, "format": "other"}, pts) is None
+    assert NearestGrid.unpack(blob, None, pts) is None
+    other = rng.uniform(0, 2, (6000, 3))                                      # indices past the end
+    big_blob, big_meta = NearestGrid(other, voxel=0.04).pack()
+    forged = {**big_meta, "points": 3000}
+    assert NearestGrid.unpack(big_blob, forged, pts) is None
+
+
+@pytest.mark.parametrize("factor,height,width", [(4, 6, 8), (1, 24, 32), (2, 3, 5)])
+def test_box_down_is_the_block_mean_of_valid_pixels(factor, height, width):
+    from service.scene.views import box_down
+
+    rng = np.random.default_rng(factor)
+    b, hh, ww = 7, height * factor, width * factor
+    depth = rng.uniform(0.5, 4.0, (b, hh, ww)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.4] = 0.0
+    color = rng.uniform(-3, 3, (b, hh, ww, 3)).astype(np.float32)
+    got_d, got_c = box_down(depth, color, factor, height, width)
+    for i in range(b):
+        for r in range(height):
+            for c in range(width):
+                blk = depth[i, r * factor:(r + 1) * factor, c * factor:(c + 1) * factor]
+                cb = color[i, r * factor:(r + 1) * factor, c * factor:(c + 1) * factor]
+                ok = blk > 0
+                want = blk[ok].mean() if ok.sum() >= 0.5 * factor * factor else 0.0
+                assert got_d[i, r * width + c] == pytest.approx(want, rel=1e-5, abs=1e-6)
+                want_c = cb[ok].mean(axis=0) if ok.any() else np.zeros(3)
+                np.testing.assert_allclose(got_c[i, r * width + c], want_c, rtol=1e-5, atol=1e-5)

@@ -151,3 +151,25 @@ def test_queue_place_held_until_work_ends_even_if_client_leaves():
     finally:
         finish.set()
         runtime.close()
+
+
+def test_registration_thread_runs_at_lower_priority():
+    """Registrations take seconds of CPU; their thread is niced so that localisations of the
+    same worker and of the others get the cores first. Localisation threads keep theirs."""
+    import os
+
+    from service.runtime import Runtime
+    from service.store import MemoryStore
+
+    runtime = Runtime(Settings(sample_scene=False, register_nice=7), MemoryStore(), {})
+    try:
+        def niceness() -> int:
+            return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+        base = niceness()
+        reg = runtime.register_pool.submit(niceness).result()
+        loc = runtime.localize_pool.submit(niceness).result()
+        assert reg == min(19, base + 7)
+        assert loc == base
+    finally:
+        runtime.close()

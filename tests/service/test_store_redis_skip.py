@@ -36,3 +36,42 @@ def test_redis_get_keeps_embeddings_of_a_scene_without_views(redis_url, bundles,
     got = store.get("noviews", version, skip=("embeddings",))
     np.testing.assert_array_equal(got.embeddings, record.embeddings)
     store.delete("noviews")
+
+
+def test_stored_icp_grid_is_read_back_and_used(redis_url, bundles, room, monkeypatch):
+    """Registration stores the packed nearest-vertex table; a worker that reads the record back
+    uses it instead of running the distance transform again, and rebuilds it when the stored
+    one does not fit."""
+    from service.pipeline import icp
+    from service.scene.registration import PreparedScene, prepare_scene
+
+    bundle = next(iter(bundles.values()))
+    record = prepare_scene(room.vertices, room.faces, room.colors, room.semantic, room.movable,
+                           np.array([0.0, 0.0, 1.0]), bundle, scene_id="grid")
+    assert record.icp_grid.size > 0 and record.extra["icp_grid"]["points"] == int(record.static.sum())
+    built = PreparedScene.from_record(record).icp_target.grid
+    store = RedisStore(redis_url, prefix=f"test-grid-{uuid.uuid4().hex[:8]}:")
+    version, _ = store.put(record)
+    got = store.get("grid", version, skip=("embeddings",))
+    np.testing.assert_array_equal(got.icp_grid, record.icp_grid)
+    assert got.extra["icp_grid"] == record.extra["icp_grid"]
+
+    calls = []
+    original = icp.NearestGrid.__init__
+
+    def counting(self, *a, **k):
+        calls.append(1)
+        original(self, *a, **k)
+
+    monkeypatch.setattr(icp.NearestGrid, "__init__", counting)
+    scene = PreparedScene.from_record(got, keep_embeddings=False)
+    assert calls == []                                       # no distance transform
+    np.testing.assert_array_equal(scene.icp_target.grid.table, built.table)
+
+    damaged = got.icp_grid.copy()
+    damaged[len(damaged) // 2:] = 0
+    import dataclasses
+    rebuilt = PreparedScene.from_record(dataclasses.replace(got, icp_grid=damaged))
+    assert calls == [1]                                      # built again, and the same
+    np.testing.assert_array_equal(rebuilt.icp_target.grid.table, built.table)
+    store.delete("grid")
