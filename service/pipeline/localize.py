@@ -109,7 +109,7 @@ def localize(bundle: ModelBundle, scene: PreparedScene, color: np.ndarray, depth
     clock.lap("preprocess")
     image_embedding = bundle.encode_image(netframe)
     clock.lap("encode")
-    routed = route(bundle, record.embeddings, image_embedding, cfg.routing)
+    routed = route(bundle, scene.embedding_levels(bundle.level_dims), image_embedding, cfg.routing)
     clock.lap("route")
     corr = correspondences(routed, netframe, record.vertices, record.static)
     clock.lap("correspond")

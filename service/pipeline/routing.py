@@ -9,6 +9,7 @@ confidence head says no are dropped; the offset head places each final hypothesi
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 
@@ -55,14 +56,39 @@ class Routed:
         return len(self.vertex_index)
 
 
-def in_image_probability(bundle: ModelBundle, vertex_embeddings: np.ndarray, image: ImageEmbedding,
+def split_levels(vertex_embeddings: np.ndarray, level_dims: Sequence[int]) -> list[np.ndarray]:
+    """(N, sum(level_dims)) -> one C-contiguous (N, dim_l) array per level. Routing reads one
+    level at a time: a column slice of the whole matrix is strided, and feeding it to the
+    level-0 classifier copied 31 MB of a 60k-vertex scene on every request (7.5 ms). A worker
+    splits once per scene (`PreparedScene.embedding_levels`)."""
+    out, start = [], 0
+    for d in level_dims:
+        out.append(np.ascontiguousarray(vertex_embeddings[:, start:start + d]))
+        start += d
+    return out
+
+
+def _levels(bundle: ModelBundle, vertex_embeddings: np.ndarray | Sequence[np.ndarray]) -> list[np.ndarray]:
+    """Per-level arrays (views into the matrix, or the given split) after checking the shapes."""
+    dims = list(bundle.level_dims)
+    if isinstance(vertex_embeddings, np.ndarray):
+        if vertex_embeddings.ndim != 2 or vertex_embeddings.shape[1] != sum(dims):
+            raise ValueError(f"vertex embeddings must be (N, {sum(dims)}), got {vertex_embeddings.shape}")
+        return [vertex_embeddings[:, sl] for sl in bundle.level_slices]
+    levels = list(vertex_embeddings)
+    if [e.shape[1] if e.ndim == 2 else -1 for e in levels] != dims or len({len(e) for e in levels}) != 1:
+        raise ValueError(f"vertex embedding levels must be (N, d) for d in {dims}, got {[e.shape for e in levels]}")
+    return levels
+
+
+def in_image_probability(bundle: ModelBundle, e0: np.ndarray, image: ImageEmbedding,
                          chunk: int = 4096) -> np.ndarray:
-    """(N,) float32 level-0 probability that each vertex is seen in the frame."""
-    sl = bundle.level_slices[0]
+    """(N,) float32 level-0 probability that each vertex is seen in the frame; e0: (N, dim_0)
+    level-0 vertex embeddings (contiguous rows are read without a copy)."""
     f0 = image.levels[0][0]
-    out = np.empty(len(vertex_embeddings), np.float32)
-    for s in range(0, len(vertex_embeddings), chunk):
-        out[s:s + chunk] = bundle.in_image_probability(vertex_embeddings[s:s + chunk, sl], f0)
+    out = np.empty(len(e0), np.float32)
+    for s in range(0, len(e0), chunk):
+        out[s:s + chunk] = bundle.in_image_probability(e0[s:s + chunk], f0)
     return out
 
 
@@ -118,36 +144,36 @@ def _brute_force(e: np.ndarray, f: np.ndarray, hv: np.ndarray, k: int, chunk: in
     return np.concatenate(out_v), np.concatenate(out_c)
 
 
-def route(bundle: ModelBundle, vertex_embeddings: np.ndarray, image_embedding: ImageEmbedding,
+def route(bundle: ModelBundle, vertex_embeddings: np.ndarray | Sequence[np.ndarray], image_embedding: ImageEmbedding,
           config: RoutingConfig | None = None, candidates: np.ndarray | None = None) -> Routed:
     """Route the scene's vertices into the frame's final grid cells.
 
     vertex_embeddings: (N, 768) float16/32 from ModelBundle.embed_mesh (or adapted by
-    service.scene.adapt); image_embedding from ModelBundle.encode_image; candidates: optional
-    vertex ids a level-0 gate let through (e.g. service.scene.adapt.gate_vertices): the
-    in-image classifier then only ranks within them.
+    service.scene.adapt), or that matrix already cut by `split_levels` (faster);
+    image_embedding from ModelBundle.encode_image; candidates: optional vertex ids a level-0
+    gate let through (e.g. service.scene.adapt.gate_vertices): the in-image classifier then
+    only ranks within them.
     """
     cfg = config or RoutingConfig()
     levels = len(bundle.level_dims)
-    if vertex_embeddings.ndim != 2 or vertex_embeddings.shape[1] != sum(bundle.level_dims):
-        raise ValueError(f"vertex embeddings must be (N, {sum(bundle.level_dims)}), got {vertex_embeddings.shape}")
+    per_level = _levels(bundle, vertex_embeddings)
+    n_vertices = len(per_level[0])
     if len(cfg.candidates) != levels - 1 or len(cfg.confidence_threshold) != levels - 1:
         raise ValueError(f"candidates and confidence_threshold need {levels - 1} entries")
     if not 1 <= cfg.start_level < levels:
         raise ValueError(f"start_level must be in [1, {levels - 1}]")
-    slices = bundle.level_slices
     trace: list[tuple[np.ndarray, np.ndarray]] = []
 
     if candidates is None:
-        p0 = in_image_probability(bundle, vertex_embeddings, image_embedding, cfg.chunk)
+        p0 = in_image_probability(bundle, per_level[0], image_embedding, cfg.chunk)
         keep = np.flatnonzero(p0 > cfg.in_image_threshold)
         if len(keep) < cfg.min_in_image:
             keep = np.argsort(-p0)[: cfg.min_in_image]
     else:
         # the gate already decided; the classifier is only used to rank and cap
         keep = np.unique(np.asarray(candidates, np.int64))
-        p0 = np.zeros(len(vertex_embeddings), np.float32)
-        p0[keep] = in_image_probability(bundle, vertex_embeddings[keep], image_embedding, cfg.chunk)
+        p0 = np.zeros(n_vertices, np.float32)
+        p0[keep] = in_image_probability(bundle, per_level[0][keep], image_embedding, cfg.chunk)
         p0[keep] = np.maximum(p0[keep], 1e-3)
     if len(keep) > cfg.max_in_image:
         keep = keep[np.argsort(-p0[keep])[: cfg.max_in_image]]
@@ -164,7 +190,7 @@ def route(bundle: ModelBundle, vertex_embeddings: np.ndarray, image_embedding: I
             if cfg.keep_trace:
                 trace.append((np.zeros(0, np.int64), np.zeros(0, np.int64)))
             continue
-        e = vertex_embeddings[:, slices[level]]
+        e = per_level[level]
         f = image_embedding.levels[level].astype(np.float32)
         brute = level == cfg.start_level and level > 1
         if len(hv) == 0:
@@ -193,7 +219,7 @@ def route(bundle: ModelBundle, vertex_embeddings: np.ndarray, image_embedding: I
     if len(hv) > cfg.max_hypotheses:
         best = np.sort(np.argsort(-score)[: cfg.max_hypotheses])
         hv, hc, score = hv[best], hc[best], score[best]
-    e6 = vertex_embeddings[:, slices[-1]]
+    e6 = per_level[-1]
     f6 = image_embedding.levels[-1].astype(np.float32)
     if len(hv):
         offset = bundle.heads.offset(f6[hc], e6[hv])

@@ -8,6 +8,7 @@ view index (a few thousand small renders, `service.scene.views`).
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -18,6 +19,7 @@ from scenes.dataset import SceneMesh
 from service.pipeline.encoders import ModelBundle
 from service.pipeline.icp import IcpTarget, NearestGrid
 from service.pipeline.retrieve import PreparedViews
+from service.pipeline.routing import split_levels
 from service.scene.features import neighbour_lists, normalisation, vertex_features, vertex_normals
 from service.scene.views import ViewIndex, ViewIndexConfig, build_view_index, concatenate, keyframe_index
 from service.store.base import SceneRecord
@@ -101,10 +103,26 @@ class PreparedScene:
     views: PreparedViews | None = None
     built_ms: float = 0.0
     extra: dict = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
     @property
     def scene_id(self) -> str:
         return self.record.scene_id
+
+    def embedding_levels(self, level_dims: tuple[int, ...] | list[int]) -> list[np.ndarray]:
+        """The vertex embeddings cut into one contiguous array per routing level
+        (`service.pipeline.routing.split_levels`), made on first use and kept. The whole matrix
+        is then dropped from this worker's copy of the record, so that the scene holds the
+        embeddings once."""
+        key = tuple(int(d) for d in level_dims)
+        with self._lock:  # localisation threads of one worker share the scene
+            held = self.extra.get("embedding_levels")
+            if held is None or held[0] != key:
+                matrix = self.record.embeddings if held is None else np.concatenate(held[1], axis=1)
+                held = (key, split_levels(matrix, key))
+                self.extra["embedding_levels"] = held
+                self.record = dataclasses.replace(self.record, embeddings=matrix[:, :0])
+            return held[1]
 
     @property
     def version(self) -> int:

@@ -125,3 +125,38 @@ def test_unsure_heads_rank_instead_of_emptying(hand_made):
     assert r.level_counts[0] == len(emb) and 0 < r.level_counts[-1] < len(emb)
     # the true vertices have the most confident hypotheses, so they survive the ranking
     assert set(range(10, 16)) <= set(r.vertex_index.tolist())
+
+
+def test_split_levels_route_the_same_as_the_matrix(bundle):
+    """route() on the per-level contiguous split gives the hypotheses of route() on the whole
+    matrix, and refuses a split of the wrong widths."""
+    from service.pipeline.routing import split_levels
+
+    rng = np.random.default_rng(5)
+    emb = rng.normal(size=(3000, 768)).astype(np.float16)
+    image = ImageEmbedding([rng.normal(size=(r * c, d)).astype(np.float32) for (r, c), d in zip(LEVEL_SHAPES, LEVEL_DIMS)])
+    levels = split_levels(emb, LEVEL_DIMS)
+    assert all(e.flags.c_contiguous and e.shape == (3000, d) for e, d in zip(levels, LEVEL_DIMS))
+    cfg = RoutingConfig(min_in_image=500)
+    a, b = route(bundle, emb, image, cfg), route(bundle, levels, image, cfg)
+    assert len(a) > 0 and a.level_counts == b.level_counts
+    for name in ("vertex_index", "cell", "uv", "confidence"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    with pytest.raises(ValueError):
+        route(bundle, levels[:-1], image, cfg)
+    with pytest.raises(ValueError):
+        route(bundle, [levels[0][:10]] + levels[1:], image, cfg)
+
+
+def test_prepared_scene_splits_its_embeddings_once(bundle):
+    """A worker cuts a scene's embeddings per level on first use, keeps the split and drops
+    the whole matrix from its copy of the record (the stored record is untouched)."""
+    from service.scene.registration import PreparedScene
+    from tests.service.test_store import make_record
+
+    record = make_record(n=400)
+    scene = PreparedScene.from_record(record)
+    first = scene.embedding_levels(LEVEL_DIMS)
+    assert scene.record.embeddings.shape == (400, 0) and record.embeddings.shape == (400, 768)
+    assert scene.embedding_levels(LEVEL_DIMS) is first
+    np.testing.assert_array_equal(np.concatenate(first, axis=1), record.embeddings)
