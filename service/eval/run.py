@@ -316,21 +316,46 @@ def calibrate(records: dict[str, list[dict]], primary: str, args: argparse.Names
     prior_auc = roc_auc(prior(names).predict(x), y)
     model = fit_model(x, y, names)
     fitted_auc = roc_auc(model.predict(x), y)
-    idx = np.random.default_rng(args.seed).permutation(len(y))
-    halves, cv_scores = (idx[: len(y) // 2], idx[len(y) // 2:]), np.zeros(len(y))
-    for a, b in (halves, halves[::-1]):
-        try:
-            cv_scores[b] = fit_model(x[a], y[a], names).predict(x[b])
-        except ValueError:
-            cv_scores[b] = model.predict(x[b])
-    cv_auc = roc_auc(cv_scores, y)
+    cv_auc = _two_fold_auc(x, y, names, args.seed, repeats=1)
+    repeated = _two_fold_auc(x, y, names, args.seed, repeats=CV_REPEATS)
+    # what each feature adds: the repeated 2-fold AUC of the model fitted without it
+    without = {f: _two_fold_auc(np.delete(x, i, axis=1), y, names[:i] + names[i + 1:], args.seed, CV_REPEATS)
+               for i, f in enumerate(names)} if len(names) > 1 else {}
     model.meta = {"method": name, "dataset": args.data, "split": args.split, "frames": int(len(y)),
-                  "correct": int(y.sum()), "auc_fitted": fitted_auc, "auc_2fold": cv_auc, "auc_prior": prior_auc,
+                  "correct": int(y.sum()), "auc_fitted": fitted_auc, "auc_2fold": cv_auc,
+                  f"auc_2fold_mean_of_{CV_REPEATS}": repeated, "auc_prior": prior_auc,
+                  f"auc_2fold_mean_of_{CV_REPEATS}_without": without,
                   "fitted_at": datetime.now(timezone.utc).isoformat(timespec="seconds")}
     path = save_model(model, args.calibration_out)
     print(f"calibrated confidence on {len(y)} frames of {name} ({int(y.sum())} correct): AUC prior {prior_auc:.3f}, "
-          f"fitted {fitted_auc:.3f}, 2-fold {cv_auc:.3f} -> {path}")
+          f"fitted {fitted_auc:.3f}, 2-fold {cv_auc:.3f} (mean of {CV_REPEATS} splits {repeated:.3f}) -> {path}")
+    if without:
+        print(f"  2-fold AUC (mean of {CV_REPEATS} splits) without one feature: "
+              + ", ".join(f"{f} {a:.3f}" for f, a in without.items()))
     return model.meta
+
+
+CV_REPEATS = 20
+
+
+def _two_fold_auc(x: np.ndarray, y: np.ndarray, names: tuple[str, ...], seed: int, repeats: int) -> float:
+    """AUC of out-of-fold confidences, 2 folds, averaged over `repeats` random splits (with a
+    handful of wrong poses one split is noisy). A fold with one class only scores its half
+    with the model fitted on everything."""
+    from service.pipeline.confidence import fit_model, roc_auc
+
+    everything = fit_model(x, y, names)
+    rng, aucs = np.random.default_rng(seed), []
+    for _ in range(repeats):
+        idx = rng.permutation(len(y))
+        halves, scores = (idx[: len(y) // 2], idx[len(y) // 2:]), np.zeros(len(y))
+        for a, b in (halves, halves[::-1]):
+            try:
+                scores[b] = fit_model(x[a], y[a], names).predict(x[b])
+            except ValueError:
+                scores[b] = everything.predict(x[b])
+        aucs.append(roc_auc(scores, y))
+    return float(np.nanmean(aucs))
 
 
 def run(args: argparse.Namespace) -> int:

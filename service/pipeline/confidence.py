@@ -9,6 +9,7 @@ directions, not fitted) is used and `calibrated` says so.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 from dataclasses import dataclass, field
@@ -16,11 +17,16 @@ from typing import Sequence
 
 import numpy as np
 
+log = logging.getLogger(__name__)
+
 FEATURES = ("log_inliers", "inlier_ratio", "inlier_rmse", "icp_fitness", "icp_rmse", "depth_coverage")
 # The 'views' method has no correspondences: its features describe the ICP fit of the answer,
 # how well the frame's luminance agrees with the mesh colours there, and by how much the
 # answer beat the best candidate pose far from it (an ambiguous room has a small margin).
-VIEW_FEATURES = ("icp_fitness", "icp_rmse", "photometric", "margin", "depth_coverage", "log_points")
+# A view of one or two planes can fit the depth anywhere along them (constraint: the smallest
+# over the largest eigenvalue of the matched normals' scatter). Tried and dropped: the share of
+# candidates ending on the answer (2-fold AUC 0.886 without it, 0.885 with it, on data/calib).
+VIEW_FEATURES = ("icp_fitness", "icp_rmse", "photometric", "margin", "depth_coverage", "log_points", "constraint")
 DEFAULT_PATH = os.path.join(os.path.dirname(__file__), "confidence.json")
 # The 'views' method's poses come from ICP alone: the same features, filled from the ICP fit
 # (inliers = source points within the fit threshold), with their own fitted parameters.
@@ -60,7 +66,7 @@ class ConfidenceModel:
 def prior(features: tuple[str, ...] = FEATURES) -> ConfidenceModel:
     """The unfitted model of a feature set (monotone in the obvious directions)."""
     if tuple(features) == VIEW_FEATURES:
-        return ConfidenceModel([6.0, -2.0, 3.0, 4.0, 0.5, 0.3], -6.0, False, {}, VIEW_FEATURES)
+        return ConfidenceModel([6.0, -2.0, 3.0, 4.0, 0.5, 0.3, 3.0], -7.0, False, {}, VIEW_FEATURES)
     return ConfidenceModel()
 
 
@@ -72,11 +78,16 @@ def load_model(path: str | None = None, features: tuple[str, ...] = FEATURES) ->
     of `features`."""
     path = path or DEFAULT_PATH
     if path not in _cache:
+        model = prior(features)
         if os.path.exists(path):
             with open(path) as f:
-                _cache[path] = ConfidenceModel.from_json(json.load(f))
-        else:
-            _cache[path] = prior(features)
+                data = json.load(f)
+            if tuple(data.get("features", [])) == tuple(features):
+                model = ConfidenceModel.from_json(data)
+            else:  # fitted for another feature set: refit with `reloc eval --calibrate`
+                log.warning("confidence parameters in %s are for features %s, not %s; using the prior",
+                            path, data.get("features"), list(features))
+        _cache[path] = model
     return _cache[path]
 
 
@@ -111,16 +122,17 @@ def confidence_features(inliers: int, static_count: int, inlier_rmse: float, icp
 
 
 def view_confidence_features(fitness: float, rmse: float, photometric: float, margin: float, depth_coverage: float,
-                             points: int) -> np.ndarray:
+                             points: int, constraint: float = 0.0) -> np.ndarray:
     """(F,) float64 in VIEW_FEATURES order: ICP fitness in [0, 1] and rmse (metres) of the
     answer, luminance correlation in [-1, 1], score margin over the best distant candidate
-    (clipped to [0, 1]), fraction of pixels with depth, number of source points."""
+    (clipped to [0, 1]), fraction of pixels with depth, number of source points, normal-scatter
+    eigenvalue ratio in [0, 1] (x 3: it rarely exceeds 1/3)."""
     def finite(x: float | None, fallback: float) -> float:
         return float(x) if x is not None and math.isfinite(x) else fallback
 
     return np.array([finite(fitness, 0.0), min(finite(rmse, 0.05), 0.05) / 0.03, finite(photometric, 0.0),
                      float(np.clip(finite(margin, 0.0), 0.0, 1.0)), finite(depth_coverage, 0.0),
-                     math.log1p(max(points, 0)) / 7.0])
+                     math.log1p(max(points, 0)) / 7.0, 3.0 * float(np.clip(finite(constraint, 0.0), 0.0, 1.0))])
 
 
 def pose_confidence(inliers: int, static_count: int, inlier_rmse: float, icp_fitness: float | None = None,

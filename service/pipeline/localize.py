@@ -149,7 +149,8 @@ def _localize_views(scene: PreparedScene, color: np.ndarray, depth: np.ndarray, 
     clock.merge(out.timing_ms)
     if out.world_from_camera is None:
         return _failed("no_hypothesis", clock, 0, n_corr)
-    feats = view_confidence_features(out.fitness, out.rmse, out.photometric, out.margin, coverage, out.source_points)
+    feats = view_confidence_features(out.fitness, out.rmse, out.photometric, out.margin, coverage, out.source_points,
+                                     out.constraint)
     confidence = float(load_model(VIEWS_PATH, VIEW_FEATURES).predict(feats))
     confidence = float(np.clip(confidence, 0.0, 1.0)) if np.isfinite(confidence) else 0.0
     clock.lap("confidence")

@@ -69,6 +69,7 @@ class RetrieveOutcome:
     source_points: int = 0
     photometric: float = 0.0   # luminance correlation of the frame with the mesh under the answer
     margin: float = 1.0        # score of the best verified candidate far from the answer minus the answer's
+    constraint: float = 1.0    # smallest / largest eigenvalue of the matched normals' scatter (0: a plane)
     timing_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -315,13 +316,20 @@ def slide_directions(pose: np.ndarray, source: np.ndarray, target: IcpTarget, th
     eigenvectors of the points' normal scatter sum(n n^T) whose eigenvalue is below `ratio`
     times the largest (a camera facing one wall may slide along it, and along a floor-wall
     edge)."""
+    scatter = _normal_scatter(pose, source, target, threshold)
+    if scatter is None:
+        return np.zeros((0, 3))
+    vals, vecs = np.linalg.eigh(scatter)
+    return vecs[:, vals < ratio * vals[-1]].T
+
+
+def _normal_scatter(pose: np.ndarray, source: np.ndarray, target: IcpTarget, threshold: float) -> np.ndarray | None:
+    """(3, 3) mean n n^T of the mesh normals the points land on (within 2 x threshold) under
+    `pose`; None when fewer than 20 do."""
     world = transform_points(pose, source)
     safe, dist = target.nearest(world, 2 * threshold)
     nrm = target.normals[safe[np.isfinite(dist)]]
-    if len(nrm) < 20:
-        return np.zeros((0, 3))
-    vals, vecs = np.linalg.eigh(nrm.T @ nrm / len(nrm))
-    return vecs[:, vals < ratio * vals[-1]].T
+    return nrm.T @ nrm / len(nrm) if len(nrm) >= 20 else None
 
 
 def slide_search(pose: np.ndarray, source: np.ndarray, luma: np.ndarray, target: IcpTarget,
@@ -427,4 +435,17 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
     ranked = candidate_of[np.argsort(costs, kind="stable")]
     return RetrieveOutcome(pose, fitness, rmse, cost, int(round(fitness * len(source))),
                            chosen[ranked[ranked < len(chosen)]], len(source),
-                           agree, _margin(pose, verified, costs, small, small_luma, target, cfg), times)
+                           agree, _margin(pose, verified, costs, small, small_luma, target, cfg),
+                           constraint(pose, source, target, cfg.icp.fit_threshold), times)
+
+
+def constraint(pose: np.ndarray, source: np.ndarray, target: IcpTarget, threshold: float) -> float:
+    """Smallest over largest eigenvalue of sum(n n^T) over the mesh normals the frame's points
+    land on under `pose`: near 0 when the view shows one plane (free to slide along it), up to
+    1/1 for normals in every direction; 0 when fewer than 20 points fit."""
+    scatter = _normal_scatter(pose, source, target, threshold)
+    if scatter is None:
+        return 0.0
+    vals = np.linalg.eigvalsh(scatter)
+    return float(max(vals[0], 0.0) / max(vals[-1], 1e-12))
+

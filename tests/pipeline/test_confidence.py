@@ -55,3 +55,16 @@ def test_fit_needs_both_classes():
 def test_wrong_feature_list_is_rejected():
     with pytest.raises(ValueError):
         C.ConfidenceModel.from_json({"features": ["a"], "weights": [1.0], "bias": 0.0})
+
+
+def test_stale_parameter_file_falls_back_to_the_prior(tmp_path, caplog):
+    """Parameters fitted for an older feature list must not break localisation: the prior of
+    the current features is used, with a warning."""
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps({"features": ["icp_fitness", "icp_rmse"], "weights": [1.0, 2.0], "bias": 0.0}))
+    with caplog.at_level("WARNING"):
+        model = C.load_model(str(path), C.VIEW_FEATURES)
+    assert model.features == C.VIEW_FEATURES and model.calibrated is False
+    assert "using the prior" in caplog.text
+    x = C.view_confidence_features(0.9, 0.01, 0.6, 0.5, 0.9, 800, 0.2)
+    assert x.shape == (len(C.VIEW_FEATURES),) and 0.0 < float(model.predict(x)) < 1.0

@@ -251,3 +251,22 @@ def test_box_down_is_the_block_mean_of_valid_pixels(factor, height, width):
                 assert got_d[i, r * width + c] == pytest.approx(want, rel=1e-5, abs=1e-6)
                 want_c = cb[ok].mean(axis=0) if ok.any() else np.zeros(3)
                 np.testing.assert_allclose(got_c[i, r * width + c], want_c, rtol=1e-5, atol=1e-5)
+
+
+def test_constraint_tells_a_plane_from_a_corner(room):
+    """The normal-scatter eigenvalue ratio is ~0 for a view of one wall (it can slide along
+    it) and clearly positive for a view of a corner with the floor."""
+    from service.pipeline.retrieve import constraint
+
+    v, f, c, renderer, index, views, target = room
+    intr = Intrinsics(300.0, 300.0, 160.0, 120.0, 320, 240)
+    wall = look_at(np.array([0.0, 0.0, 0.3]), np.array([2.5, 0.0, 0.3]), UP)          # straight at the red wall
+    corner = look_at(np.array([-0.5, -0.5, 0.5]), np.array([2.5, 2.0, -1.3]), UP)      # two walls and the floor
+    got = {}
+    for name, pose in (("wall", wall), ("corner", corner)):
+        r = renderer.render(pose, intr)
+        src = icp_source_points(r.depth, intr, rng=np.random.default_rng(0))
+        got[name] = constraint(pose, src, target, 0.03)
+    assert got["wall"] < 0.02 < 0.15 < got["corner"]
+    assert constraint(wall, np.zeros((5, 3)), target, 0.03) == 0.0                     # too few points
+
