@@ -14,9 +14,8 @@ of a few planes cannot slide along them.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import zlib
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -152,9 +151,13 @@ class NearestGrid:
             origin, shape = cls._frame(points, voxel, margin)
             if tuple(int(x) for x in meta["shape"]) != shape or not np.allclose(origin, meta["origin"], rtol=0, atol=1e-9):
                 return None
-            raw = zlib.decompress(np.ascontiguousarray(blob, np.uint8).tobytes())
+            expected = 4 * int(np.prod(shape))
+            inflate = zlib.decompressobj()   # bounded: a damaged blob cannot inflate past the table
+            raw = inflate.decompress(np.ascontiguousarray(blob, np.uint8).tobytes(), expected + 1)
+            if len(raw) != expected or inflate.unconsumed_tail or not inflate.eof:
+                return None
             table = np.frombuffer(raw, "<i4").astype(np.int32, copy=False)
-            if table.size != int(np.prod(shape)) or table.min() < 0 or table.max() >= len(points):
+            if table.min() < 0 or table.max() >= len(points):
                 return None
         except (KeyError, TypeError, ValueError, zlib.error):
             return None

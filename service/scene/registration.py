@@ -2,8 +2,9 @@
 PreparedScene that localisation uses (record + ICP target, built once per scene version).
 
 Steps: vertex normals, normalisation into [-1, 1], neighbour lists, the 12 vertex features,
-the mesh encoder (ONNX, float16 output), the static mask from the movable classes, and the
-view index (a few thousand small renders, `service.scene.views`).
+the mesh encoder (ONNX, float16 output), the static mask from the movable classes, the
+view index (a few thousand small renders, `service.scene.views`) and the ICP target's
+nearest-vertex table, stored packed so that workers do not compute it again.
 """
 from __future__ import annotations
 

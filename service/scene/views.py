@@ -98,7 +98,7 @@ def box_down(depth: np.ndarray, color: np.ndarray | None, factor: int, height: i
     fewer than half are valid.
 
     The block sums are products with a 0/1 pooling matrix: on the 7,680 views of a scene that
-    took 30 ms instead of 0.8 s for sums over a 6-d reshape (same values up to float rounding)."""
+    took 0.09 s instead of 0.73 s for sums over a 6-d reshape (same values up to float rounding)."""
     b = len(depth)
     d = np.asarray(depth, np.float32).reshape(b, -1)
     valid = (d > 0).astype(np.float32)

@@ -225,6 +225,10 @@ def test_nearest_grid_unpack_refuses_what_is_not_its_own():
     assert NearestGrid.unpack(np.zeros(50, np.uint8), meta, pts) is None      # not zlib at all
     assert NearestGrid.unpack(blob, {**meta, "format": "other"}, pts) is None
     assert NearestGrid.unpack(blob, None, pts) is None
+    import zlib
+    table = NearestGrid(pts, voxel=0.04).table
+    longer = np.frombuffer(zlib.compress(table.tobytes() + bytes(4096), 1), np.uint8)   # inflates past the table
+    assert NearestGrid.unpack(longer, meta, pts) is None
     other = rng.uniform(0, 2, (6000, 3))                                      # indices past the end
     big_blob, big_meta = NearestGrid(other, voxel=0.04).pack()
     forged = {**big_meta, "points": 3000}
