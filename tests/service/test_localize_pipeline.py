@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from service.pipeline.confidence import VIEW_FEATURES
 from service.pipeline.decode import decode_frame
 from service.pipeline.localize import LocalizeConfig, localize
 from service.scene.registration import PreparedScene, prepare_scene
@@ -64,7 +65,8 @@ def test_default_method_is_views_and_reproducible(prepared, frame):
                      frame.intrinsics.cx, frame.intrinsics.cy)
     out = localize(bundle, scene, f.color, f.depth, f.intrinsics)
     assert list(out.timing_ms) == VIEW_STAGES and out.world_from_camera is not None
-    assert len(out.confidence_features) == 6 and 0.0 <= out.confidence <= 1.0
+    assert out.feature_names == VIEW_FEATURES and len(out.confidence_features) == len(VIEW_FEATURES)
+    assert 0.0 <= out.confidence <= 1.0
     again = localize(bundle, scene, f.color, f.depth, f.intrinsics)
     np.testing.assert_array_equal(again.world_from_camera, out.world_from_camera)
 
