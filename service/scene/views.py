@@ -13,6 +13,7 @@ a few thousand views cost a few seconds.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -102,6 +103,9 @@ def box_down(depth: np.ndarray, color: np.ndarray | None, factor: int, height: i
     b = len(depth)
     d = np.asarray(depth, np.float32).reshape(b, -1)
     valid = (d > 0).astype(np.float32)
+    if factor == 1:   # every block is one pixel: the mean is the pixel (a 768 x 768 identity product cost 20 ms a batch)
+        cmean = None if color is None else np.asarray(color, np.float32).reshape(b, -1, 3) * valid[..., None]
+        return np.where(valid > 0, d, 0.0).astype(np.float32), cmean
     pool = _pool_matrix(factor, height, width)
     vsum = valid @ pool
     dsum = (d * valid) @ pool
@@ -114,14 +118,16 @@ def box_down(depth: np.ndarray, color: np.ndarray | None, factor: int, height: i
     return dmean, cmean
 
 
+@functools.lru_cache(maxsize=8)
 def _pool_matrix(factor: int, height: int, width: int) -> np.ndarray:
-    """(height*factor * width*factor, height*width) float32: 1 where a fine pixel (row-major)
-    falls in a coarse block (row-major)."""
+    """(height*factor * width*factor, height*width) float32, read-only and made once per shape:
+    1 where a fine pixel (row-major) falls in a coarse block (row-major)."""
     rows = np.arange(height * factor) // factor
     cols = np.arange(width * factor) // factor
     block = (rows[:, None] * width + cols[None, :]).reshape(-1)
     pool = np.zeros((block.size, height * width), np.float32)
     pool[np.arange(block.size), block] = 1.0
+    pool.flags.writeable = False
     return pool
 
 
