@@ -297,7 +297,7 @@ def evaluate(args: argparse.Namespace) -> dict:
 def calibrate(records: dict[str, list[dict]], primary: str, args: argparse.Namespace) -> dict:
     """Fit the confidence model on the frames of the first method (primary first) that
     reports confidence features; print and return AUCs (prior, fitted, 2-fold)."""
-    from service.pipeline.confidence import FEATURES, VIEW_FEATURES, ConfidenceModel, fit_model, prior, roc_auc, save_model
+    from service.pipeline.confidence import FEATURES, fit_model, prior, roc_auc, save_model
 
     order = [primary] + [n for n in records if n != primary]
     name = next((n for n in order if any(r.get("features") for r in records[n])), None)

@@ -94,8 +94,9 @@ class PreparedScene:
     """One scene version ready for localisation in this worker.
 
     record: the stored arrays (shared, read-only); icp_target: static vertices + normals +
-    luminance with their k-d tree and nearest-vertex grid; static_count: number of static vertices; views: the view index ready for
-    comparison (None when the scene was registered without one).
+    luminance with their k-d tree and nearest-vertex grid; static_count: number of static
+    vertices; views: the view index ready for comparison (None when the scene was registered
+    without one).
     """
 
     record: SceneRecord
@@ -105,6 +106,7 @@ class PreparedScene:
     built_ms: float = 0.0
     extra: dict = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
+    _levels: list[np.ndarray] | None = field(default=None, repr=False, compare=False)
 
     @property
     def scene_id(self) -> str:
@@ -114,16 +116,15 @@ class PreparedScene:
         """The vertex embeddings cut into one contiguous array per routing level
         (`service.pipeline.routing.split_levels`), made on first use and kept. The whole matrix
         is then dropped from this worker's copy of the record, so that the scene holds the
-        embeddings once."""
-        key = tuple(int(d) for d in level_dims)
+        embeddings once. A scene has one model, so its levels never change."""
         with self._lock:  # localisation threads of one worker share the scene
-            held = self.extra.get("embedding_levels")
-            if held is None or held[0] != key:
-                matrix = self.record.embeddings if held is None else np.concatenate(held[1], axis=1)
-                held = (key, split_levels(matrix, key))
-                self.extra["embedding_levels"] = held
-                self.record = dataclasses.replace(self.record, embeddings=matrix[:, :0])
-            return held[1]
+            if self._levels is None:
+                self._levels = split_levels(self.record.embeddings, level_dims)
+                self.record = dataclasses.replace(self.record, embeddings=self.record.embeddings[:, :0])
+            if [e.shape[1] for e in self._levels] != list(level_dims):
+                raise ValueError(f"scene {self.scene_id!r} was cut into levels "
+                                 f"{[e.shape[1] for e in self._levels]}, not {list(level_dims)}")
+            return self._levels
 
     @property
     def version(self) -> int:
