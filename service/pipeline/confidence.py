@@ -28,8 +28,7 @@ FEATURES = ("log_inliers", "inlier_ratio", "inlier_rmse", "icp_fitness", "icp_rm
 # candidates ending on the answer (2-fold AUC 0.886 without it, 0.885 with it, on data/calib).
 VIEW_FEATURES = ("icp_fitness", "icp_rmse", "photometric", "margin", "depth_coverage", "log_points", "constraint")
 DEFAULT_PATH = os.path.join(os.path.dirname(__file__), "confidence.json")
-# The 'views' method's poses come from ICP alone: the same features, filled from the ICP fit
-# (inliers = source points within the fit threshold), with their own fitted parameters.
+# The fitted parameters of the 'views' method (VIEW_FEATURES).
 VIEWS_PATH = os.path.join(os.path.dirname(__file__), "confidence_views.json")
 
 

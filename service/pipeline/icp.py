@@ -290,13 +290,16 @@ def voxel_downsample(points: np.ndarray, voxel: float, max_points: int, rng: np.
     return keep
 
 
-def _rotation_from_vector(omega: np.ndarray) -> np.ndarray:
-    angle = float(np.linalg.norm(omega))
-    if angle < 1e-12:
-        return np.eye(3)
-    k = omega / angle
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(angle) * kx + (1.0 - np.cos(angle)) * (kx @ kx)
+def rotations_from_vectors(omega: np.ndarray) -> np.ndarray:
+    """(K, 3) rotation vectors -> (K, 3, 3) rotation matrices (Rodrigues); the Gauss-Newton
+    update of `refine_icp` (K = 1) and of the batched ICP in service.pipeline.retrieve."""
+    angle = np.linalg.norm(omega, axis=1)
+    k = omega / np.maximum(angle, 1e-12)[:, None]
+    kx = np.zeros((len(omega), 3, 3))
+    kx[:, 0, 1], kx[:, 0, 2], kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    kx[:, 1, 0], kx[:, 2, 0], kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(angle)[:, None, None], (1.0 - np.cos(angle))[:, None, None]
+    return np.eye(3)[None] + s * kx + c * (kx @ kx)
 
 
 def _match(target: IcpTarget, world: np.ndarray, radius: float, exact: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -383,7 +386,7 @@ def refine_icp(world_from_camera: np.ndarray, camera_points: np.ndarray, target:
         hess = jw.T @ jac + 1e-9 * np.eye(6)
         step = -np.linalg.solve(hess, jw.T @ r)
         update = np.eye(4)
-        update[:3, :3] = _rotation_from_vector(step[:3])
+        update[:3, :3] = rotations_from_vectors(step[None, :3])[0]
         update[:3, 3] = step[3:]
         pose = update @ pose
         if (np.linalg.norm(step[3:]) < cfg.converge_translation

@@ -17,9 +17,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.geometry import Intrinsics, transform_points
+from service.geometry import Intrinsics, rotation_error_deg, transform_points
 from service.pipeline.icp import (IcpConfig, IcpTarget, fit_cost, icp_source_points, luminance, photometric_agreement,
-                                 refine_icp)
+                                 refine_icp, rotations_from_vectors)
 from service.scene.views import (COARSE_FACTOR, COLOR_SCALE, THUMB_HEIGHT, THUMB_WIDTH, QueryThumbnail, ViewIndex,
                                  box_down, query_thumbnail)
 
@@ -227,17 +227,6 @@ def distinct(views: PreparedViews, order: np.ndarray, k: int, separation: tuple[
     return np.asarray(chosen, np.int64)
 
 
-def _rotations(omega: np.ndarray) -> np.ndarray:
-    """(K, 3) rotation vectors -> (K, 3, 3) rotation matrices (Rodrigues)."""
-    angle = np.linalg.norm(omega, axis=1)
-    k = omega / np.maximum(angle, 1e-12)[:, None]
-    kx = np.zeros((len(omega), 3, 3))
-    kx[:, 0, 1], kx[:, 0, 2], kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    kx[:, 1, 0], kx[:, 2, 0], kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-    s, c = np.sin(angle)[:, None, None], (1.0 - np.cos(angle))[:, None, None]
-    return np.eye(3)[None] + s * kx + c * (kx @ kx)
-
-
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """np.cross over the last axis of (..., 3) arrays, without its axis bookkeeping."""
     out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
@@ -279,7 +268,7 @@ def batch_icp(poses: np.ndarray, source: np.ndarray, target: IcpTarget, schedule
         step = -np.linalg.solve(hess, grad)[..., 0]
         step[ok.sum(axis=1) < min_points] = 0.0
         update = np.tile(np.eye(4), (kk, 1, 1))
-        update[:, :3, :3] = _rotations(step[:, :3])
+        update[:, :3, :3] = rotations_from_vectors(step[:, :3])
         update[:, :3, 3] = step[:, 3:]
         pose = update @ pose
     return pose
@@ -359,8 +348,6 @@ def _margin(pose: np.ndarray, candidates: np.ndarray, scores: np.ndarray, source
             luma: np.ndarray | None, target: IcpTarget, cfg: RetrieveConfig) -> float:
     """How much better the answer scores than the best verified candidate that is a different
     place (further than cfg.separation): 1 when every candidate agrees with the answer."""
-    from service.geometry import rotation_error_deg
-
     far = [i for i, c in enumerate(candidates)
            if np.linalg.norm(c[:3, 3] - pose[:3, 3]) > cfg.separation[0]
            or rotation_error_deg(c[:3, :3], pose[:3, :3]) > cfg.separation[1]]
