@@ -316,10 +316,11 @@ def calibrate(records: dict[str, list[dict]], primary: str, args: argparse.Names
     prior_auc = roc_auc(prior(names).predict(x), y)
     model = fit_model(x, y, names)
     fitted_auc = roc_auc(model.predict(x), y)
-    cv_auc = _two_fold_auc(x, y, names, args.seed, repeats=1)
-    repeated = _two_fold_auc(x, y, names, args.seed, repeats=CV_REPEATS)
+    splits = _two_fold_aucs(x, y, names, args.seed, CV_REPEATS)
+    cv_auc, repeated = splits[0], float(np.nanmean(splits))   # the first split is the seed's single 2-fold
     # what each feature adds: the repeated 2-fold AUC of the model fitted without it
-    without = {f: _two_fold_auc(np.delete(x, i, axis=1), y, names[:i] + names[i + 1:], args.seed, CV_REPEATS)
+    without = {f: float(np.nanmean(_two_fold_aucs(np.delete(x, i, axis=1), y, names[:i] + names[i + 1:], args.seed,
+                                                   CV_REPEATS)))
                for i, f in enumerate(names)} if len(names) > 1 else {}
     model.meta = {"method": name, "dataset": args.data, "split": args.split, "frames": int(len(y)),
                   "correct": int(y.sum()), "auc_fitted": fitted_auc, "auc_2fold": cv_auc,
@@ -338,10 +339,10 @@ def calibrate(records: dict[str, list[dict]], primary: str, args: argparse.Names
 CV_REPEATS = 20
 
 
-def _two_fold_auc(x: np.ndarray, y: np.ndarray, names: tuple[str, ...], seed: int, repeats: int) -> float:
-    """AUC of out-of-fold confidences, 2 folds, averaged over `repeats` random splits (with a
-    handful of wrong poses one split is noisy). A fold with one class only scores its half
-    with the model fitted on everything."""
+def _two_fold_aucs(x: np.ndarray, y: np.ndarray, names: tuple[str, ...], seed: int, repeats: int) -> list[float]:
+    """AUC of out-of-fold confidences, 2 folds, for each of `repeats` random splits (with a
+    handful of wrong poses one split is noisy: average them). A fold with one class only
+    scores its half with the model fitted on everything."""
     from service.pipeline.confidence import fit_model, roc_auc
 
     everything = fit_model(x, y, names)
@@ -355,7 +356,7 @@ def _two_fold_auc(x: np.ndarray, y: np.ndarray, names: tuple[str, ...], seed: in
             except ValueError:
                 scores[b] = everything.predict(x[b])
         aucs.append(roc_auc(scores, y))
-    return float(np.nanmean(aucs))
+    return aucs
 
 
 def run(args: argparse.Namespace) -> int:
