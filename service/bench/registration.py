@@ -59,7 +59,7 @@ def register_once(model_path: str, threads: int, mesh_path: str, semantic_path: 
     from service.pipeline.encoders import ModelBundle
     from service.scene.load import load_scene_mesh
     from service.scene.registration import PreparedScene, prepare_scene
-    from service.store.base import PER_VIEW
+    from service.store.base import COARSE_VIEW, PER_VIEW
 
     single_threaded_blas()
     bundle = ModelBundle.load(model_path, threads=threads)
@@ -86,7 +86,7 @@ def register_once(model_path: str, threads: int, mesh_path: str, semantic_path: 
     gc.collect()
     after = _proc_status()
     arrays = sum(a.nbytes for a in prepared.record.arrays().values())
-    views = sum(getattr(prepared.record, k).nbytes for k in PER_VIEW)
+    views = sum(getattr(prepared.record, k).nbytes for k in PER_VIEW + COARSE_VIEW)
     out = {"vertices": n_vertices, "faces": n_faces, "parse_ms": (t1 - t0) * 1000.0, "prepare_ms": (t2 - t1) * 1000.0,
            "steps_ms": steps, "worker_prepare_ms": (t3 - t2) * 1000.0, "total_ms": (t3 - t0) * 1000.0,
            "cpu_ms": (c3 - c0) * 1000.0,

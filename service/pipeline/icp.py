@@ -157,7 +157,7 @@ class NearestGrid:
             if len(raw) != expected or inflate.unconsumed_tail or not inflate.eof:
                 return None
             table = np.frombuffer(raw, "<i4").astype(np.int32, copy=False)
-            if table.min() < 0 or table.max() >= len(points):
+            if table.view(np.uint32).max() >= len(points):  # one pass: a negative index reads as >= 2**31
                 return None
         except (KeyError, TypeError, ValueError, zlib.error):
             return None

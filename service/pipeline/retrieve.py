@@ -106,14 +106,12 @@ class PreparedViews:
     forward: np.ndarray        # (V, 3) viewing directions
 
     @classmethod
-    def from_index(cls, index: ViewIndex) -> "PreparedViews":
-        # in blocks of views, converted as they go: converting all 7,680 views at once to
-        # float32 (70 MB of fresh memory) took longer than the whole comparison set-up
-        parts = [_coarse(index.depth[s:s + 512].astype(np.float32),
-                         index.color[s:s + 512].astype(np.float32) * (1.0 / COLOR_SCALE))
-                 for s in range(0, len(index.depth), 512)]
-        cd = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, COARSE_PIXELS), np.float32)
-        cc = np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, COARSE_PIXELS, 3), np.float32)
+    def from_index(cls, index: ViewIndex, coarse: tuple[np.ndarray, np.ndarray] | None = None) -> "PreparedViews":
+        """coarse: the index's `coarse_thumbnails`, when stored with it (a scene record keeps
+        them); computed here when absent or of another shape (a record stored before)."""
+        if coarse is None or not coarse_fits(index, *coarse):
+            coarse = coarse_thumbnails(index)
+        cd, cc = coarse
         poses = index.world_from_camera.astype(np.float64)
         return cls(index, poses, index.depth, index.color, CoarseTerms.of(cd, cc), poses[:, :3, 3].copy(),
                    poses[:, :3, 2].copy())
@@ -126,6 +124,27 @@ class PreparedViews:
         c = self.coarse
         return int(self.index.nbytes + self.poses.nbytes + sum(x.nbytes for x in (c.mask, c.depth, c.depth2, c.color,
                                                                                   c.color2)))
+
+
+def coarse_thumbnails(index: ViewIndex, block: int = 512) -> tuple[np.ndarray, np.ndarray]:
+    """(V, COARSE_PIXELS) float32 depth and (V, COARSE_PIXELS, 3) float32 colour: the 8 x 6
+    thumbnails of the first retrieval pass. Registration stores them with the index: pooling
+    7,680 views took 60-70 ms of the 150 ms a worker spent on a scene it had not cached.
+    In blocks of views, converted as they go: converting all of them at once to float32 (70 MB
+    of fresh memory) took longer than the pooling."""
+    parts = [_coarse(index.depth[s:s + block].astype(np.float32),
+                     index.color[s:s + block].astype(np.float32) * (1.0 / COLOR_SCALE))
+             for s in range(0, len(index.depth), block)]
+    if not parts:
+        return np.zeros((0, COARSE_PIXELS), np.float32), np.zeros((0, COARSE_PIXELS, 3), np.float32)
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+def coarse_fits(index: ViewIndex, depth: np.ndarray, color: np.ndarray) -> bool:
+    """Whether stored coarse thumbnails have the shapes and type `coarse_thumbnails` gives `index`."""
+    v = len(index)
+    return (depth.shape == (v, COARSE_PIXELS) and color.shape == (v, COARSE_PIXELS, 3)
+            and depth.dtype == np.float32 and color.dtype == np.float32)
 
 
 def coarse_cost(terms: CoarseTerms, q_depth: np.ndarray, q_color: np.ndarray | None, known: np.ndarray,

@@ -3,8 +3,8 @@ PreparedScene that localisation uses (record + ICP target, built once per scene 
 
 Steps: vertex normals, normalisation into [-1, 1], neighbour lists, the 12 vertex features,
 the mesh encoder (ONNX, float16 output), the static mask from the movable classes, the
-view index (a few thousand small renders, `service.scene.views`) and the ICP target's
-nearest-vertex table, stored packed so that workers do not compute it again.
+view index (a few thousand small renders, `service.scene.views`) with its coarse thumbnails,
+and the ICP target's nearest-vertex table, stored packed: workers do not compute them again.
 """
 from __future__ import annotations
 
@@ -19,13 +19,16 @@ import numpy as np
 from scenes.dataset import SceneMesh
 from service.pipeline.encoders import ModelBundle
 from service.pipeline.icp import IcpTarget, NearestGrid
-from service.pipeline.retrieve import PreparedViews
+from service.pipeline.retrieve import PreparedViews, coarse_thumbnails
 from service.pipeline.routing import split_levels
 from service.scene.features import neighbour_lists, normalisation, vertex_features, vertex_normals
 from service.scene.views import ViewIndex, ViewIndexConfig, build_view_index, concatenate, keyframe_index
 from service.store.base import SceneRecord
 
 GRID_VOXEL = 0.03  # metres; the nearest-vertex table of the ICP target (service.pipeline.icp.NearestGrid)
+# extra["view_coarse"] of a record whose coarse thumbnails this code made; workers pool them
+# again for any other value (a record stored before, or by other pooling code)
+COARSE_FORMAT = 1
 
 
 def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray,
@@ -68,6 +71,7 @@ def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarr
     index = build_view_index(vertices, faces, colors, up, views) if views is not None else ViewIndex.empty()
     if keyframes:
         index = concatenate(index, keyframe_index(keyframes))
+    coarse_depth, coarse_color = coarse_thumbnails(index)
     lap("views")
     # the distance transform behind the ICP grid is most of what a worker spends on a scene it
     # has not cached (0.56 s of 1 s at 60k vertices): done once here, stored packed (1.5 MB)
@@ -77,13 +81,16 @@ def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarr
     extra = {"model_version": str(bundle.meta.get("version", "")), "neighbours": int(bundle.neighbours)}
     if grid_meta is not None:
         extra["icp_grid"] = grid_meta
+    if len(index):
+        extra["view_coarse"] = COARSE_FORMAT
     record = SceneRecord(
         scene_id=scene_id, model=model_name or bundle.name, vertices=vertices, faces=faces,
         normals=normals.astype(np.float32), colors=np.ascontiguousarray(colors, dtype=np.uint8),
         static=static, embeddings=embeddings, center=np.asarray(center, np.float64), scale=float(scale),
         up=np.asarray(up, np.float64),
         registered_at=datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ"),
-        extra=extra, icp_grid=grid_blob, **index.arrays(),
+        extra=extra, icp_grid=grid_blob, view_coarse_depth=coarse_depth, view_coarse_color=coarse_color,
+        **index.arrays(),
     )
     record.check()
     return record
@@ -155,5 +162,7 @@ class PreparedScene:
                                        colors=record.colors[static], grid=grid)
         views = None
         if len(record.view_poses):
-            views = PreparedViews.from_index(ViewIndex(record.view_poses, record.view_depth, record.view_color))
+            stored = record.extra.get("view_coarse") == COARSE_FORMAT and len(record.view_coarse_depth)
+            coarse = (record.view_coarse_depth, record.view_coarse_color) if stored else None
+            views = PreparedViews.from_index(ViewIndex(record.view_poses, record.view_depth, record.view_color), coarse)
         return cls(record, target, int(static.sum()), views, (time.perf_counter() - t0) * 1000.0)

@@ -28,12 +28,18 @@ ARRAY_SPECS: dict[str, tuple[str, tuple[int, ...] | None]] = {
     "view_poses": ("float32", (4, 4)),
     "view_depth": ("float16", None),
     "view_color": ("int8", None),
+    # the view index's 8 x 6 thumbnails of the first retrieval pass, float32 as the worker
+    # uses them (service.pipeline.retrieve.coarse_thumbnails; their format in
+    # extra["view_coarse"]); empty when none: workers then pool them themselves
+    "view_coarse_depth": ("float32", None),
+    "view_coarse_color": ("float32", None),
     # the ICP target's nearest-vertex table, packed (service.pipeline.icp.NearestGrid.pack; its
     # layout is in extra["icp_grid"]); empty when none: workers then build it themselves
     "icp_grid": ("uint8", ()),
 }
 PER_VERTEX = ("vertices", "normals", "colors", "static", "embeddings")
 PER_VIEW = ("view_poses", "view_depth", "view_color")
+COARSE_VIEW = ("view_coarse_depth", "view_coarse_color")  # per view, or empty
 
 
 def no_views() -> dict[str, np.ndarray]:
@@ -66,8 +72,10 @@ class SceneRecord:
     up (3,) float64 unit, against gravity, world frame;
     view_poses (V, 4, 4), view_depth (V, P), view_color (V, P, 3): the view index
     (`service.scene.views.ViewIndex`), V = 0 when the scene has none;
+    view_coarse_depth (V, p), view_coarse_color (V, p, 3): the view index's coarse thumbnails
+    (V = 0 when not stored);
     icp_grid: (B,) uint8, the packed nearest-vertex table of the static vertices (empty when
-    none; a record stored before it existed reads back without it).
+    none). A record stored before these two existed reads back without them.
     version is 0 until the store assigns one.
     """
 
@@ -88,6 +96,8 @@ class SceneRecord:
     view_poses: np.ndarray = field(default_factory=lambda: no_views()["view_poses"])
     view_depth: np.ndarray = field(default_factory=lambda: no_views()["view_depth"])
     view_color: np.ndarray = field(default_factory=lambda: no_views()["view_color"])
+    view_coarse_depth: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
+    view_coarse_color: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3), np.float32))
     icp_grid: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint8))
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -137,6 +147,9 @@ class SceneRecord:
         for name in PER_VIEW:
             if len(getattr(self, name)) != v:
                 raise ValueError(f"{name} has {len(getattr(self, name))} rows, view_poses {v}")
+        for name in COARSE_VIEW:
+            if len(getattr(self, name)) not in (0, v):
+                raise ValueError(f"{name} has {len(getattr(self, name))} rows, view_poses {v} (or none)")
 
 
 class SceneStore(abc.ABC):

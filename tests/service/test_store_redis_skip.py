@@ -75,3 +75,69 @@ def test_stored_icp_grid_is_read_back_and_used(redis_url, bundles, room, monkeyp
     assert calls == [1]                                      # built again, and the same
     np.testing.assert_array_equal(rebuilt.icp_target.grid.table, built.table)
     store.delete("grid")
+
+
+def test_stored_coarse_thumbnails_are_read_back_and_used(redis_url, bundles, room, monkeypatch):
+    """Registration stores the view index's coarse thumbnails; a worker that reads the record
+    back compares against them without pooling the views again, and pools them itself for a
+    record without them (stored before they existed) or with a format it does not know."""
+    import dataclasses
+
+    from service.pipeline import retrieve
+    from service.scene.registration import COARSE_FORMAT, PreparedScene, prepare_scene
+
+    bundle = next(iter(bundles.values()))
+    record = prepare_scene(room.vertices, room.faces, room.colors, room.semantic, room.movable,
+                           np.array([0.0, 0.0, 1.0]), bundle, scene_id="coarse")
+    v = len(record.view_poses)
+    assert v > 0 and record.extra["view_coarse"] == COARSE_FORMAT
+    assert record.view_coarse_depth.shape == (v, retrieve.COARSE_PIXELS)
+    assert record.view_coarse_color.shape == (v, retrieve.COARSE_PIXELS, 3)
+    built = PreparedScene.from_record(record).views.coarse
+    store = RedisStore(redis_url, prefix=f"test-coarse-{uuid.uuid4().hex[:8]}:")
+    version, _ = store.put(record)
+    got = store.get("coarse", version, skip=("embeddings",))
+    np.testing.assert_array_equal(got.view_coarse_depth, record.view_coarse_depth)
+    np.testing.assert_array_equal(got.view_coarse_color, record.view_coarse_color)
+
+    calls = []
+    original = retrieve.coarse_thumbnails
+
+    def counting(*a, **k):
+        calls.append(1)
+        return original(*a, **k)
+
+    monkeypatch.setattr(retrieve, "coarse_thumbnails", counting)
+    scene = PreparedScene.from_record(got, keep_embeddings=False)
+    assert calls == []                                       # no pooling
+    for name in ("mask", "depth", "depth2", "color", "color2"):
+        np.testing.assert_array_equal(getattr(scene.views.coarse, name), getattr(built, name))
+
+    old = dataclasses.replace(got, view_coarse_depth=np.zeros((0, 0), np.float32),
+                              view_coarse_color=np.zeros((0, 0, 3), np.float32),
+                              extra={k: x for k, x in got.extra.items() if k != "view_coarse"})
+    old.check()                                              # a record from before still loads
+    other = dataclasses.replace(got, view_coarse_depth=np.zeros_like(got.view_coarse_depth),
+                                extra={**got.extra, "view_coarse": COARSE_FORMAT + 1})
+    for stale in (old, other):
+        again = PreparedScene.from_record(stale, keep_embeddings=False).views.coarse
+        np.testing.assert_array_equal(again.depth, built.depth)
+        np.testing.assert_array_equal(again.color, built.color)
+    assert calls == [1, 1]                                   # pooled again, and the same
+    store.delete("coarse")
+
+
+def test_record_check_refuses_coarse_thumbnails_of_another_view_count(bundles, room):
+    import dataclasses
+
+    import pytest
+
+    from service.scene.registration import prepare_scene
+
+    bundle = next(iter(bundles.values()))
+    record = prepare_scene(room.vertices, room.faces, room.colors, room.semantic, room.movable,
+                           np.array([0.0, 0.0, 1.0]), bundle, scene_id="coarse-check")
+    with pytest.raises(ValueError, match="view_coarse_depth"):
+        dataclasses.replace(record, view_coarse_depth=record.view_coarse_depth[:-1]).check()
+    with pytest.raises(ValueError, match="view_coarse_color must be float32"):
+        dataclasses.replace(record, view_coarse_color=record.view_coarse_color.astype(np.float16)).check()
