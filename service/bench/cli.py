@@ -15,6 +15,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "http": ("service.bench.http", "end-to-end HTTP latency and throughput vs concurrency and worker processes"),
     "registration": ("service.bench.registration", "registration time and resident memory vs vertex count"),
     "scenes": ("service.bench.scenes", "many scenes in Redis, bounded worker cache: latency on hit vs miss"),
+    "quantize": ("service.bench.quantize", "int8 encoders (onnxruntime's quantiser) against float32: speed, fidelity"),
 }
 
 

@@ -92,6 +92,21 @@ def in_image_probability(bundle: ModelBundle, e0: np.ndarray, image: ImageEmbedd
     return out
 
 
+def level0_keep(p0: np.ndarray, cfg: RoutingConfig, gate: np.ndarray | None = None) -> np.ndarray:
+    """Sorted int64 ids of the vertices level 0 lets through, from their (N,) in-image
+    probabilities: those above the threshold, at least cfg.min_in_image (best first), at most
+    cfg.max_in_image (best first); with `gate` (ids a gate let through) only the cap applies."""
+    if gate is None:
+        keep = np.flatnonzero(p0 > cfg.in_image_threshold)
+        if len(keep) < cfg.min_in_image:
+            keep = np.argsort(-p0)[: cfg.min_in_image]
+    else:
+        keep = gate
+    if len(keep) > cfg.max_in_image:
+        keep = keep[np.argsort(-p0[keep])[: cfg.max_in_image]]
+    return np.sort(keep).astype(np.int64)
+
+
 def _top_k_per_row(dist: np.ndarray, k: int) -> np.ndarray:
     """(R, C) -> (R, min(k, C)) column indices of the k smallest values per row, ascending."""
     k = min(k, dist.shape[1])
@@ -165,19 +180,14 @@ def route(bundle: ModelBundle, vertex_embeddings: np.ndarray | Sequence[np.ndarr
     trace: list[tuple[np.ndarray, np.ndarray]] = []
 
     if candidates is None:
-        p0 = in_image_probability(bundle, per_level[0], image_embedding, cfg.chunk)
-        keep = np.flatnonzero(p0 > cfg.in_image_threshold)
-        if len(keep) < cfg.min_in_image:
-            keep = np.argsort(-p0)[: cfg.min_in_image]
+        p0, gate = in_image_probability(bundle, per_level[0], image_embedding, cfg.chunk), None
     else:
         # the gate already decided; the classifier is only used to rank and cap
-        keep = np.unique(np.asarray(candidates, np.int64))
+        gate = np.unique(np.asarray(candidates, np.int64))
         p0 = np.zeros(n_vertices, np.float32)
-        p0[keep] = in_image_probability(bundle, per_level[0][keep], image_embedding, cfg.chunk)
-        p0[keep] = np.maximum(p0[keep], 1e-3)
-    if len(keep) > cfg.max_in_image:
-        keep = keep[np.argsort(-p0[keep])[: cfg.max_in_image]]
-    hv = np.sort(keep).astype(np.int64)
+        p0[gate] = in_image_probability(bundle, per_level[0][gate], image_embedding, cfg.chunk)
+        p0[gate] = np.maximum(p0[gate], 1e-3)
+    hv = level0_keep(p0, cfg, gate)
     hc = np.zeros(len(hv), np.int64)
     score = p0[hv]
     counts = [len(hv)]
