@@ -61,6 +61,11 @@ def lower_priority(nice: int) -> None:
         log.warning("registration priority unchanged", extra={"error": str(exc)})
 
 
+def registers_embeddings(settings: Settings) -> bool:
+    """Whether registrations under `settings` run the mesh encoder and store its output."""
+    return settings.embeddings == "always" or reads_embeddings(settings.localize_method) or not settings.view_positions
+
+
 class Runtime:
     def __init__(self, settings: Settings, store: SceneStore, bundles: dict[str, ModelBundle],
                  metrics: Metrics | None = None) -> None:
@@ -156,7 +161,7 @@ class Runtime:
         record = prepare_scene(scene_mesh.vertices, scene_mesh.faces, scene_mesh.colors,
                                scene_mesh.semantic_colors, scene_mesh.movable, scene_mesh.up, bundle,
                                scene_id=scene_id, model_name=model or self.default_model, timing_ms=steps,
-                               views=self.view_config)
+                               views=self.view_config, embed=registers_embeddings(self.settings))
         version, replaced = self.store.put(record, if_absent=if_absent)
         t_stored = time.perf_counter()
         # This worker's first localisation in the new version should not pay for its ICP target,

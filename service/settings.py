@@ -55,6 +55,10 @@ class Settings(BaseSettings):
                                "a registration (seconds of CPU) yields the cores to localisations")
     localize_method: Literal["views", "paper", "hybrid"] = Field(
         "views", description="views: view retrieval + ICP; paper: GATs-Loc routing; hybrid: both")
+    embeddings: Literal["auto", "always"] = Field(
+        "auto", description="auto: registration runs the mesh encoder only when this deployment reads its output "
+        "(localize_method paper or hybrid, or no view index); always: for every scene (other workers sharing the "
+        "store run another method). Without them a 100k-vertex scene takes 150 MB less in the store")
     view_positions: int = Field(160, ge=0, le=2000, description="camera positions of a scene's view index "
                                 "(x 16 yaws x 3 pitches); 0 = no view index")
 

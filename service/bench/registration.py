@@ -2,7 +2,8 @@
 
 For each size the benchmark scene is resampled (service/bench/common.py) and registered in a
 fresh process, as a worker of the service does it: parse the uploaded PLY files
-(`load_scene_mesh`), `prepare_scene` (normals, neighbour lists, features, mesh encoder), then
+(`load_scene_mesh`), `prepare_scene` (normals, neighbour lists, features, the mesh encoder when
+`--embeddings` and the default method ask for it, the view index, the ICP grid), then
 the per-worker `PreparedScene` (ICP target). Memory is the resident-set growth of that process
 while it holds the prepared scene (everything else freed), and its peak during registration.
 Baseline measured in the same run on the same mesh: the FPFH baseline's per-scene preparation.
@@ -28,6 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sizes", default="25000,50000,100000,200000", help="comma list of vertex counts")
     p.add_argument("--repeats", type=int, default=1, help="registrations per size (median reported)")
     p.add_argument("--no-fpfh", action="store_true", help="skip the FPFH preparation baseline")
+    p.add_argument("--embeddings", choices=("auto", "always"), default="auto",
+                   help="the service's RELOC_EMBEDDINGS: auto (the default) runs the mesh encoder only for a method "
+                        "that reads its output; always runs it for every scene")
 
 
 def _proc_status() -> dict[str, int]:
@@ -51,7 +55,7 @@ def _reset_peak() -> None:
 
 
 def register_once(model_path: str, threads: int, mesh_path: str, semantic_path: str, dynamic: str, up: str,
-                  fpfh: bool, record_path: str) -> dict:
+                  fpfh: bool, record_path: str, embeddings: str = "auto") -> dict:
     """Runs in a fresh process: one registration as the worker that answers the PUT does it,
     its step times, the memory it leaves in that process (including what onnxruntime keeps
     from the mesh encoder run) and its peak. Writes the record to record_path (.npz)."""
@@ -59,6 +63,8 @@ def register_once(model_path: str, threads: int, mesh_path: str, semantic_path: 
     from service.pipeline.encoders import ModelBundle
     from service.scene.load import load_scene_mesh
     from service.scene.registration import PreparedScene, prepare_scene
+    from service.runtime import registers_embeddings
+    from service.settings import Settings
     from service.store.base import COARSE_VIEW, PER_VIEW
 
     single_threaded_blas()
@@ -75,7 +81,8 @@ def register_once(model_path: str, threads: int, mesh_path: str, semantic_path: 
     t1 = time.perf_counter()
     steps: dict[str, float] = {}
     record = prepare_scene(mesh.vertices, mesh.faces, mesh.colors, mesh.semantic_colors, mesh.movable, mesh.up,
-                           bundle, scene_id="bench", model_name=bundle.name, timing_ms=steps)
+                           bundle, scene_id="bench", model_name=bundle.name, timing_ms=steps,
+                           embed=registers_embeddings(Settings(embeddings=embeddings)))
     record.version = 1
     t2 = time.perf_counter()
     prepared = PreparedScene.from_record(record)
@@ -160,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
                     one = pool.apply(register_once, (path, n_threads, mesh_path, sem_path,
                                                      json.dumps(common.dynamic_classes(mesh)),
                                                      json.dumps(np.asarray(mesh.up).tolist()),
-                                                     not args.no_fpfh and r == 0, record_path))
+                                                     not args.no_fpfh and r == 0, record_path, args.embeddings))
                 with ctx.Pool(1, maxtasksperchild=1) as pool:
                     one.update(pool.apply(hold_once, (path, n_threads, record_path)))
                 runs.append(one)
@@ -171,7 +178,7 @@ def run(args: argparse.Namespace) -> int:
             best["repeats_total_ms"] = [x["total_ms"] for x in runs]
             results.append(best)
     figures = {"machine": info, "model": os.path.basename(path), "onnx_threads": n_threads, "source": base.source,
-               "sizes": results}
+               "embeddings": args.embeddings, "sizes": results}
     _report(figures)
     common.write_json(args.out, figures)
     return 0

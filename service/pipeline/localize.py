@@ -10,7 +10,8 @@ A short list of timed stages, shared by the HTTP route and `reloc eval`. Three m
 - 'hybrid': the paper's RANSAC pose joins the retrieved views as one more ICP candidate.
 
 `reloc eval` decides the default (the model card has the figures of all three). A scene
-registered without a view index is localised with 'paper'.
+registered without a view index is localised with 'paper', one without vertex embeddings with
+'views'.
 """
 from __future__ import annotations
 
@@ -99,6 +100,8 @@ def localize(bundle: ModelBundle, scene: PreparedScene, color: np.ndarray, depth
     if coverage < cfg.min_valid_depth:
         return _failed("depth_mostly_missing", clock)
     method = cfg.method if scene.views is not None else "paper"
+    if method != "views" and not scene.has_embeddings:
+        method = "views"   # registered without embeddings (service.settings `embeddings`): it has a view index
     if method == "views":
         return _localize_views(scene, color, depth, intr, cfg, clock, coverage)
     if method not in ("paper", "hybrid"):

@@ -36,7 +36,7 @@ def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarr
                   bundle: ModelBundle, scene_id: str = "scene", model_name: str | None = None,
                   timing_ms: dict[str, float] | None = None,
                   views: ViewIndexConfig | None = ViewIndexConfig(),
-                  keyframes: list | None = None) -> SceneRecord:
+                  keyframes: list | None = None, embed: bool = True) -> SceneRecord:
     """Everything the store keeps of one scene version.
 
     mesh_vertices: (N, 3) float32 metres, world frame; faces: (M, 3) int32; colors: (N, 3) uint8;
@@ -45,8 +45,12 @@ def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarr
     views: how to render the view index; None registers the scene without one (then only the
     network's correspondences can localise in it). keyframes: real frames of the scene with
     known poses, [(colour, depth, intrinsics, world_from_camera)], added to the view index
-    (the per-scene refinement of the 'views' method).
+    (the per-scene refinement of the 'views' method). embed=False skips the mesh encoder and
+    stores an (N, 0) embedding matrix: only the 'paper' and 'hybrid' methods read it, and a
+    scene without it is localised with 'views' (so it needs a view index).
     """
+    if not embed and views is None:
+        raise ValueError("a scene without a view index needs its vertex embeddings (embed=True)")
     t = time.perf_counter()
     times = timing_ms if timing_ms is not None else {}
 
@@ -65,8 +69,11 @@ def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarr
     neighbours = neighbour_lists(faces, n, bundle.neighbours)
     lap("neighbours")
     features = vertex_features(vertices, normals, colors, semantic_colors, center, scale)
-    embeddings = np.ascontiguousarray(bundle.embed_mesh(features, neighbours), dtype=np.float16)
-    lap("mesh_encoder")
+    if embed:
+        embeddings = np.ascontiguousarray(bundle.embed_mesh(features, neighbours), dtype=np.float16)
+        lap("mesh_encoder")
+    else:
+        embeddings = np.zeros((n, 0), np.float16)
     static = np.ones(n, dtype=bool) if movable is None else ~np.asarray(movable, dtype=bool)
     index = build_view_index(vertices, faces, colors, up, views) if views is not None else ViewIndex.empty()
     if keyframes:
@@ -132,6 +139,12 @@ class PreparedScene:
                 raise ValueError(f"scene {self.scene_id!r} was cut into levels "
                                  f"{[e.shape[1] for e in self._levels]}, not {list(level_dims)}")
             return self._levels
+
+    @property
+    def has_embeddings(self) -> bool:
+        """Whether the scene was registered with its vertex embeddings (this worker may have
+        dropped them from its copy, or cut them by level)."""
+        return self._levels is not None or self.record.embeddings.shape[1] > 0
 
     @property
     def version(self) -> int:

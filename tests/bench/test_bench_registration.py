@@ -3,27 +3,31 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from service.cli import main
 
 
-def test_bench_registration_reports_time_and_memory(model_root, tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("embeddings,sizes", [("always", [2000, 4000]), ("auto", [2000])])
+def test_bench_registration_reports_time_and_memory(model_root, tmp_path, monkeypatch, capsys, embeddings, sizes):
     monkeypatch.setenv("RELOC_BENCH_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "registration.json"
-    assert main(["bench", "registration", "--data", "scenes/sample", "--sizes", "2000,4000",
-                 "--models-dir", str(model_root), "--threads", "1", "--out", str(out)]) == 0
+    assert main(["bench", "registration", "--data", "scenes/sample", "--sizes", ",".join(map(str, sizes)),
+                 "--models-dir", str(model_root), "--threads", "1", "--embeddings", embeddings, "--out", str(out)]) == 0
     f = json.loads(out.read_text())
-    assert f["machine"]["cores"] >= 1
-    sizes = f["sizes"]
-    assert [s["requested_vertices"] for s in sizes] == [2000, 4000]
-    for s in sizes:
+    assert f["machine"]["cores"] >= 1 and f["embeddings"] == embeddings
+    assert [s["requested_vertices"] for s in f["sizes"]] == sizes
+    for s in f["sizes"]:
         assert abs(s["vertices"] - s["requested_vertices"]) <= 0.05 * s["requested_vertices"]
         assert s["total_ms"] >= s["prepare_ms"] > 0 and s["parse_ms"] > 0
-        assert {"normals", "neighbours", "mesh_encoder", "views"} <= set(s["steps_ms"])
+        assert {"normals", "neighbours", "views", "icp_grid"} <= set(s["steps_ms"])
+        # the default method reads no embeddings: `auto` skips the mesh encoder
+        assert ("mesh_encoder" in s["steps_ms"]) == (embeddings == "always")
         assert s["views"] > 1000 and 0 < s["view_index_mb"] < s["record_arrays_mb"]
         assert s["record_arrays_mb"] > 0 and s["rss_peak_mb"] >= 0
         assert s["fpfh_prepare_ms"] > 0
     # a worker holds the arrays of the record: the per-vertex ones grow with the mesh, the view
     # index does not
-    per_vertex = [s["record_arrays_mb"] - s["view_index_mb"] for s in sizes]
-    assert per_vertex[1] > 1.5 * per_vertex[0]
+    per_vertex = [s["record_arrays_mb"] - s["view_index_mb"] for s in f["sizes"]]
+    assert len(per_vertex) == 1 or per_vertex[1] > 1.5 * per_vertex[0]
     assert "registration per scene" in capsys.readouterr().out

@@ -142,3 +142,41 @@ def test_a_views_worker_holds_no_embeddings(prepared, frame):
                      frame.intrinsics.cx, frame.intrinsics.cy)
     out = localize(bundle, scene, f.color, f.depth, f.intrinsics)
     assert out.world_from_camera is not None
+
+
+def test_a_scene_registered_without_embeddings_is_localised_by_views(prepared, bundles, room, frame):
+    """embed=False (the service's default for its default method) skips the mesh encoder; a
+    worker configured for the paper method localises such a scene by its views instead of
+    failing on the missing embeddings."""
+    bundle, with_embeddings, _ = prepared
+    steps: dict[str, float] = {}
+    record = prepare_scene(room.vertices, room.faces, room.colors, room.semantic, room.movable,
+                           np.array([0.0, 0.0, 1.0]), bundle, scene_id="lean", timing_ms=steps, embed=False)
+    assert record.embeddings.shape == (len(room.vertices), 0) and "mesh_encoder" not in steps
+    record.check()
+    np.testing.assert_array_equal(record.view_depth, with_embeddings.view_depth)   # the rest is the same
+    assert record.info()["embedding_dim"] == 0
+    scene = PreparedScene.from_record(record)
+    assert not scene.has_embeddings and PreparedScene.from_record(with_embeddings).has_embeddings
+    f = decode_frame(frame.color_png, frame.depth_png, frame.intrinsics.fx, frame.intrinsics.fy,
+                     frame.intrinsics.cx, frame.intrinsics.cy)
+    for method in ("paper", "hybrid"):
+        out = localize(bundle, scene, f.color, f.depth, f.intrinsics, LocalizeConfig(method=method))
+        assert out.world_from_camera is not None and out.feature_names == VIEW_FEATURES
+        assert "encode" not in out.timing_ms
+    with pytest.raises(ValueError, match="view index"):
+        prepare_scene(room.vertices, room.faces, room.colors, room.semantic, room.movable,
+                      np.array([0.0, 0.0, 1.0]), bundle, scene_id="none", views=None, embed=False)
+
+
+def test_a_paper_worker_keeps_using_embeddings_it_cut_by_level(prepared, frame):
+    """Cutting the embeddings by level drops the matrix from the worker's copy; the scene still
+    counts as one with embeddings, so the paper method keeps running on it."""
+    bundle, record, _ = prepared
+    scene = PreparedScene.from_record(record)
+    scene.embedding_levels(bundle.level_dims)
+    assert scene.record.embeddings.shape[1] == 0 and scene.has_embeddings
+    f = decode_frame(frame.color_png, frame.depth_png, frame.intrinsics.fx, frame.intrinsics.fy,
+                     frame.intrinsics.cx, frame.intrinsics.cy)
+    out = localize(bundle, scene, f.color, f.depth, f.intrinsics, PAPER)
+    assert "encode" in out.timing_ms and "route" in out.timing_ms

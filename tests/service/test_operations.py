@@ -173,3 +173,15 @@ def test_registration_thread_runs_at_lower_priority():
         assert loc == base
     finally:
         runtime.close()
+
+
+def test_registrations_run_the_mesh_encoder_only_where_its_output_is_read():
+    from service.runtime import registers_embeddings
+
+    assert not registers_embeddings(Settings())                                  # views: never reads them
+    assert registers_embeddings(Settings(embeddings="always"))
+    assert registers_embeddings(Settings(localize_method="paper"))
+    assert registers_embeddings(Settings(localize_method="hybrid"))
+    assert registers_embeddings(Settings(view_positions=0))                     # no view index: paper fallback
+    with pytest.raises(Exception):
+        Settings(embeddings="never")
