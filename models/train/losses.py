@@ -33,7 +33,7 @@ class FrameBatch:
     offset: torch.Tensor
 
 
-_SIBLINGS = [None] + [torch.from_numpy(children_table(l - 1)) for l in range(1, NUM_LEVELS)]
+_SIBLINGS = [None] + [torch.from_numpy(children_table(l - 1).copy()) for l in range(1, NUM_LEVELS)]  # the table is read-only
 
 
 def siblings(cells: torch.Tensor, level: int) -> torch.Tensor:
