@@ -13,6 +13,8 @@ from typing import Literal
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from service.pipeline.confidence import DEFAULT_THRESHOLD
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
 MiB = 1024 * 1024
 
@@ -48,7 +50,7 @@ class Settings(BaseSettings):
     retry_after_s: int = Field(1, ge=1)
     ort_threads: int = Field(0, ge=0, description="onnxruntime intra-op threads; 0 = cores / workers")
 
-    confidence_threshold: float = Field(0.5, ge=0.0, le=1.0, description="below it a pose is 'limited'")
+    confidence_threshold: float = Field(DEFAULT_THRESHOLD, ge=0.0, le=1.0, description="below it a pose is 'limited'")
     min_valid_depth_fraction: float = Field(0.05, ge=0.0, le=1.0)
     cache_scenes: int = Field(8, ge=1, description="prepared scenes each worker keeps (LRU)")
     register_nice: int = Field(10, ge=0, le=19, description="niceness added to the registration thread, so that "

@@ -21,7 +21,41 @@ def method_summary(records: list[dict]) -> dict:
         from service.pipeline.confidence import roc_auc
 
         out["confidence_auc"] = roc_auc([c for c, _ in confs], [y for _, y in confs])
+        out["flags"] = flag_counts(records)
     return out
+
+
+GROSS_M = 0.5   # an answer this far off (metres) is a gross error, not a near miss
+
+
+def flag_counts(records: list[dict]) -> dict[str, int]:
+    """How honest the status is: answers with a pose, right or wrong (wrong: off by more than
+    5 cm or 5 degrees; gross: more than GROSS_M), counted by status 'ok' or 'limited'."""
+    out = {f"{kind}_{status}": 0 for kind in ("right", "wrong", "gross") for status in ("ok", "limited")}
+    for r in records:
+        if r.get("world_from_camera") is None or r.get("status") not in ("ok", "limited") \
+                or not r.get("has_ground_truth", True):
+            continue
+        kinds = ["right"] if r.get("correct") else ["wrong"]
+        t = r.get("translation_error_m")
+        if not r.get("correct") and t is not None and math.isfinite(t) and t > GROSS_M:
+            kinds.append("gross")
+        for kind in kinds:
+            out[f"{kind}_{r['status']}"] += 1
+    return out
+
+
+def flags_line(name: str, s: dict) -> str | None:
+    """One line per method: the confidence's AUC and what its status flagged."""
+    f = s.get("flags")
+    if not f:
+        return None
+
+    def part(kind: str) -> str:
+        return f"{f[kind + '_limited']} of {f[kind + '_limited'] + f[kind + '_ok']}"
+
+    return (f"  {name}: confidence AUC {_f(s.get('confidence_auc', float('nan')))}; flagged 'limited': "
+            f"{part('wrong')} wrong answers ({part('gross')} off by more than {GROSS_M} m), {part('right')} right ones")
 
 
 def table(summaries: dict[str, dict]) -> str:

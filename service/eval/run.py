@@ -23,7 +23,7 @@ import numpy as np
 
 from service.eval.metrics import dcre, pose_errors, write_submission
 from service.eval.methods import (METHOD_NAMES, FpfhMethod, OracleMethod, OursMethod, RetrievalMethod, SceneAssets)
-from service.eval.report import build_report, method_summary, table, timing_table
+from service.eval.report import GROSS_M, build_report, flags_line, method_summary, table, timing_table
 from service.progress import Progress
 
 POSE_T, POSE_R = 0.05, 5.0
@@ -268,6 +268,9 @@ def evaluate(args: argparse.Namespace) -> dict:
 
     print(table(summaries))
     print(timing_table(summaries))
+    flags = [line for line in (flags_line(n, s) for n, s in summaries.items()) if line]
+    if flags:
+        print("status (threshold of the run's localize config):\n" + "\n".join(flags))
     if not any(r.get("has_ground_truth", True) for recs in records.values() for r in recs):
         print("note: these frames have no ground-truth poses (e.g. RIO10's hidden test split): the metrics above "
               "are not measurements; use --submission for the benchmark's server")
@@ -318,6 +321,8 @@ def calibrate(records: dict[str, list[dict]], primary: str, args: argparse.Names
     fitted_auc = roc_auc(model.predict(x), y)
     splits = _two_fold_aucs(x, y, names, args.seed, CV_REPEATS)
     cv_auc, repeated = splits[0], float(np.nanmean(splits))   # the first split is the seed's single 2-fold
+    thresholds = _threshold_table(x, y, np.array([r.get("translation_error_m", np.nan) for r in recs], float), names,
+                                  args.seed)
     # what each feature adds: the repeated 2-fold AUC of the model fitted without it
     without = {f: float(np.nanmean(_two_fold_aucs(np.delete(x, i, axis=1), y, names[:i] + names[i + 1:], args.seed,
                                                    CV_REPEATS)))
@@ -325,7 +330,7 @@ def calibrate(records: dict[str, list[dict]], primary: str, args: argparse.Names
     model.meta = {"method": name, "dataset": args.data, "split": args.split, "frames": int(len(y)),
                   "correct": int(y.sum()), "auc_fitted": fitted_auc, "auc_2fold": cv_auc,
                   f"auc_2fold_mean_of_{CV_REPEATS}": repeated, "auc_prior": prior_auc,
-                  f"auc_2fold_mean_of_{CV_REPEATS}_without": without,
+                  f"auc_2fold_mean_of_{CV_REPEATS}_without": without, "thresholds_out_of_fold": thresholds,
                   "fitted_at": datetime.now(timezone.utc).isoformat(timespec="seconds")}
     path = save_model(model, args.calibration_out)
     print(f"calibrated confidence on {len(y)} frames of {name} ({int(y.sum())} correct): AUC prior {prior_auc:.3f}, "
@@ -333,7 +338,48 @@ def calibrate(records: dict[str, list[dict]], primary: str, args: argparse.Names
     if without:
         print(f"  2-fold AUC (mean of {CV_REPEATS} splits) without one feature: "
               + ", ".join(f"{f} {a:.3f}" for f, a in without.items()))
+    print("  status threshold, on out-of-fold confidences (the seed's 2-fold split): answers flagged 'limited'")
+    for t in thresholds:
+        print(f"    {t['threshold']:.2f}: wrong {t['wrong_flagged']} of {t['wrong']}, off by > {GROSS_M} m "
+              f"{t['gross_flagged']} of {t['gross']}, right {t['right_flagged']} of {t['right']}; "
+              f"right among 'ok' {t['ok_precision']:.3f}")
     return model.meta
+
+
+THRESHOLDS = (0.5, 0.6, 0.7, 0.8, 0.9)
+
+
+def _out_of_fold(x: np.ndarray, y: np.ndarray, names: tuple[str, ...], idx: np.ndarray,
+                 everything) -> np.ndarray:
+    """Confidences of 2-fold cross-fitting over the permutation idx (a fold with one class
+    only is scored by the model `everything` fitted on all frames)."""
+    from service.pipeline.confidence import fit_model
+
+    halves, scores = (idx[: len(y) // 2], idx[len(y) // 2:]), np.zeros(len(y))
+    for a, b in (halves, halves[::-1]):
+        try:
+            scores[b] = fit_model(x[a], y[a], names).predict(x[b])
+        except ValueError:
+            scores[b] = everything.predict(x[b])
+    return scores
+
+
+def _threshold_table(x: np.ndarray, y: np.ndarray, t_err: np.ndarray, names: tuple[str, ...], seed: int) -> list[dict]:
+    """For each status threshold: how many wrong, grossly wrong and right answers its
+    out-of-fold confidence would flag 'limited' (the seed's first 2-fold split)."""
+    from service.pipeline.confidence import fit_model
+
+    scores = _out_of_fold(x, y, names, np.random.default_rng(seed).permutation(len(y)), fit_model(x, y, names))
+    gross = ~y & (np.nan_to_num(t_err, nan=np.inf) > GROSS_M)
+    out = []
+    for t in THRESHOLDS:
+        low = scores < t
+        ok = int((~low).sum())
+        out.append({"threshold": t, "wrong": int((~y).sum()), "wrong_flagged": int((low & ~y).sum()),
+                    "gross": int(gross.sum()), "gross_flagged": int((low & gross).sum()), "right": int(y.sum()),
+                    "right_flagged": int((low & y).sum()),
+                    "ok_precision": float((~low & y).sum() / ok) if ok else float("nan")})
+    return out
 
 
 CV_REPEATS = 20
@@ -348,14 +394,7 @@ def _two_fold_aucs(x: np.ndarray, y: np.ndarray, names: tuple[str, ...], seed: i
     everything = fit_model(x, y, names)
     rng, aucs = np.random.default_rng(seed), []
     for _ in range(repeats):
-        idx = rng.permutation(len(y))
-        halves, scores = (idx[: len(y) // 2], idx[len(y) // 2:]), np.zeros(len(y))
-        for a, b in (halves, halves[::-1]):
-            try:
-                scores[b] = fit_model(x[a], y[a], names).predict(x[b])
-            except ValueError:
-                scores[b] = everything.predict(x[b])
-        aucs.append(roc_auc(scores, y))
+        aucs.append(roc_auc(_out_of_fold(x, y, names, rng.permutation(len(y)), everything), y))
     return aucs
 
 

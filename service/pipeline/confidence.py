@@ -27,6 +27,11 @@ FEATURES = ("log_inliers", "inlier_ratio", "inlier_rmse", "icp_fitness", "icp_rm
 # over the largest eigenvalue of the matched normals' scatter). Tried and dropped: the share of
 # candidates ending on the answer (2-fold AUC 0.886 without it, 0.885 with it, on data/calib).
 VIEW_FEATURES = ("icp_fitness", "icp_rmse", "photometric", "margin", "depth_coverage", "log_points", "constraint")
+# Below it a pose is 'limited' (RELOC_CONFIDENCE_THRESHOLD). Chosen on the out-of-fold
+# confidences of data/calib48 (`reloc eval --calibrate` prints the table): at 0.8, 58 % of the
+# wrong answers and 74 % of those off by more than 0.5 m are flagged, and 4.7 % of the right
+# ones; 96.7 % of the 'ok' answers are right (93.8 % at 0.5).
+DEFAULT_THRESHOLD = 0.8
 DEFAULT_PATH = os.path.join(os.path.dirname(__file__), "confidence.json")
 # The fitted parameters of the 'views' method (VIEW_FEATURES).
 VIEWS_PATH = os.path.join(os.path.dirname(__file__), "confidence_views.json")

@@ -126,7 +126,8 @@ def decode_depth(data: bytes, depth_scale: float = 1000.0, max_depth_m: float = 
     raw = _load(img, "depth")
     if raw.ndim != 2:
         raise DecodeError("depth must be a single-channel PNG")
-    depth = raw.astype(np.float32) / np.float32(depth_scale)
+    with np.errstate(over="ignore"):   # a tiny depth_scale overflows to inf, which the next line drops
+        depth = raw.astype(np.float32) / np.float32(depth_scale)
     depth[~(depth <= max_depth_m)] = 0.0
     return depth
 

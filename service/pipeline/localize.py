@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.geometry import Intrinsics
-from service.pipeline.confidence import (FEATURES, VIEW_FEATURES, VIEWS_PATH, confidence_features, load_model,
-                                         pose_confidence, view_confidence_features)
+from service.pipeline.confidence import (DEFAULT_THRESHOLD, FEATURES, VIEW_FEATURES, VIEWS_PATH, confidence_features,
+                                         load_model, pose_confidence, view_confidence_features)
 from service.pipeline.correspond import correspondences
 from service.pipeline.encoders import ModelBundle
 from service.pipeline.icp import IcpConfig, icp_source_points, refine_icp
@@ -42,7 +42,7 @@ class LocalizeConfig:
     """confidence_threshold: below it a pose is 'limited'; min_valid_depth: fraction of pixels
     with depth below which no pose is tried ('depth_mostly_missing'); icp: refine or not."""
 
-    confidence_threshold: float = 0.5
+    confidence_threshold: float = DEFAULT_THRESHOLD
     min_valid_depth: float = 0.05
     icp: bool = True
     seed: int = 0
