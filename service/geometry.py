@@ -204,7 +204,8 @@ def parent_cell(cell: np.ndarray, level: int) -> np.ndarray:
 def children_table(level: int) -> np.ndarray:
     """(cells at level, k) int64: the flat indices at level+1 of each cell's children,
     in a fixed order (k = 2 for level 0, else 4). Made once per level and read-only (routing
-    asks for it on every request: rebuilding it cost 1.7 ms a frame)."""
+    asks for it on every request: rebuilding it cost 1.7 ms a frame in the cProfile of
+    `reloc bench stages --method paper --profile`)."""
     rows, cols = LEVEL_SHAPES[level]
     crows, ccols = LEVEL_SHAPES[level + 1]
     fr, fc = crows // rows, ccols // cols

@@ -128,8 +128,9 @@ class PreparedViews:
 
 def coarse_thumbnails(index: ViewIndex, block: int = 512) -> tuple[np.ndarray, np.ndarray]:
     """(V, COARSE_PIXELS) float32 depth and (V, COARSE_PIXELS, 3) float32 colour: the 8 x 6
-    thumbnails of the first retrieval pass. Registration stores them with the index: pooling
-    7,680 views took 60-70 ms of the 150 ms a worker spent on a scene it had not cached.
+    thumbnails of the first retrieval pass. Registration stores them with the index, so that a
+    worker does not pool 7,680 views for a scene it has not cached (with that, and hiredis, the
+    scene lookup of a cache miss fell from 155-194 ms to 86-89 ms in `reloc bench scenes`).
     In blocks of views, converted as they go: converting all of them at once to float32 (70 MB
     of fresh memory) took longer than the pooling."""
     parts = [_coarse(index.depth[s:s + block].astype(np.float32),
