@@ -15,7 +15,6 @@ registered without a view index is localised with 'paper', one without vertex em
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,6 +27,7 @@ from service.pipeline.encoders import ModelBundle
 from service.pipeline.icp import IcpConfig, icp_source_points, refine_icp
 from service.pipeline.ransac import RansacConfig, solve_pose
 from service.pipeline.retrieve import RetrieveConfig, localize_by_views
+from service.pipeline.timing import StageClock
 from service.pipeline.routing import RoutingConfig, route
 from service.scene.registration import PreparedScene
 
@@ -70,23 +70,7 @@ class LocalizeOutcome:
     feature_names: tuple[str, ...] = FEATURES
 
 
-class _Clock:
-    def __init__(self) -> None:
-        self.times: dict[str, float] = {}
-        self._t = time.perf_counter()
-
-    def lap(self, stage: str) -> None:
-        now = time.perf_counter()
-        self.times[stage] = round((now - self._t) * 1000.0, 3)
-        self._t = now
-
-    def merge(self, times: dict[str, float]) -> None:
-        """Stages timed elsewhere (up to now)."""
-        self.times.update(times)
-        self._t = time.perf_counter()
-
-
-def _failed(reason: str, clock: _Clock, inliers: int = 0, n_corr: int = 0) -> LocalizeOutcome:
+def _failed(reason: str, clock: StageClock, inliers: int = 0, n_corr: int = 0) -> LocalizeOutcome:
     return LocalizeOutcome(None, 0.0, "failed", reason, inliers, clock.times, n_corr)
 
 
@@ -95,7 +79,7 @@ def localize(bundle: ModelBundle, scene: PreparedScene, color: np.ndarray, depth
     """color: (H, W, 3) uint8; depth: (H, W) float32 metres registered to color, 0 = none;
     intr: of color. The pose maps OpenCV camera points into the scene's mesh frame."""
     cfg = config or LocalizeConfig()
-    clock = _Clock()
+    clock = StageClock()
     coverage = float(np.count_nonzero(depth > 0)) / max(depth.size, 1)
     if coverage < cfg.min_valid_depth:
         return _failed("depth_mostly_missing", clock)
@@ -144,7 +128,7 @@ def localize(bundle: ModelBundle, scene: PreparedScene, color: np.ndarray, depth
 
 
 def _localize_views(scene: PreparedScene, color: np.ndarray, depth: np.ndarray, intr: Intrinsics,
-                    cfg: LocalizeConfig, clock: _Clock, coverage: float, extra_poses: np.ndarray | None = None,
+                    cfg: LocalizeConfig, clock: StageClock, coverage: float, extra_poses: np.ndarray | None = None,
                     n_corr: int = 0) -> LocalizeOutcome:
     """The 'views' method (and the end of 'hybrid'): retrieval + verified ICP + confidence."""
     out = localize_by_views(scene.views, scene.icp_target, color, depth, intr, np.random.default_rng(cfg.seed),

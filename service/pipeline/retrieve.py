@@ -20,6 +20,7 @@ import numpy as np
 from service.geometry import Intrinsics, rotation_error_deg, transform_points
 from service.pipeline.icp import (IcpConfig, IcpTarget, fit_cost, icp_source_points, luminance, photometric_agreement,
                                  refine_icp, rotations_from_vectors)
+from service.pipeline.timing import StageClock
 from service.scene.views import (COARSE_FACTOR, COLOR_SCALE, THUMB_HEIGHT, THUMB_WIDTH, QueryThumbnail, ViewIndex,
                                  box_down, query_thumbnail)
 
@@ -383,18 +384,9 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
                       extra_poses: np.ndarray | None = None) -> RetrieveOutcome:
     """The pose of one RGB-D frame from the scene's views (and any extra candidate poses,
     (E, 4, 4), e.g. from correspondences), verified against the static mesh."""
-    import time
-
     cfg = config or RetrieveConfig()
-    times: dict[str, float] = {}
-    t = time.perf_counter()
-
-    def lap(name: str) -> None:
-        nonlocal t
-        now = time.perf_counter()
-        times[name] = round((now - t) * 1000.0, 3)
-        t = now
-
+    clock = StageClock()
+    lap, times = clock.lap, clock.times
     query = query_thumbnail(depth, color, intr)
     lap("thumbnail")
     order = nearest_views(views, query, cfg)

@@ -21,6 +21,7 @@ from service.pipeline.encoders import ModelBundle
 from service.pipeline.icp import IcpTarget, NearestGrid
 from service.pipeline.retrieve import PreparedViews, coarse_thumbnails
 from service.pipeline.routing import split_levels
+from service.pipeline.timing import StageClock
 from service.scene.features import neighbour_lists, normalisation, vertex_features, vertex_normals
 from service.scene.views import ViewIndex, ViewIndexConfig, build_view_index, concatenate, keyframe_index
 from service.store.base import SceneRecord
@@ -51,15 +52,7 @@ def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarr
     """
     if not embed and views is None:
         raise ValueError("a scene without a view index needs its vertex embeddings (embed=True)")
-    t = time.perf_counter()
-    times = timing_ms if timing_ms is not None else {}
-
-    def lap(name: str) -> None:
-        nonlocal t
-        now = time.perf_counter()
-        times[name] = round((now - t) * 1000.0, 3)
-        t = now
-
+    lap = StageClock(timing_ms).lap
     vertices = np.ascontiguousarray(mesh_vertices, dtype=np.float32)
     faces = np.ascontiguousarray(faces, dtype=np.int32)
     n = len(vertices)
