@@ -319,14 +319,16 @@ def calibrate(records: dict[str, list[dict]], primary: str, args: argparse.Names
     prior_auc = roc_auc(prior(names).predict(x), y)
     model = fit_model(x, y, names)
     fitted_auc = roc_auc(model.predict(x), y)
-    splits = _two_fold_aucs(x, y, names, args.seed, CV_REPEATS)
-    cv_auc, repeated = splits[0], float(np.nanmean(splits))   # the first split is the seed's single 2-fold
-    thresholds = _threshold_table(x, y, np.array([r.get("translation_error_m", np.nan) for r in recs], float), names,
-                                  args.seed)
+    splits = _two_fold_scores(x, y, names, args.seed, CV_REPEATS, model)
+    aucs = [roc_auc(scores, y) for scores in splits]
+    cv_auc, repeated = aucs[0], float(np.nanmean(aucs))   # the first split is the seed's single 2-fold
+    thresholds = _threshold_table(splits[0], y, np.array([r.get("translation_error_m", np.nan) for r in recs], float))
     # what each feature adds: the repeated 2-fold AUC of the model fitted without it
-    without = {f: float(np.nanmean(_two_fold_aucs(np.delete(x, i, axis=1), y, names[:i] + names[i + 1:], args.seed,
-                                                   CV_REPEATS)))
-               for i, f in enumerate(names)} if len(names) > 1 else {}
+    without = {}
+    for i, f in enumerate(names if len(names) > 1 else ()):
+        xi, ni = np.delete(x, i, axis=1), names[:i] + names[i + 1:]
+        without[f] = float(np.nanmean([roc_auc(scores, y)
+                                       for scores in _two_fold_scores(xi, y, ni, args.seed, CV_REPEATS)]))
     model.meta = {"method": name, "dataset": args.data, "split": args.split, "frames": int(len(y)),
                   "correct": int(y.sum()), "auc_fitted": fitted_auc, "auc_2fold": cv_auc,
                   f"auc_2fold_mean_of_{CV_REPEATS}": repeated, "auc_prior": prior_auc,
@@ -364,12 +366,9 @@ def _out_of_fold(x: np.ndarray, y: np.ndarray, names: tuple[str, ...], idx: np.n
     return scores
 
 
-def _threshold_table(x: np.ndarray, y: np.ndarray, t_err: np.ndarray, names: tuple[str, ...], seed: int) -> list[dict]:
-    """For each status threshold: how many wrong, grossly wrong and right answers its
-    out-of-fold confidence would flag 'limited' (the seed's first 2-fold split)."""
-    from service.pipeline.confidence import fit_model
-
-    scores = _out_of_fold(x, y, names, np.random.default_rng(seed).permutation(len(y)), fit_model(x, y, names))
+def _threshold_table(scores: np.ndarray, y: np.ndarray, t_err: np.ndarray) -> list[dict]:
+    """For each status threshold: how many wrong, grossly wrong and right answers (y, and the
+    translation errors t_err) the out-of-fold confidences `scores` would flag 'limited'."""
     gross = ~y & (np.nan_to_num(t_err, nan=np.inf) > GROSS_M)
     out = []
     for t in THRESHOLDS:
@@ -385,17 +384,16 @@ def _threshold_table(x: np.ndarray, y: np.ndarray, t_err: np.ndarray, names: tup
 CV_REPEATS = 20
 
 
-def _two_fold_aucs(x: np.ndarray, y: np.ndarray, names: tuple[str, ...], seed: int, repeats: int) -> list[float]:
-    """AUC of out-of-fold confidences, 2 folds, for each of `repeats` random splits (with a
-    handful of wrong poses one split is noisy: average them). A fold with one class only
-    scores its half with the model fitted on everything."""
-    from service.pipeline.confidence import fit_model, roc_auc
+def _two_fold_scores(x: np.ndarray, y: np.ndarray, names: tuple[str, ...], seed: int, repeats: int,
+                     everything=None) -> list[np.ndarray]:
+    """Out-of-fold confidences, 2 folds, for each of `repeats` random splits of the seed (with
+    a handful of wrong poses one split is noisy: average their AUCs). A fold with one class
+    only is scored by `everything`, the model fitted on all frames (fitted here when not given)."""
+    from service.pipeline.confidence import fit_model
 
-    everything = fit_model(x, y, names)
-    rng, aucs = np.random.default_rng(seed), []
-    for _ in range(repeats):
-        aucs.append(roc_auc(_out_of_fold(x, y, names, rng.permutation(len(y)), everything), y))
-    return aucs
+    everything = everything if everything is not None else fit_model(x, y, names)
+    rng = np.random.default_rng(seed)
+    return [_out_of_fold(x, y, names, rng.permutation(len(y)), everything) for _ in range(repeats)]
 
 
 def run(args: argparse.Namespace) -> int:

@@ -168,7 +168,8 @@ class PreparedScene:
                                        colors=record.colors[static], grid=grid)
         views = None
         if len(record.view_poses):
-            stored = record.extra.get("view_coarse") == COARSE_FORMAT and len(record.view_coarse_depth)
+            # from_index pools them again when they do not fit the index (none stored: 0 rows)
+            stored = record.extra.get("view_coarse") == COARSE_FORMAT
             coarse = (record.view_coarse_depth, record.view_coarse_color) if stored else None
             views = PreparedViews.from_index(ViewIndex(record.view_poses, record.view_depth, record.view_color), coarse)
         return cls(record, target, int(static.sum()), views, (time.perf_counter() - t0) * 1000.0)

@@ -8,7 +8,7 @@ import json
 import numpy as np
 
 from service.eval.report import GROSS_M, flag_counts, flags_line
-from service.eval.run import THRESHOLDS, _threshold_table, calibrate
+from service.eval.run import THRESHOLDS, _threshold_table, _two_fold_scores, calibrate
 from service.pipeline.confidence import VIEW_FEATURES
 
 
@@ -46,7 +46,7 @@ def test_threshold_table_flags_more_as_the_threshold_rises():
     x = np.array([r["features"] for r in recs])
     y = np.array([r["correct"] for r in recs])
     t = np.array([r["translation_error_m"] for r in recs])
-    table = _threshold_table(x, y, t, VIEW_FEATURES, seed=0)
+    table = _threshold_table(_two_fold_scores(x, y, VIEW_FEATURES, seed=0, repeats=1)[0], y, t)
     assert [row["threshold"] for row in table] == list(THRESHOLDS)
     for key in ("wrong_flagged", "gross_flagged", "right_flagged"):
         counts = [row[key] for row in table]
