@@ -12,9 +12,8 @@ that they cannot drift apart. Conventions:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import functools
+from dataclasses import dataclass
 
 import numpy as np
 

@@ -21,10 +21,10 @@ import numpy as np
 from PIL import Image
 
 from service.geometry import Intrinsics
-from service.render import MeshRenderer
-from service.scene.views import virtual_poses
 from service.pipeline.icp import COARSE_ICP, IcpTarget, icp_source_points, refine_icp
 from service.progress import Progress
+from service.render import MeshRenderer
+from service.scene.views import virtual_poses
 
 
 @dataclass

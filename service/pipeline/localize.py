@@ -27,8 +27,8 @@ from service.pipeline.encoders import ModelBundle
 from service.pipeline.icp import IcpConfig, icp_source_points, refine_icp
 from service.pipeline.ransac import RansacConfig, solve_pose
 from service.pipeline.retrieve import RetrieveConfig, localize_by_views
-from service.pipeline.timing import StageClock
 from service.pipeline.routing import RoutingConfig, route
+from service.pipeline.timing import StageClock
 from service.scene.registration import PreparedScene
 
 

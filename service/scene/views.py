@@ -17,7 +17,6 @@ import functools
 from dataclasses import asdict, dataclass
 
 import numpy as np
-
 from scipy.spatial import cKDTree
 
 from service.geometry import Intrinsics, look_along, pixel_rays
