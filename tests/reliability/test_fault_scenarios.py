@@ -33,7 +33,6 @@ import pytest
 from service.app import create_app
 from service.settings import REPO_ROOT
 from service.store.redis import RedisStore
-from tests.reliability.badinput import grid_mesh, ply_binary
 from tests.reliability.helpers import ADMIN, ServeProcess, persistent_redis_server, live_server, serve_env, settings
 
 REDIS_TIMEOUT_S = 0.5
@@ -274,12 +273,19 @@ def test_worker_killed_mid_registration_keeps_previous_version(persistent_redis,
                f"{before.version + 2}")
 
 
-def test_reloc_serve_killed_while_registering(persistent_redis, model_root, room, frame, tmp_path, tally):
+def test_reloc_serve_killed_while_registering(persistent_redis, model_root, room, room_factory, frame, tmp_path,
+                                              tally):
     prefix = f"killsrv-{uuid.uuid4().hex[:8]}:"
+    # RELOC_EMBEDDINGS=always: the mesh encoder runs too, so the kill lands in seconds of work, and the stored
+    # embeddings the test compares are not empty
     env = serve_env(model_root, RELOC_STORE="redis", RELOC_REDIS_URL=persistent_redis.url, RELOC_REDIS_PREFIX=prefix,
-                    RELOC_MAX_VERTICES="1000000")
+                    RELOC_MAX_VERTICES="1000000", RELOC_EMBEDDINGS="always")
     store = RedisStore(persistent_redis.url, prefix=prefix)
-    big = ply_binary(*grid_mesh(400))  # 160000 vertices: seconds of work
+    # A room, not a flat grid: a flat grid has no views to render, and its 160000 vertices registered in about a
+    # second (CI once saw that registration land in the store before the kill). 268292 vertices with views to render
+    # and embeddings to compute take several seconds, killed after one.
+    big_room = room_factory(max_edge=0.03)
+    big = big_room.mesh_ply
     a = ServeProcess(env, tmp_path / "a.log")
     try:
         a.wait_ready()
@@ -314,7 +320,8 @@ def test_reloc_serve_killed_while_registering(persistent_redis, model_root, room
     finally:
         b.kill(signal.SIGTERM)
     store.purge()
-    tally.note("faults", "reloc serve SIGKILLed while registering a 160000-vertex mesh",
+    assert before.embeddings.size > 0
+    tally.note("faults", f"reloc serve SIGKILLed while registering a {len(big_room.vertices)}-vertex mesh",
                f"client got {result.get('error', '')[:40]}...; restarted service serves version {before.version} "
                "unchanged (embeddings equal), localises, accepts the next registration")
 
