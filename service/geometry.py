@@ -1,5 +1,5 @@
-"""The one geometry module: intrinsics, projection, back-projection, rigid transforms, and
-the hierarchical image grid of GATs-Loc.
+"""The one geometry module: intrinsics, projection, back-projection, rigid transforms, points
+on a mesh's surface, and the hierarchical image grid of GATs-Loc.
 
 Used by the synthetic renderer, training labels, runtime routing and evaluation alike, so
 that they cannot drift apart. Conventions:
@@ -259,3 +259,50 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
     out = np.eye(4)
     out[:3, 0], out[:3, 1], out[:3, 2], out[:3, 3] = x, y, z, eye
     return out
+
+
+# Quasi-random points in the unit square (Roberts' R2 sequence): well spread for any count, no
+# random state, so that every worker derives the same points from a stored record.
+_R2 = (0.7548776662466927, 0.5698402909980532)
+
+
+def surface_samples(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None, spacing: float,
+                    max_points: int = 400_000) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Points inside the faces that are large for `spacing`, so that a coarse mesh's surface is
+    as densely present as a fine one's: a face of area A gets floor(A / spacing**2) points, so
+    a mesh whose faces are all smaller than spacing**2 gets none.
+
+    vertices: (N, 3); faces: (M, 3); colors: (N, 3) 0-255 or None. Returns points (K, 3) float64,
+    their unit face normals (K, 3) float64 (oriented as vertex_normals) and colours (K, 3)
+    float32 interpolated from the face's vertices (None without colors). Deterministic; with
+    more than max_points the spacing widens until they fit.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    cross = np.cross(b - a, c - a)
+    double_area = np.linalg.norm(cross, axis=1)
+    area = 0.5 * double_area
+    total = float(area[area >= spacing ** 2].sum()) / spacing ** 2
+    if total > max_points:
+        spacing *= float(np.sqrt(total / max_points)) * 1.01
+    counts = np.floor(area / spacing ** 2 * (1.0 + 1e-9)).astype(np.int64)   # 1 m^2 / 0.05^2 is 400, not 399.99
+    counts[~np.isfinite(area)] = 0
+    k = int(counts.sum())
+    empty_colors = None if colors is None else np.zeros((0, 3), np.float32)
+    if k == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3)), empty_colors
+    face = np.repeat(np.arange(len(f)), counts)
+    first = np.cumsum(counts) - counts
+    n = np.arange(k) - first[face] + 1                       # 1-based index within the face
+    u = np.modf(0.5 + n * _R2[0])[0]
+    w = np.modf(0.5 + n * _R2[1])[0]
+    fold = u + w > 1.0                                        # the square's other half, mirrored in
+    u, w = np.where(fold, 1.0 - u, u), np.where(fold, 1.0 - w, w)
+    bary = np.stack([1.0 - u - w, u, w], axis=1)             # weights of the face's vertices a, b, c
+    points = bary[:, :1] * a[face] + bary[:, 1:2] * b[face] + bary[:, 2:] * c[face]
+    normals = cross[face] / double_area[face][:, None]
+    if colors is None:
+        return points, normals, None
+    col = np.asarray(colors, dtype=np.float32)[f[face]]      # (K, 3 vertices, 3 channels)
+    return points, normals, np.einsum("kv,kvc->kc", bary.astype(np.float32), col)

@@ -63,6 +63,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keyframes", metavar="SPLIT[/STRIDE]",
                    help="also run 'ours' with every STRIDE-th frame (default 5) of SPLIT of the same scene added "
                         "to its view index as keyframes (per-scene refinement), reported as 'ours+keyframes'")
+    p.add_argument("--mesh-vertices", type=int, default=0, metavar="N",
+                   help="register each scene's mesh decimated to about N vertices (quadric decimation, colours from "
+                        "the nearest source vertex), as a coarser scan or a simplified model would be; 0 = as stored")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cache-dir", default="data/cache", help="render-and-retrieve databases")
     p.add_argument("--fresh", action="store_true", help="ignore cached per-frame results")
@@ -195,6 +198,17 @@ def _below_threshold_as_nan(rec: dict, threshold: float) -> dict:
     return out
 
 
+def _reference_mesh(ds, args: argparse.Namespace, scene: str):
+    mesh = ds.reference_mesh(scene)
+    if not args.mesh_vertices or args.mesh_vertices == len(mesh.vertices):
+        return mesh
+    from service.bench.common import resample_mesh
+
+    coarse = resample_mesh(mesh, args.mesh_vertices, cache_key=f"{os.path.abspath(args.data)}:{scene}")
+    print(f"scene {scene}: mesh decimated from {len(mesh.vertices)} to {len(coarse.vertices)} vertices", file=sys.stderr)
+    return coarse
+
+
 def evaluate(args: argparse.Namespace) -> dict:
     try:
         from scenes import open_dataset
@@ -206,11 +220,14 @@ def evaluate(args: argparse.Namespace) -> dict:
         raise SystemExit(f"no sequences in split {args.split!r} (held_out={args.held_out}) of {args.data}")
     methods = _make_methods(args)
     items = _select_frames(ds, seqs, args.stride, args.max_frames)
-    out = args.out or os.path.join("data", "eval", f"{os.path.basename(os.path.normpath(args.data))}-{args.split}.json")
+    coarse = f"-mesh{args.mesh_vertices}" if args.mesh_vertices else ""
+    out = args.out or os.path.join("data", "eval",
+                                   f"{os.path.basename(os.path.normpath(args.data))}-{args.split}{coarse}.json")
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     cache_path = os.path.splitext(out)[0] + ".frames.jsonl"
     cache = {} if args.fresh else _load_cache(cache_path)
-    sigs = {m.name: m.signature() for m in methods}
+    # a decimated mesh is another registration: its frames are cached apart from the stored mesh's
+    sigs = {m.name: m.signature() + (f":mesh={args.mesh_vertices}" if args.mesh_vertices else "") for m in methods}
     records: dict[str, list[dict]] = {m.name: [] for m in methods}
     done = sum(1 for seq, key in items if all((sigs[m.name], seq.sequence, key) in cache for m in methods))
     print(f"evaluating {', '.join(sigs)} on {len(items)} frames of {len(seqs)} sequences "
@@ -234,7 +251,7 @@ def evaluate(args: argparse.Namespace) -> dict:
                 frame = ds.load_frame(seq, key)
                 if assets is None:
                     t0 = time.perf_counter()
-                    assets = SceneAssets.build(scene, ds.reference_mesh(scene), frame.intrinsics)
+                    assets = SceneAssets.build(scene, _reference_mesh(ds, args, scene), frame.intrinsics)
                     if args.keyframes:
                         assets.keyframes = _keyframes(ds, scene, args.keyframes)
                     print(f"scene {scene}: {len(assets.mesh.vertices)} vertices, {int(assets.static.sum())} static, "

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from service.geometry import Intrinsics, backproject_depth, transform_points
+from service.geometry import Intrinsics, backproject_depth, surface_samples, transform_points
 
 
 @dataclass
@@ -40,6 +40,36 @@ class IcpConfig:
     converge_translation: float = 2e-4
     converge_rotation_deg: float = 0.02
     exact: bool = False               # nearest vertices from the k-d tree even when a grid exists
+
+
+# Metres. The ICP target's points are the static vertices plus, on faces larger than this
+# squared, points inside them at about this spacing (`target_arrays`). A decimated mesh keeps
+# its walls as a few long triangles whose vertices are metres apart: without the points inside,
+# ICP found no surface within reach there. The synthetic rooms' and the 7-Scenes mesh's faces
+# are all smaller (their edges are at most 5.9 and 3.5 cm), so they get none.
+SURFACE_SPACING = 0.05
+
+
+def target_arrays(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, colors: np.ndarray | None,
+                  static: np.ndarray | None, spacing: float | None = SURFACE_SPACING
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """An ICP target's points (K, 3) float64, normals (K, 3) float64 and colours (K, 3) float32
+    (None without colors): the static vertices ((N,) bool, None = all), then the surface
+    samples (`service.geometry.surface_samples`, none when spacing is None) of the faces whose
+    three vertices are static. Deterministic: registration builds the nearest-point grid over
+    these points and every worker derives the same arrays from the stored record."""
+    vertices = np.asarray(vertices)
+    static = np.ones(len(vertices), bool) if static is None else np.asarray(static, dtype=bool)
+    points = np.asarray(vertices[static], np.float64)
+    out_normals = np.asarray(np.asarray(normals)[static], np.float64)
+    out_colors = None if colors is None else np.asarray(np.asarray(colors)[static], np.float32)
+    if spacing:
+        faces = np.asarray(faces).reshape(-1, 3)
+        pts, nrm, col = surface_samples(vertices, faces[static[faces].all(axis=1)], colors, spacing)
+        points, out_normals = np.concatenate([points, pts]), np.concatenate([out_normals, nrm])
+        if out_colors is not None:
+            out_colors = np.concatenate([out_colors, col])
+    return points, out_normals, out_colors
 
 
 # From a coarse initial pose (a retrieved render, a global registration): a wide capture
@@ -236,18 +266,18 @@ class IcpTarget:
 
     @classmethod
     def from_mesh(cls, vertices: np.ndarray, faces: np.ndarray, static: np.ndarray | None = None,
-                  grid_voxel: float | None = None, colors: np.ndarray | None = None) -> "IcpTarget":
+                  grid_voxel: float | None = None, colors: np.ndarray | None = None,
+                  spacing: float | None = SURFACE_SPACING) -> "IcpTarget":
         """Target from a triangle mesh: vertex normals from the faces, only `static` vertices
-        ((N,) bool, default all) kept."""
+        ((N,) bool, default all) kept, and the static faces' surface samples (`target_arrays`)."""
         import open3d as o3d
 
         mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, dtype=np.float64)),
                                          o3d.utility.Vector3iVector(np.asarray(faces, dtype=np.int32)))
         mesh.compute_vertex_normals()
-        normals = np.asarray(mesh.vertex_normals)
-        keep = np.ones(len(vertices), dtype=bool) if static is None else np.asarray(static, dtype=bool)
-        return cls(np.asarray(vertices)[keep], normals[keep], grid_voxel,
-                   None if colors is None else np.asarray(colors)[keep])
+        points, normals, point_colors = target_arrays(vertices, faces, np.asarray(mesh.vertex_normals), colors, static,
+                                                      spacing)
+        return cls(points, normals, grid_voxel, point_colors)
 
     def __len__(self) -> int:
         return len(self.points)

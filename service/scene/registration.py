@@ -4,7 +4,9 @@ PreparedScene that localisation uses (record + ICP target, built once per scene 
 Steps: vertex normals, normalisation into [-1, 1], neighbour lists, the 12 vertex features,
 the mesh encoder (ONNX, float16 output), the static mask from the movable classes, the
 view index (a few thousand small renders, `service.scene.views`) with its coarse thumbnails,
-and the ICP target's nearest-vertex table, stored packed: workers do not compute them again.
+and the nearest-point table of the ICP target (the static vertices and points inside large
+static faces, `service.pipeline.icp.target_arrays`), stored packed: workers do not compute
+them again.
 """
 from __future__ import annotations
 
@@ -18,7 +20,7 @@ import numpy as np
 
 from scenes.dataset import SceneMesh
 from service.pipeline.encoders import ModelBundle
-from service.pipeline.icp import IcpTarget, NearestGrid
+from service.pipeline.icp import IcpTarget, NearestGrid, target_arrays
 from service.pipeline.retrieve import PreparedViews, coarse_thumbnails
 from service.pipeline.routing import split_levels
 from service.pipeline.timing import StageClock
@@ -75,7 +77,8 @@ def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarr
     lap("views")
     # the distance transform behind the ICP grid is most of what a worker spends on a scene it
     # has not cached (0.56 s of 1 s at 60k vertices): done once here, stored packed (1.5 MB)
-    grid = NearestGrid.for_points(np.asarray(vertices[static], np.float64), GRID_VOXEL)
+    points, _, _ = target_arrays(vertices, faces, normals, None, static)
+    grid = NearestGrid.for_points(points, GRID_VOXEL)
     grid_blob, grid_meta = grid.pack() if grid is not None else (np.zeros(0, np.uint8), None)
     lap("icp_grid")
     extra = {"model_version": str(bundle.meta.get("version", "")), "neighbours": int(bundle.neighbours)}
@@ -100,8 +103,9 @@ def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarr
 class PreparedScene:
     """One scene version ready for localisation in this worker.
 
-    record: the stored arrays (shared, read-only); icp_target: static vertices + normals +
-    luminance with their k-d tree and nearest-vertex grid; static_count: number of static
+    record: the stored arrays (shared, read-only); icp_target: static vertices and the samples
+    inside large static faces, with normals, luminance, k-d tree and nearest-point grid
+    (`service.pipeline.icp.target_arrays`); static_count: number of static
     vertices; views: the view index ready for comparison (None when the scene was registered
     without one).
     """
@@ -160,12 +164,11 @@ class PreparedScene:
         if not keep_embeddings and record.embeddings.size and len(record.view_poses):
             record = dataclasses.replace(record, embeddings=np.zeros((len(record.vertices), 0), np.float16))
         static = np.asarray(record.static, dtype=bool)
-        points = np.asarray(record.vertices[static], np.float64)
+        points, normals, colors = target_arrays(record.vertices, record.faces, record.normals, record.colors, static)
         grid, voxel = None, NearestGrid.voxel_for(points, GRID_VOXEL)
         if record.icp_grid.size and voxel:  # the stored table, when it is the one this code would build
             grid = NearestGrid.unpack(record.icp_grid, record.extra.get("icp_grid"), points, voxel)
-        target = IcpTarget.from_arrays(points, record.normals[static], grid_voxel=GRID_VOXEL,
-                                       colors=record.colors[static], grid=grid)
+        target = IcpTarget.from_arrays(points, normals, grid_voxel=GRID_VOXEL, colors=colors, grid=grid)
         views = None
         if len(record.view_poses):
             # from_index pools them again when they do not fit the index (none stored: 0 rows)

@@ -97,3 +97,29 @@ def test_min_confidence_turns_unsure_poses_into_nan(dataset, tmp_path, monkeypat
     assert eval_run.evaluate(parse(base))["nan"] == 0.0
     report = eval_run.evaluate(parse(base + ["--min-confidence", "0.5"]))
     assert report["nan"] == pytest.approx(0.5) and report["pose_5cm_5deg"] == pytest.approx(0.5)
+
+
+def test_mesh_vertices_registers_a_decimated_mesh_cached_apart(dataset, tmp_path, monkeypatch):
+    """--mesh-vertices N: every method sees the scene's mesh decimated to about N vertices, and
+    those frames are cached under other signatures than the stored mesh's."""
+    monkeypatch.setattr(scenes, "open_dataset", lambda path: dataset, raising=False)
+    monkeypatch.setenv("RELOC_BENCH_CACHE", str(tmp_path / "meshes"))
+    seen: list[int] = []
+    original = OracleMethod.prepare
+
+    def prepare(self, assets):
+        seen.append(len(assets.mesh.vertices))
+        return original(self, assets)
+
+    monkeypatch.setattr(OracleMethod, "prepare", prepare)
+    out = tmp_path / "r.json"
+    full = len(dataset.reference_mesh("seq01").vertices)
+    target = full // 3
+    base = ["tiny", "--methods", "oracle", "--max-frames", "2", "--out", str(out)]
+    eval_run.evaluate(parse(base))
+    report = eval_run.evaluate(parse(base + ["--mesh-vertices", str(target)]))
+    assert seen[0] == full and abs(seen[1] - target) <= 0.05 * target
+    assert report["frames"] == 2
+    signatures = {json.loads(line)["signature"] for line in (tmp_path / "r.frames.jsonl").read_text().splitlines()}
+    assert len(signatures) == 2 and any(s.endswith(f":mesh={target}") for s in signatures)
+    assert list((tmp_path / "meshes").glob("mesh-*.npz"))   # the decimation is cached for the next run

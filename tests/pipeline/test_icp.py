@@ -96,6 +96,34 @@ def test_icp_is_rejected_when_it_fits_worse(scene):
     assert cost_gt < cost_far
 
 
+def test_coarse_mesh_is_matched_by_its_surface_not_its_corners(scene):
+    """The same room as 36 triangles, vertices only at the box corners (a decimated model): the
+    target's points inside the faces let ICP converge as on the dense mesh; the corners alone
+    leave nothing within reach of most depth points."""
+    _, gt, src = scene
+    parts = []
+    for size, origin in (((5.0, 4.0, 3.0), (0.0, 0.0, 0.0)), ((1.0, 0.6, 0.8), (1.0, 1.0, 0.0)),
+                         ((0.5, 1.2, 1.5), (3.5, 2.2, 0.0))):
+        box = o3d.geometry.TriangleMesh.create_box(*size)
+        parts.append(box.translate(origin))
+    mesh = parts[0] + parts[1] + parts[2]
+    vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    assert len(vertices) == 24
+    sampled = IcpTarget.from_mesh(vertices, faces)
+    corners = IcpTarget.from_mesh(vertices, faces, spacing=None)
+    assert len(corners) == 24 and len(sampled) > 10_000
+    rng = np.random.default_rng(0)
+    converged = 0
+    for _ in range(6):
+        start = perturb(gt, rng, 0.04, 2.0)
+        res = refine_icp(start, src, sampled)
+        t1, r1 = errors(res.world_from_camera, gt)
+        converged += bool(res.improved and t1 < 0.01 and r1 < 0.5 and res.fitness > 0.9)
+        assert refine_icp(start, src, corners).fitness < 0.1
+    # the first start slides 2.7 cm (the dense mesh with the service's 3 cm nearest-point grid: 15 cm)
+    assert converged >= 5
+
+
 def test_empty_source_keeps_pose(scene):
     target, gt, _ = scene
     res = refine_icp(gt, np.zeros((0, 3)), target)

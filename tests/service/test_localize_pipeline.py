@@ -33,7 +33,19 @@ def test_prepare_scene_record(prepared, room):
     np.testing.assert_allclose(np.linalg.norm(record.normals, axis=1), 1.0, atol=1e-4)
     lo, hi = ((record.vertices - record.center) / record.scale).min(), ((record.vertices - record.center) / record.scale).max()
     assert lo >= -1.0 - 1e-5 and hi <= 1.0 + 1e-5 and max(-lo, hi) > 0.99
-    assert len(scene.icp_target) == int((~room.movable).sum()) == scene.static_count
+    # the ICP target: the static vertices, then points inside the room's large static faces (its 25 cm edges
+    # are coarse for SURFACE_SPACING), none on the movable box's
+    static = ~room.movable
+    assert scene.static_count == int(static.sum())
+    points = scene.icp_target.points
+    np.testing.assert_array_equal(points[: scene.static_count], room.vertices[static].astype(np.float64))
+    samples = points[scene.static_count:]
+    assert len(samples) > 5 * scene.static_count
+    box = room.vertices[room.movable]
+    # the box stands on the floor: on its sides or top is within its bounds and above the floor
+    on_box = (samples >= box.min(axis=0) - 1e-6).all(axis=1) & (samples <= box.max(axis=0) + 1e-6).all(axis=1)
+    assert not (on_box & (samples[:, 2] > box[:, 2].min() + 1e-6)).any()
+    assert on_box.any()   # the floor under it is static
 
 
 def test_embeddings_deterministic(prepared, room):

@@ -48,8 +48,10 @@ def test_stored_icp_grid_is_read_back_and_used(redis_url, bundles, room, monkeyp
     bundle = next(iter(bundles.values()))
     record = prepare_scene(room.vertices, room.faces, room.colors, room.semantic, room.movable,
                            np.array([0.0, 0.0, 1.0]), bundle, scene_id="grid")
-    assert record.icp_grid.size > 0 and record.extra["icp_grid"]["points"] == int(record.static.sum())
-    built = PreparedScene.from_record(record).icp_target.grid
+    target = PreparedScene.from_record(record).icp_target
+    # the table covers the whole target: the static vertices and the points inside the room's large faces
+    assert record.icp_grid.size > 0 and record.extra["icp_grid"]["points"] == len(target) > int(record.static.sum())
+    built = target.grid
     store = RedisStore(redis_url, prefix=f"test-grid-{uuid.uuid4().hex[:8]}:")
     version, _ = store.put(record)
     got = store.get("grid", version, skip=("embeddings",))
