@@ -12,14 +12,16 @@ from service.render import MeshRenderer
 INTR = Intrinsics(160.0, 160.0, 80.0, 60.0, 160, 120)
 
 
-def room_mesh() -> tuple[np.ndarray, np.ndarray]:
-    """A 5 x 4 x 3 m room with two boxes in it, densely tessellated (vertices at most 8 cm apart)."""
+def room_mesh(subdivisions: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """A 5 x 4 x 3 m room with two boxes in it, densely tessellated (6 midpoint subdivisions:
+    vertices at most 8 cm apart; 0: 12 triangles a box, vertices only at its corners)."""
     parts = []
     for size, origin in (((5.0, 4.0, 3.0), (0.0, 0.0, 0.0)), ((1.0, 0.6, 0.8), (1.0, 1.0, 0.0)),
                          ((0.5, 1.2, 1.5), (3.5, 2.2, 0.0))):
         box = o3d.geometry.TriangleMesh.create_box(*size)
         box.translate(origin)
-        box = box.subdivide_midpoint(6)
+        if subdivisions:
+            box = box.subdivide_midpoint(subdivisions)
         parts.append(box)
     mesh = parts[0] + parts[1] + parts[2]
     return np.asarray(mesh.vertices), np.asarray(mesh.triangles)
@@ -101,13 +103,7 @@ def test_coarse_mesh_is_matched_by_its_surface_not_its_corners(scene):
     target's points inside the faces let ICP converge as on the dense mesh; the corners alone
     leave nothing within reach of most depth points."""
     _, gt, src = scene
-    parts = []
-    for size, origin in (((5.0, 4.0, 3.0), (0.0, 0.0, 0.0)), ((1.0, 0.6, 0.8), (1.0, 1.0, 0.0)),
-                         ((0.5, 1.2, 1.5), (3.5, 2.2, 0.0))):
-        box = o3d.geometry.TriangleMesh.create_box(*size)
-        parts.append(box.translate(origin))
-    mesh = parts[0] + parts[1] + parts[2]
-    vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    vertices, faces = room_mesh(subdivisions=0)
     assert len(vertices) == 24
     sampled = IcpTarget.from_mesh(vertices, faces)
     corners = IcpTarget.from_mesh(vertices, faces, spacing=None)
