@@ -116,7 +116,8 @@ def test_coarse_mesh_is_matched_by_its_surface_not_its_corners(scene):
         t1, r1 = errors(res.world_from_camera, gt)
         converged += bool(res.improved and t1 < 0.01 and r1 < 0.5 and res.fitness > 0.9)
         assert refine_icp(start, src, corners).fitness < 0.1
-    # one start of the six slides a few centimetres (so does the dense mesh against the service's 3 cm nearest-point grid)
+    # one start of the six slides a few centimetres (so does the dense mesh against the service's
+    # 3 cm nearest-point grid)
     assert converged >= 5
 
 
