@@ -289,9 +289,8 @@ def surface_samples(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray 
     counts = np.floor(area / spacing ** 2 * (1.0 + 1e-9)).astype(np.int64)   # 1 m^2 / 0.05^2 is 400, not 399.99
     counts[~np.isfinite(area)] = 0
     k = int(counts.sum())
-    empty_colors = None if colors is None else np.zeros((0, 3), np.float32)
     if k == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3)), empty_colors
+        return np.zeros((0, 3)), np.zeros((0, 3)), None if colors is None else np.zeros((0, 3), np.float32)
     face = np.repeat(np.arange(len(f)), counts)
     first = np.cumsum(counts) - counts
     n = np.arange(k) - first[face] + 1                       # 1-based index within the face

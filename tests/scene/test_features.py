@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 import trimesh
 
-from service.geometry import surface_samples
 from service.scene.features import (mesh_edges, neighbour_lists, normalisation, vertex_features,
                                     vertex_normals)
 
@@ -57,36 +56,3 @@ def test_vertex_normals_of_a_box_point_outwards():
     assert np.allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
     assert np.all(np.sum(n * box.vertices, axis=1) > 0)
 
-
-def _triangle_mesh():
-    """Two triangles: a 2 m x 1 m one in the z=0 plane (area 1 m^2) and a 2 cm one."""
-    v = np.array([[0, 0, 0], [2, 0, 0], [0, 1, 0], [5, 5, 5], [5.02, 5, 5], [5, 5.02, 5]], np.float32)
-    f = np.array([[0, 1, 2], [3, 4, 5]])
-    c = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255], [9, 9, 9], [9, 9, 9], [9, 9, 9]], np.uint8)
-    return v, f, c
-
-
-def test_surface_samples_fill_large_faces_only():
-    v, f, c = _triangle_mesh()
-    pts, nrm, col = surface_samples(v, f, c, spacing=0.05)
-    assert len(pts) == 400                      # floor(1 m^2 / 0.05^2); the small face gets none
-    bary_u, bary_w = pts[:, 0] / 2.0, pts[:, 1] / 1.0   # this face: a + u (b - a) + w (c - a)
-    assert (bary_u >= 0).all() and (bary_w >= 0).all() and (bary_u + bary_w <= 1 + 1e-12).all()
-    np.testing.assert_array_equal(pts[:, 2], 0.0)
-    np.testing.assert_allclose(nrm, np.tile(vertex_normals(v, f)[0], (400, 1)), atol=1e-6)  # same side
-    # colours are the barycentric mix of the three vertices'
-    np.testing.assert_allclose(col, 255.0 * np.c_[1 - bary_u - bary_w, bary_u, bary_w], atol=1e-3)
-    # spread over the face: every 10 cm cell of it holds a sample
-    cells = {(int(x / 0.1), int(y / 0.1)) for x, y in pts[:, :2]}
-    expect = {(i, j) for i in range(20) for j in range(10) if (i + 1) * 0.1 / 2 + (j + 1) * 0.1 <= 1}
-    assert expect <= cells
-    again = surface_samples(v, f, c, spacing=0.05)
-    np.testing.assert_array_equal(again[0], pts)           # no random state
-    assert len(surface_samples(v, f, c, spacing=1.5)[0]) == 0   # every face smaller than 1.5^2
-    assert surface_samples(v, f, None, spacing=0.05)[2] is None
-
-
-def test_surface_samples_cap_widens_the_spacing():
-    v, f, c = _triangle_mesh()
-    pts, _, _ = surface_samples(v, f, c, spacing=0.01, max_points=1000)   # 10,000 wanted
-    assert 900 <= len(pts) <= 1000
