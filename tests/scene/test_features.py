@@ -55,4 +55,3 @@ def test_vertex_normals_of_a_box_point_outwards():
     n = vertex_normals(box.vertices, box.faces)
     assert np.allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
     assert np.all(np.sum(n * box.vertices, axis=1) > 0)
-
