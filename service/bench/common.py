@@ -2,14 +2,11 @@
 run against, summaries, tables, JSON, and the baselines measured in the same run.
 
 A benchmark scene is a real scene (synthetic set or the committed sample) resampled to a
-requested vertex count: quadric decimation below the source size, midpoint subdivision then
-decimation above it; colours, semantic colours and the movable flag of each new vertex come
-from its nearest source vertex. Resampled meshes are cached under data/cache/bench/ (or $RELOC_BENCH_CACHE).
+requested vertex count by `scenes.resample.resample_mesh` (cached under data/cache/meshes/).
 """
 from __future__ import annotations
 
 import argparse
-import hashlib
 import io
 import json
 import os
@@ -21,10 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from scenes.dataset import Frame, SceneMesh
+from scenes.resample import resample_mesh
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = ("data/synth-small", "scenes/sample")
-CACHE_ENV = "RELOC_BENCH_CACHE"  # overrides the folder of resampled meshes (tests point it at a tmp dir)
 
 
 # ---------------------------------------------------------------------- machine
@@ -210,45 +207,8 @@ def load_bench_scene(data: str | None, scene: str | None, vertices: int, max_fra
     mesh = ds.reference_mesh(scene)
     source = f"{path}:{scene} ({len(mesh.vertices)} vertices)"
     if vertices and vertices != len(mesh.vertices):
-        mesh = resample_mesh(mesh, vertices, cache_key=f"{os.path.abspath(path)}:{scene}", seed=seed)
+        mesh = resample_mesh(mesh, vertices, cache_key=f"{os.path.abspath(path)}:{scene}")
     return BenchScene(mesh, frames, source)
-
-
-def resample_mesh(mesh: SceneMesh, vertices: int, cache_key: str | None = None, seed: int = 0) -> SceneMesh:
-    """The mesh with about `vertices` vertices (within a few percent), attributes carried over
-    from the nearest source vertex. Cached on disk when cache_key is given."""
-    cache = None
-    if cache_key:
-        digest = hashlib.sha1(f"{cache_key}:{len(mesh.vertices)}:{len(mesh.faces)}:{vertices}".encode()).hexdigest()[:16]
-        cache = Path(os.environ.get(CACHE_ENV) or REPO_ROOT / "data" / "cache" / "bench") / f"mesh-{digest}.npz"
-        if cache.exists():
-            with np.load(cache) as z:
-                return SceneMesh(z["vertices"], z["faces"], z["colors"], z["semantic_colors"], z["movable"], z["up"])
-    import open3d as o3d
-    from scipy.spatial import cKDTree
-
-    o3 = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices.astype(np.float64)),
-                                   o3d.utility.Vector3iVector(mesh.faces.astype(np.int32)))
-    while len(o3.vertices) < vertices:
-        o3 = o3.subdivide_midpoint(1)
-    for _ in range(3):  # vertex count follows the face count only roughly: correct twice
-        n = len(o3.vertices)
-        if abs(n - vertices) <= 0.02 * vertices:
-            break
-        target_faces = int(len(o3.triangles) * vertices / n)
-        o3 = o3.simplify_quadric_decimation(target_number_of_triangles=target_faces)
-        o3.remove_unreferenced_vertices()
-        o3.remove_degenerate_triangles()
-    out_v = np.asarray(o3.vertices, np.float32)
-    out_f = np.asarray(o3.triangles, np.int32)
-    _, nearest = cKDTree(mesh.vertices).query(out_v, k=1)
-    out = SceneMesh(out_v, out_f, mesh.colors[nearest], mesh.semantic_colors[nearest], mesh.movable[nearest],
-                    np.asarray(mesh.up, np.float64))
-    if cache is not None:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(cache, vertices=out.vertices, faces=out.faces, colors=out.colors,
-                 semantic_colors=out.semantic_colors, movable=out.movable, up=out.up)
-    return out
 
 
 def frame_bytes(frame: Frame, jpeg_quality: int = 90) -> tuple[bytes, bytes]:

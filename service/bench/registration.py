@@ -1,6 +1,6 @@
 """`reloc bench registration`: registration time and resident memory per scene vs vertex count.
 
-For each size the benchmark scene is resampled (service/bench/common.py) and registered in a
+For each size the benchmark scene is resampled (scenes/resample.py) and registered in a
 fresh process, as a worker of the service does it: parse the uploaded PLY files
 (`load_scene_mesh`), `prepare_scene` (normals, neighbour lists, features, the mesh encoder when
 `--embeddings` and the default method ask for it, the view index, the ICP grid), then
@@ -19,6 +19,7 @@ import time
 
 import numpy as np
 
+from scenes.resample import resample_mesh
 from service.bench import common
 
 MiB = 1024 * 1024
@@ -154,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
     prog = Progress(len(sizes) * args.repeats, "bench registration", every=0.0)
     with tempfile.TemporaryDirectory(prefix="reloc-bench-reg-") as tmp:
         for n in sizes:
-            mesh = common.resample_mesh(base.mesh, n, cache_key=base.source)
+            mesh = resample_mesh(base.mesh, n, cache_key=base.source)
             mesh_path, sem_path = os.path.join(tmp, f"{n}.ply"), os.path.join(tmp, f"{n}.semantic.ply")
             with open(mesh_path, "wb") as fh:
                 fh.write(common.mesh_ply_bytes(mesh))

@@ -29,6 +29,9 @@ STAGE_LABELS = {"scene": "scene lookup (cache)", "decode": "decode (JPEG + PNG)"
                 "encode": "image encoder", "route": "routing (all levels)", "correspond": "back-projection",
                 "solve_pose": "RANSAC + Kabsch", "refine_icp": "ICP", "confidence": "confidence",
                 "serialise": "serialisation (JSON)"}
+# Stages that are neither the method's network nor its search for the pose (routing, retrieval,
+# RANSAC, ICP): what a request costs around the work it exists for.
+OVERHEAD_STAGES = ("scene", "decode", "preprocess", "thumbnail", "confidence", "serialise")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -143,7 +146,7 @@ def _time_stages(args, runtime, bench, uploads, result_model, progress_cls) -> d
     timer = RoutingTimer()
     samples: dict[str, list[float]] = defaultdict(list)
     statuses: dict[str, int] = defaultdict(int)
-    total, cpu, profile = [], [], None
+    total, cpu, overhead, profile = [], [], [], None
     if args.profile:
         import cProfile
 
@@ -170,9 +173,11 @@ def _time_stages(args, runtime, bench, uploads, result_model, progress_cls) -> d
             for stage, ms in result["timing_ms"].items():
                 if stage != "total":
                     samples[stage].append(float(ms))
+            serialise_ms = (t2 - t1) * 1000.0
+            overhead.append(serialise_ms + sum(float(result["timing_ms"].get(s, 0.0)) for s in OVERHEAD_STAGES))
             for key, ms in timer.ms.items():
                 samples[f"route.{key}"].append(ms)
-            samples["serialise"].append((t2 - t1) * 1000.0)
+            samples["serialise"].append(serialise_ms)
             total.append((t2 - t) * 1000.0)
             cpu.append((c2 - c) * 1000.0)
             statuses[result["status"]] += 1
@@ -187,7 +192,9 @@ def _time_stages(args, runtime, bench, uploads, result_model, progress_cls) -> d
     return {"frames": args.frames, "stages_ms": stages, "total_ms": common.summarise(total), "cpu_ms": cpu_ms,
             "cpu_bound_localisations_per_s": cores * 1000.0 / cpu_ms["median"] if cpu_ms["n"] else float("nan"),
             "statuses": dict(statuses), "encoder_share_median": float(np.median(share)) if len(share) else float("nan"),
-            "encoder_share_of_medians": common.ratio(float(np.median(encode)), float(np.median(total)))}
+            "encoder_share_of_medians": common.ratio(float(np.median(encode)), float(np.median(total))),
+            "overhead_ms": common.summarise(overhead),
+            "overhead_share_median": float(np.median(np.asarray(overhead) / np.asarray(total))) if total else float("nan")}
 
 
 def _stage_rows(figures: dict) -> list[list]:
@@ -227,6 +234,10 @@ def _report(figures: dict) -> None:
     print(f"image-encoder share of one localisation: {100 * figures['encoder_share_of_medians']:.0f}% of the median "
           f"(median per-frame share {100 * figures['encoder_share_median']:.0f}%; target >= 40%)"
           + ("; method 'views' runs no image encoder" if figures.get("method") == "views" else ""))
+    over = figures["overhead_ms"]
+    print(f"overhead ({', '.join(STAGE_LABELS[s] for s in OVERHEAD_STAGES)}): median {over['median']:.1f} ms, "
+          f"{100 * figures['overhead_share_median']:.0f}% of a localisation (median per-frame share); the rest is the "
+          "method's network and its search for the pose")
     cpu = figures["cpu_ms"]
     print(f"CPU time of one localisation (all threads of this process): median {cpu['median']:.1f} ms -> at most "
           f"{figures['cpu_bound_localisations_per_s']:.1f} localisations/s on {figures['machine']['cores']} idle cores "

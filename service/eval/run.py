@@ -202,7 +202,7 @@ def _reference_mesh(ds, args: argparse.Namespace, scene: str):
     mesh = ds.reference_mesh(scene)
     if not args.mesh_vertices or args.mesh_vertices == len(mesh.vertices):
         return mesh
-    from service.bench.common import resample_mesh
+    from scenes.resample import resample_mesh
 
     coarse = resample_mesh(mesh, args.mesh_vertices, cache_key=f"{os.path.abspath(args.data)}:{scene}")
     print(f"scene {scene}: mesh decimated from {len(mesh.vertices)} to {len(coarse.vertices)} vertices", file=sys.stderr)

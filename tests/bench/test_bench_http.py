@@ -7,7 +7,7 @@ from service.cli import main
 
 
 def test_bench_http_one_and_two_workers(model_root, redis_url, tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("RELOC_BENCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("RELOC_MESH_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "http.json"
     assert main(["bench", "http", "--data", "scenes/sample", "--vertices", "3000", "--models-dir", str(model_root),
                  "--workers", "1,2", "--concurrency", "1,2", "--requests", "3", "--frames", "2",
@@ -25,7 +25,7 @@ def test_bench_http_one_and_two_workers(model_root, redis_url, tmp_path, monkeyp
 
 
 def test_bench_http_runs_the_locust_acceptance_run(model_root, tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("RELOC_BENCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("RELOC_MESH_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "locust.json"
     assert main(["bench", "http", "--data", "scenes/sample", "--vertices", "3000", "--models-dir", str(model_root),
                  "--workers", "1", "--concurrency", "1", "--requests", "0", "--frames", "2", "--locust", "5",

@@ -10,7 +10,7 @@ from service.cli import main
 
 @pytest.mark.parametrize("embeddings,sizes", [("always", [2000, 4000]), ("auto", [2000])])
 def test_bench_registration_reports_time_and_memory(model_root, tmp_path, monkeypatch, capsys, embeddings, sizes):
-    monkeypatch.setenv("RELOC_BENCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("RELOC_MESH_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "registration.json"
     assert main(["bench", "registration", "--data", "scenes/sample", "--sizes", ",".join(map(str, sizes)),
                  "--models-dir", str(model_root), "--threads", "1", "--embeddings", embeddings, "--out", str(out)]) == 0

@@ -7,7 +7,7 @@ from service.cli import main
 
 
 def test_bench_scenes_hit_and_miss(model_root, redis_url, tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("RELOC_BENCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("RELOC_MESH_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "scenes.json"
     assert main(["bench", "scenes", "--data", "scenes/sample", "--vertices", "3000", "--models-dir", str(model_root),
                  "--scenes", "4", "--cache", "1", "--workers", "2", "--requests", "4", "--frames", "2",

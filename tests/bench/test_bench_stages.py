@@ -10,7 +10,7 @@ from service.cli import main
 
 @pytest.fixture
 def bench_cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("RELOC_BENCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("RELOC_MESH_CACHE", str(tmp_path / "cache"))
 
 
 PAPER_STAGES = ("scene", "decode", "preprocess", "encode", "route", "correspond", "solve_pose", "serialise",
@@ -40,8 +40,11 @@ def test_bench_stages_reports_every_stage(model_root, bench_cache, tmp_path, cap
         assert f["encoder_share_of_medians"] == 0
     assert f["encoder_alone_ms"]["n"] >= 3 and f["fpfh_ms"]["n"] == 1
     assert sum(f["statuses"].values()) == 3
+    # the overhead is the decode and its kin, no more than the whole and no less than the decode
+    assert f["overhead_ms"]["n"] == 3 and stages["decode"]["min"] <= f["overhead_ms"]["max"] <= f["total_ms"]["max"]
+    assert 0 < f["overhead_share_median"] < 1
     printed = capsys.readouterr().out
-    assert "image-encoder share" in printed and "x encoder alone" in printed
+    assert "image-encoder share" in printed and "x encoder alone" in printed and "overhead (" in printed
 
 
 def test_routing_timer_restores_the_routing_functions(model_root):

@@ -103,7 +103,7 @@ def test_mesh_vertices_registers_a_decimated_mesh_cached_apart(dataset, tmp_path
     """--mesh-vertices N: every method sees the scene's mesh decimated to about N vertices, and
     those frames are cached under other signatures than the stored mesh's."""
     monkeypatch.setattr(scenes, "open_dataset", lambda path: dataset, raising=False)
-    monkeypatch.setenv("RELOC_BENCH_CACHE", str(tmp_path / "meshes"))
+    monkeypatch.setenv("RELOC_MESH_CACHE", str(tmp_path / "meshes"))
     seen: list[int] = []
     original = OracleMethod.prepare
 
