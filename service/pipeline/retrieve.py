@@ -25,8 +25,11 @@ from service.scene.views import (COARSE_FACTOR, COLOR_SCALE, THUMB_HEIGHT, THUMB
                                  box_down, query_thumbnail)
 
 # From a retrieved view (within ~0.3 m and ~15 degrees): a wide capture range for every
-# candidate, then a narrower one for the better half.
-VERIFY_SCHEDULE = (0.5, 0.35, 0.25)
+# candidate, then a narrower one for the better half. Two steps at each of the wide gates:
+# with one each (0.5, 0.35, 0.25), candidates 0.25-0.45 m from the true pose stopped short of
+# it, and 3 of 80 held-out frames and 5 of 300 kitchen frames were answered elsewhere
+# (`reloc eval`, README Results).
+VERIFY_SCHEDULE = (0.5, 0.5, 0.35, 0.35, 0.25)
 NARROW_SCHEDULE = (0.18, 0.12, 0.08, 0.06)
 COARSE_PIXELS = (THUMB_HEIGHT // COARSE_FACTOR) * (THUMB_WIDTH // COARSE_FACTOR)
 REFINE_ICP = IcpConfig(max_distances=(0.08, 0.06, 0.05, 0.04, 0.03, 0.03, 0.02, 0.02, 0.02), max_points=1200)
@@ -274,10 +277,10 @@ def batch_icp(poses: np.ndarray, source: np.ndarray, target: IcpTarget, schedule
     jac = np.empty((kk, m, 6))
     for max_d in schedule:
         world = _transform_many(pose, source)
-        safe, dist = target.nearest(world.reshape(-1, 3), max_d)
-        nrm = target.normals[safe].reshape(kk, m, 3)
-        res = ((world - target.points[safe].reshape(kk, m, 3)) * nrm).sum(axis=2)
-        ok = np.isfinite(dist).reshape(kk, m) & (np.abs(res) < max_d)
+        _, diff, nrm, found = target.match(world.reshape(-1, 3), max_d)
+        nrm = nrm.reshape(kk, m, 3)
+        res = (diff.reshape(kk, m, 3) * nrm).sum(axis=2)
+        ok = found.reshape(kk, m) & (np.abs(res) < max_d)
         hub = max(huber, 0.2 * max_d)
         ares = np.abs(res)
         w = np.where(ok, np.minimum(1.0, hub / np.maximum(ares, 1e-12)), 0.0)
@@ -303,9 +306,9 @@ def batch_score(poses: np.ndarray, source: np.ndarray, luma: np.ndarray | None, 
     at the points that fit (as `icp.photometric_agreement`)."""
     kk, m = len(poses), len(source)
     world = _transform_many(poses, source).reshape(-1, 3)
-    safe, dist = target.nearest(world, radius)
-    res = ((world - target.points[safe]) * target.normals[safe]).sum(axis=1)
-    res = np.where(np.isfinite(dist), res, np.inf).reshape(kk, m)
+    safe, diff, nrm, found = target.match(world, radius)
+    res = (diff * nrm).sum(axis=1)
+    res = np.where(found, res, np.inf).reshape(kk, m)
     score = np.minimum(res * res, threshold ** 2).mean(axis=1) / threshold ** 2
     if luma is None or target.luminance is None or photometric <= 0:
         return score

@@ -148,3 +148,25 @@ def test_anchor_correspondences_veto_a_refinement_that_contradicts_them(scene):
     agree_gt = anchor_cam @ gt[:3, :3].T + gt[:3, 3]
     kept = refine_icp(start, src, target, anchor_camera=anchor_cam, anchor_world=agree_gt)
     assert kept.improved and errors(kept.world_from_camera, gt)[0] < 0.01
+
+
+@pytest.mark.parametrize("grid", [0.03, None])
+def test_match_is_nearest_with_its_point_and_normal(grid):
+    """IcpTarget.match gives what `nearest` and indexing give, from one gather: the residual
+    vector to the nearest point, its normal and whether it lies within the radius; points
+    outside the grid (or far from any point) are not found."""
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(0, 2, (4000, 3))
+    nrm = rng.normal(size=(4000, 3))
+    target = IcpTarget.from_arrays(pts, nrm, grid_voxel=grid)
+    q = np.concatenate([rng.uniform(-0.3, 2.3, (3000, 3)), [[40.0, 0, 0], [-40.0, 1, 1], [1, 1, 1e6]]])
+    safe, dist = target.nearest(q, 0.1)
+    m_safe, diff, normal, found = target.match(q, 0.1)
+    assert np.array_equal(m_safe, safe) and np.array_equal(found, np.isfinite(dist))
+    assert np.array_equal(diff, q - target.points[safe]) and np.array_equal(normal, target.normals[safe])
+    assert not found[-3:].any() and 0.2 < found.mean() < 1.0
+    np.testing.assert_allclose(np.linalg.norm(diff[found], axis=1), dist[found])
+    # exact: the k-d tree's answer whatever the grid
+    e_safe, _, _, e_found = target.match(q, 0.1, exact=True)
+    t_safe, t_dist = target.nearest(q, 0.1, exact=True)
+    assert np.array_equal(e_safe, t_safe) and np.array_equal(e_found, np.isfinite(t_dist))
