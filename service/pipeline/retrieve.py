@@ -27,8 +27,8 @@ from service.scene.views import (COARSE_FACTOR, COLOR_SCALE, THUMB_HEIGHT, THUMB
 # From a retrieved view (within ~0.3 m and ~15 degrees): a wide capture range for every
 # candidate, then a narrower one for the better half. Two steps at each of the wide gates:
 # with one each (0.5, 0.35, 0.25), candidates 0.25-0.45 m from the true pose stopped short of
-# it, and 3 of 80 held-out frames and 5 of 300 kitchen frames were answered elsewhere
-# (`reloc eval`, README Results).
+# it: 3 of 80 held-out frames and 4 of 300 kitchen frames were answered elsewhere, which these
+# five steps put right (`reloc eval`, README Results).
 VERIFY_SCHEDULE = (0.5, 0.5, 0.35, 0.35, 0.25)
 NARROW_SCHEDULE = (0.18, 0.12, 0.08, 0.06)
 COARSE_PIXELS = (THUMB_HEIGHT // COARSE_FACTOR) * (THUMB_WIDTH // COARSE_FACTOR)
@@ -45,13 +45,14 @@ class RetrieveConfig:
     depth_sigma: float = 0.3
     color_weight: float = 1.0
     shortlist: int = 300
-    candidates: int = 24
+    candidates: int = 32   # 24 in sessions 2-5: 32 put 6 more of calib48's 1,440 frames right, for ~10 % more time
     separation: tuple[float, float] = (0.3, 20.0)
     refine: int = 2
     photometric: float = 0.5   # weight of (1 - luminance correlation) / 2 beside the fit cost
     verify_points: int = 300
     verify_schedule: tuple[float, ...] = VERIFY_SCHEDULE
-    slide_steps: tuple[float, ...] = (0.04, 0.08, 0.12, 0.18, 0.25)  # metres, see slide_search
+    # metres, see slide_search; the 0.35 and 0.45 steps (session 6) catch answers that slid further
+    slide_steps: tuple[float, ...] = (0.04, 0.08, 0.12, 0.18, 0.25, 0.35, 0.45)
     slide_ratio: float = 0.25
     narrow_keep: int = 10
     narrow_schedule: tuple[float, ...] = NARROW_SCHEDULE
