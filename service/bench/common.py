@@ -185,8 +185,7 @@ def open_bench_dataset(data: str | None):
     raise SystemExit(f"no dataset found (tried {candidates})")
 
 
-def load_bench_scene(data: str | None, scene: str | None, vertices: int, max_frames: int = 60,
-                     seed: int = 0) -> BenchScene:
+def load_bench_scene(data: str | None, scene: str | None, vertices: int, max_frames: int = 60) -> BenchScene:
     """The scene's reference mesh resampled to about `vertices` and up to max_frames query
     frames of its non-training sequences (all sequences when it has no others)."""
     ds, path = open_bench_dataset(data)
