@@ -108,7 +108,7 @@ def photometric_agreement(world_from_camera: np.ndarray, camera_points: np.ndarr
     if target.luminance is None or len(camera_points) == 0:
         return 0.0
     world = transform_points(world_from_camera, camera_points)
-    idx, res = _match(target, world, threshold * 2)
+    idx, res, _ = _match(target, world, threshold * 2)
     ok = np.abs(res) < threshold
     if ok.sum() < 20:
         return 0.0
@@ -259,12 +259,8 @@ class IcpTarget:
         distance, inf (index undefined, clipped to 0) where there is none. The grid answers
         unless `exact` (then the k-d tree)."""
         if self.grid is not None and not exact:
-            idx = self.grid.lookup(world)
-            safe = np.maximum(idx, 0)
-            diff = world - self.points[safe]
-            dist = np.sqrt(np.einsum("md,md->m", diff, diff))
-            dist = np.where((idx >= 0) & (dist <= radius), dist, np.inf)
-            return safe, dist
+            safe, _, _, found, dist = self._grid_match(world, radius)
+            return safe, np.where(found, dist, np.inf)
         dist, idx = self.tree.query(world, k=1, distance_upper_bound=radius)
         return np.where(np.isfinite(dist), idx, 0), dist
 
@@ -274,15 +270,21 @@ class IcpTarget:
         none), (M, 3) world minus the target point, (M, 3) its normal, (M,) bool found within
         radius. The same values as `nearest` and indexing points and normals, fewer passes."""
         if self.grid is not None and not exact:
-            idx = self.grid.lookup(world)
-            safe = np.maximum(idx, 0)
-            pn = self.surface[safe]
-            diff = world - pn[:, :3]
-            dist = np.sqrt(np.einsum("md,md->m", diff, diff))
-            return safe, diff, pn[:, 3:], (idx >= 0) & (dist <= radius)
+            safe, pn, diff, found, _ = self._grid_match(world, radius)
+            return safe, diff, pn[:, 3:], found
         safe, dist = self.nearest(world, radius, exact)
         pn = self.surface[safe]
         return safe, world - pn[:, :3], pn[:, 3:], np.isfinite(dist)
+
+    def _grid_match(self, world: np.ndarray, radius: float):
+        """The grid's answer for (M, 3) points: index (0 where none), the target's (M, 6) point
+        and normal, world minus point, found within radius, distance (finite everywhere)."""
+        idx = self.grid.lookup(world)
+        safe = np.maximum(idx, 0)
+        pn = self.surface[safe]
+        diff = world - pn[:, :3]
+        dist = np.sqrt(np.einsum("md,md->m", diff, diff))
+        return safe, pn, diff, (idx >= 0) & (dist <= radius), dist
 
     @classmethod
     def from_mesh(cls, vertices: np.ndarray, faces: np.ndarray, static: np.ndarray | None = None,
@@ -352,13 +354,14 @@ def rotations_from_vectors(omega: np.ndarray) -> np.ndarray:
     return np.eye(3)[None] + s * kx + c * (kx @ kx)
 
 
-def _match(target: IcpTarget, world: np.ndarray, radius: float, exact: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def _match(target: IcpTarget, world: np.ndarray, radius: float,
+           exact: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest target vertex within `radius` of each (M, 3) world point.
-    Returns (M,) int64 index (len(target) where none) and (M,) point-to-plane residuals
-    (inf where none)."""
+    Returns (M,) int64 index (len(target) where none), (M,) point-to-plane residuals (inf
+    where none) and (M, 3) the matched normals (meaningless where none)."""
     safe, diff, nrm, found = target.match(world, radius, exact)
     res = np.einsum("md,md->m", diff, nrm)
-    return np.where(found, safe, len(target)), np.where(found, res, np.inf)
+    return np.where(found, safe, len(target)), np.where(found, res, np.inf), nrm
 
 
 def fit_cost(world_from_camera: np.ndarray, camera_points: np.ndarray, target: IcpTarget,
@@ -371,7 +374,7 @@ def fit_cost(world_from_camera: np.ndarray, camera_points: np.ndarray, target: I
     if len(camera_points) == 0 or target.tree is None:
         return 1.0, 0.0, float("nan")
     world = transform_points(world_from_camera, camera_points)
-    _, res = _match(target, world, radius, exact)
+    _, res, _ = _match(target, world, radius, exact)
     return _fit_of_residuals(res, threshold)
 
 
@@ -422,11 +425,11 @@ def refine_icp(world_from_camera: np.ndarray, camera_points: np.ndarray, target:
     it = 0
     for it, max_d in enumerate(cfg.max_distances, start=1):
         world = transform_points(pose, src)
-        idx, res = first if it == 1 else _match(target, world, max(cfg.search_radius, max_d), cfg.exact)
+        _, res, nrm = first if it == 1 else _match(target, world, max(cfg.search_radius, max_d), cfg.exact)
         ok = np.abs(res) < max_d
         if ok.sum() < cfg.min_points:
             break
-        q, n, r = world[ok], target.normals[idx[ok]], res[ok]
+        q, n, r = world[ok], nrm[ok], res[ok]
         # Huber weights: quadratic near the surface, linear for points on moved objects.
         huber = max(cfg.huber, 0.2 * max_d)
         w = np.where(np.abs(r) <= huber, 1.0, huber / np.maximum(np.abs(r), 1e-12))
