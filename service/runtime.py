@@ -76,6 +76,8 @@ class Runtime:
             store, functools.partial(PreparedScene.from_record, keep_embeddings=keep), settings.cache_scenes,
             skip=() if keep else ("embeddings",))
         self.localize_pool = ThreadPoolExecutor(settings.localize_threads, thread_name_prefix="localize")
+        # each localisation decodes its colour image here while its own thread decodes the depth
+        self.decode_pool = ThreadPoolExecutor(settings.localize_threads, thread_name_prefix="decode")
         self.register_pool = ThreadPoolExecutor(1, thread_name_prefix="register", initializer=lower_priority,
                                                 initargs=(settings.register_nice,))
         self.localize_queue = Admission(settings.queue_size, "localisations", settings.retry_after_s)
@@ -221,7 +223,7 @@ class Runtime:
         t1 = time.perf_counter()
         timing["scene"] = round((t1 - t0) * 1000.0, 3)
         frame = decode_frame(rgb, depth, fx, fy, cx, cy, depth_scale, self.settings.max_depth_m,
-                             self.settings.max_image_pixels)
+                             self.settings.max_image_pixels, self.decode_pool)
         timing["decode"] = round((time.perf_counter() - t1) * 1000.0, 3)
         outcome = localize(bundle, scene, frame.color, frame.depth, frame.intrinsics, self.localize_config)
         timing.update(outcome.timing_ms)
@@ -261,5 +263,6 @@ class Runtime:
     def close(self) -> None:
         # Let running localisations finish (graceful shutdown), then release the store.
         self.localize_pool.shutdown(wait=True, cancel_futures=True)
+        self.decode_pool.shutdown(wait=True)
         self.register_pool.shutdown(wait=True, cancel_futures=True)
         self.store.close()

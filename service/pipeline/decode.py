@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import struct
 import warnings
+from concurrent.futures import Executor
 from dataclasses import dataclass
 
 import numpy as np
@@ -144,18 +145,39 @@ def resize_nearest(image: np.ndarray, width: int, height: int) -> np.ndarray:
 
 def decode_frame(rgb: bytes, depth: bytes, fx: float, fy: float, cx: float, cy: float,
                  depth_scale: float = 1000.0, max_depth_m: float = 10.0,
-                 max_pixels: int = 40_000_000) -> DecodedFrame:
-    """Both images and the intrinsics of `rgb` -> a DecodedFrame with depth on rgb's pixel grid."""
-    color = decode_color(rgb, max_pixels)
+                 max_pixels: int = 40_000_000, executor: Executor | None = None) -> DecodedFrame:
+    """Both images and the intrinsics of `rgb` -> a DecodedFrame with depth on rgb's pixel grid.
+
+    executor: when given, rgb is decoded on it while this thread decodes depth (Pillow lets go
+    of the GIL while it decodes; a 640x480 frame: 2.6 ms JPEG beside 4.4 ms PNG). The errors are
+    the same either way and come in the same order: rgb's, the intrinsics', depth's.
+    """
+    pending = executor.submit(decode_color, rgb, max_pixels) if executor is not None else None
+    if pending is None:
+        color = decode_color(rgb, max_pixels)
+        intr = _color_intrinsics(color, fx, fy, cx, cy)
+    try:
+        depth_m, depth_error = decode_depth(depth, depth_scale, max_depth_m, max_pixels), None
+    except DecodeError as exc:
+        depth_m, depth_error = None, exc
+    if pending is not None:
+        color = pending.result()
+        intr = _color_intrinsics(color, fx, fy, cx, cy)
+    if depth_error is not None:
+        raise depth_error
+    h, w = color.shape[:2]
+    dh, dw = depth_m.shape
+    if abs((dw / dh) / (w / h) - 1.0) > ASPECT_TOLERANCE:
+        raise DecodeError(f"depth ({dw}x{dh}) and rgb ({w}x{h}) have different aspect ratios; "
+                          "depth must be registered to rgb with the same field of view")
+    return DecodedFrame(color, resize_nearest(depth_m, w, h), intr, (dw, dh))
+
+
+def _color_intrinsics(color: np.ndarray, fx: float, fy: float, cx: float, cy: float) -> Intrinsics:
     h, w = color.shape[:2]
     intr = Intrinsics(float(fx), float(fy), float(cx), float(cy), w, h)
     try:
         intr.validate()
     except ValueError as exc:
         raise DecodeError(f"{exc} (rgb is {w}x{h})") from None
-    depth_m = decode_depth(depth, depth_scale, max_depth_m, max_pixels)
-    dh, dw = depth_m.shape
-    if abs((dw / dh) / (w / h) - 1.0) > ASPECT_TOLERANCE:
-        raise DecodeError(f"depth ({dw}x{dh}) and rgb ({w}x{h}) have different aspect ratios; "
-                          "depth must be registered to rgb with the same field of view")
-    return DecodedFrame(color, resize_nearest(depth_m, w, h), intr, (dw, dh))
+    return intr

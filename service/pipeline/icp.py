@@ -149,6 +149,7 @@ class NearestGrid:
         self.table, self.n_points = table, int(n_points)
         self._shape = np.asarray(self.shape, np.int64)
         self._strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1], np.int64)
+        self._tile: tuple[np.ndarray, np.ndarray] | None = None   # see `_tiled`
 
     @staticmethod
     def _frame(points: np.ndarray, voxel: float, margin: float) -> tuple[np.ndarray, tuple[int, ...]]:
@@ -226,6 +227,37 @@ class NearestGrid:
         flat = keys @ self._strides
         return np.where(inside, self.table[np.where(inside, flat, 0)], -1)
 
+    def cells(self, world: np.ndarray) -> np.ndarray:
+        """(M,) int64 vertex index of the cell of each (M, 3) float64 point, a point outside
+        the grid taking the border cell nearest to it. Such a point is at least `margin` from
+        every vertex, so for any search radius below the margin it matches nothing, as with
+        `lookup`. The arithmetic runs on the flat (3M,) coordinates against tiled copies of
+        the origin and the bounds: numpy runs an (M, 3) op (3,) broadcast with an inner loop of
+        3, and that made the look-up 3x slower than its table reads."""
+        m = len(world)
+        origin, upper = self._tiled(m)
+        rel = np.ascontiguousarray(world, dtype=np.float64).reshape(-1) - origin
+        rel *= 1.0 / self.voxel
+        keys = rel.astype(np.int64)                      # truncation: exact floor where rel >= 0
+        np.maximum(keys, 0, out=keys)
+        np.minimum(keys, upper, out=keys)
+        k = keys.reshape(m, 3)
+        flat = k[:, 0] * self._strides[0]
+        flat += k[:, 1] * self._strides[1]
+        flat += k[:, 2]
+        return self.table[flat].astype(np.int64)
+
+    def _tiled(self, m: int) -> tuple[np.ndarray, np.ndarray]:
+        """The origin and the largest cell key repeated for m points, (3m,) each; grown (at
+        least doubled) as larger queries come, never shrunk; replaced whole, so a thread that
+        still reads the old pair reads a complete one."""
+        tile = self._tile
+        if tile is None or len(tile[0]) < 3 * m:
+            count = max(m, 4096, 0 if tile is None else 2 * len(tile[0]) // 3)
+            tile = (np.tile(self.origin.astype(np.float64), count), np.tile(self._shape - 1, count))
+            self._tile = tile
+        return tile[0][:3 * m], tile[1][:3 * m]
+
 
 class IcpTarget:
     """Static mesh vertices with unit normals, a k-d tree and optionally a NearestGrid, built
@@ -239,9 +271,6 @@ class IcpTarget:
         nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
         length = np.linalg.norm(nrm, axis=1, keepdims=True)
         self.normals = np.where(length > 1e-12, nrm / np.maximum(length, 1e-12), 0.0)
-        # points and normals side by side: one gather per match instead of two (or three), for
-        # the batched ICP's thousands of matches per step (`match`)
-        self.surface = np.concatenate([self.points, self.normals], axis=1)
         self.tree = cKDTree(self.points) if len(self.points) else None
         self.grid = grid if grid is not None else NearestGrid.for_points(self.points, grid_voxel)
 
@@ -256,35 +285,43 @@ class IcpTarget:
 
     def nearest(self, world: np.ndarray, radius: float, exact: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Nearest target vertex of each (M, 3) point within radius: (M,) index and (M,)
-        distance, inf (index undefined, clipped to 0) where there is none. The grid answers
+        distance, inf (index undefined, within range) where there is none. The grid answers
         unless `exact` (then the k-d tree)."""
         if self.grid is not None and not exact:
-            safe, _, _, found, dist = self._grid_match(world, radius)
-            return safe, np.where(found, dist, np.inf)
+            idx, _, _, found, dsq = self._grid_match(world, radius, normals=False)
+            return idx, np.where(found, np.sqrt(dsq), np.inf)
         dist, idx = self.tree.query(world, k=1, distance_upper_bound=radius)
         return np.where(np.isfinite(dist), idx, 0), dist
 
     def match(self, world: np.ndarray, radius: float,
               exact: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """`nearest`, with what point-to-plane ICP needs of each match: (M,) index (0 where
-        none), (M, 3) world minus the target point, (M, 3) its normal, (M,) bool found within
-        radius. The same values as `nearest` and indexing points and normals, fewer passes."""
+        """`nearest`, with what point-to-plane ICP needs of each match: (M,) index (within
+        range, undefined where none), (M, 3) world minus the target point, (M, 3) its normal,
+        (M,) bool found within radius."""
         if self.grid is not None and not exact:
-            safe, pn, diff, found, _ = self._grid_match(world, radius)
-            return safe, diff, pn[:, 3:], found
-        safe, dist = self.nearest(world, radius, exact)
-        pn = self.surface[safe]
-        return safe, world - pn[:, :3], pn[:, 3:], np.isfinite(dist)
+            idx, diff, nrm, found, _ = self._grid_match(world, radius)
+            return idx, diff, nrm, found
+        idx, dist = self.nearest(world, radius, exact)
+        return idx, world - np.take(self.points, idx, axis=0), np.take(self.normals, idx, axis=0), np.isfinite(dist)
 
-    def _grid_match(self, world: np.ndarray, radius: float):
-        """The grid's answer for (M, 3) points: index (0 where none), the target's (M, 6) point
-        and normal, world minus point, found within radius, distance (finite everywhere)."""
-        idx = self.grid.lookup(world)
-        safe = np.maximum(idx, 0)
-        pn = self.surface[safe]
-        diff = world - pn[:, :3]
-        dist = np.sqrt(np.einsum("md,md->m", diff, diff))
-        return safe, pn, diff, (idx >= 0) & (dist <= radius), dist
+    def _grid_match(self, world: np.ndarray, radius: float, normals: bool = True):
+        """The grid's answer for (M, 3) points: index (within range), world minus the target
+        point, its normal (None unless `normals`), found within radius, squared distance.
+        np.take, not fancy indexing: 4x faster for a (9600,) gather from (N, 3)."""
+        if radius < self.grid.margin:
+            idx, outside = self.grid.cells(world), None
+        else:   # a point outside the grid could be within radius of a vertex: look it up as such
+            idx = self.grid.lookup(world)
+            outside = idx < 0
+            idx = np.maximum(idx, 0)
+        diff = world - np.take(self.points, idx, axis=0)
+        sq = diff * diff
+        dsq = sq[:, 0] + sq[:, 1]
+        dsq += sq[:, 2]
+        found = dsq <= radius * radius
+        if outside is not None:
+            found &= ~outside
+        return idx, diff, np.take(self.normals, idx, axis=0) if normals else None, found, dsq
 
     @classmethod
     def from_mesh(cls, vertices: np.ndarray, faces: np.ndarray, static: np.ndarray | None = None,

@@ -104,3 +104,25 @@ def test_frame_rejects_intrinsics(fx, fy, cx, cy, message):
 def test_frame_rejects_incompatible_aspect():
     with pytest.raises(DecodeError, match="aspect"):
         decode_frame(png(RGB), png(np.full((48, 48), 1000, np.uint16)), 50, 50, 32, 24)
+
+
+@pytest.mark.parametrize("parallel", [False, True])
+def test_frame_errors_come_in_one_order(parallel):
+    """rgb's error before the intrinsics', the intrinsics' before depth's, with or without a
+    second thread decoding rgb."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    bad_depth = png(RGB)   # an 8-bit RGB PNG where 16-bit depth is expected
+    with ThreadPoolExecutor(1) as pool:
+        ex = pool if parallel else None
+        with pytest.raises(DecodeError, match="rgb"):
+            decode_frame(b"not an image", bad_depth, 50, 50, 32, 24, executor=ex)
+        with pytest.raises(DecodeError, match="inside"):
+            decode_frame(png(RGB), bad_depth, 50, 50, 100, 24, executor=ex)
+        with pytest.raises(DecodeError, match="single-channel"):
+            decode_frame(png(RGB), bad_depth, 50, 50, 32, 24, executor=ex)
+        f = decode_frame(jpeg(RGB), png(DEPTH), 50, 50, 32, 24, executor=ex)
+    g = decode_frame(jpeg(RGB), png(DEPTH), 50, 50, 32, 24)
+    np.testing.assert_array_equal(f.color, g.color)
+    np.testing.assert_array_equal(f.depth, g.depth)
+    assert f.intrinsics == g.intrinsics and f.depth_size == g.depth_size == (64, 48)
