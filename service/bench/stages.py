@@ -30,8 +30,9 @@ STAGE_LABELS = {"scene": "scene lookup (cache)", "decode": "decode (JPEG + PNG)"
                 "solve_pose": "RANSAC + Kabsch", "refine_icp": "ICP", "confidence": "confidence",
                 "serialise": "serialisation (JSON)"}
 # Stages that are neither the method's network nor its search for the pose (routing, retrieval,
-# RANSAC, ICP): what a request costs around the work it exists for.
-OVERHEAD_STAGES = ("scene", "decode", "preprocess", "thumbnail", "confidence", "serialise")
+# RANSAC, ICP): what a request costs around the work it exists for. The pipeline times the
+# first five; this bench times the serialisation itself (`_time_stages`).
+OVERHEAD_STAGES = ("scene", "decode", "preprocess", "thumbnail", "confidence")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -235,7 +236,7 @@ def _report(figures: dict) -> None:
           f"(median per-frame share {100 * figures['encoder_share_median']:.0f}%; target >= 40%)"
           + ("; method 'views' runs no image encoder" if figures.get("method") == "views" else ""))
     over = figures["overhead_ms"]
-    print(f"overhead ({', '.join(STAGE_LABELS[s] for s in OVERHEAD_STAGES)}): median {over['median']:.1f} ms, "
+    print(f"overhead ({', '.join(STAGE_LABELS[s] for s in OVERHEAD_STAGES + ('serialise',))}): median {over['median']:.1f} ms, "
           f"{100 * figures['overhead_share_median']:.0f}% of a localisation (median per-frame share); the rest is the "
           "method's network and its search for the pose")
     cpu = figures["cpu_ms"]

@@ -149,7 +149,6 @@ class NearestGrid:
         self.table, self.n_points = table, int(n_points)
         self._shape = np.asarray(self.shape, np.int64)
         self._strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1], np.int64)
-        self._tile: tuple[np.ndarray, np.ndarray] | None = None   # see `_tiled`
 
     @staticmethod
     def _frame(points: np.ndarray, voxel: float, margin: float) -> tuple[np.ndarray, tuple[int, ...]]:
@@ -227,36 +226,24 @@ class NearestGrid:
         flat = keys @ self._strides
         return np.where(inside, self.table[np.where(inside, flat, 0)], -1)
 
-    def cells(self, world: np.ndarray) -> np.ndarray:
-        """(M,) int64 vertex index of the cell of each (M, 3) float64 point, a point outside
-        the grid taking the border cell nearest to it. Such a point is at least `margin` from
-        every vertex, so for any search radius below the margin it matches nothing, as with
-        `lookup`. The arithmetic runs on the flat (3M,) coordinates against tiled copies of
-        the origin and the bounds: numpy runs an (M, 3) op (3,) broadcast with an inner loop of
-        3, and that made the look-up 3x slower than its table reads."""
-        m = len(world)
-        origin, upper = self._tiled(m)
-        rel = np.ascontiguousarray(world, dtype=np.float64).reshape(-1) - origin
-        rel *= 1.0 / self.voxel
-        keys = rel.astype(np.int64)                      # truncation: exact floor where rel >= 0
-        np.maximum(keys, 0, out=keys)
-        np.minimum(keys, upper, out=keys)
-        k = keys.reshape(m, 3)
-        flat = k[:, 0] * self._strides[0]
-        flat += k[:, 1] * self._strides[1]
-        flat += k[:, 2]
+    def cells(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """int64 vertex index of the cell of each point given by its coordinates (float64
+        arrays of one shape, views such as world[:, 0] will do), a point outside the grid
+        taking the border cell nearest to it. Such a point is at least `margin` from every
+        vertex, so for any search radius below the margin it matches nothing, as with `lookup`.
+        One coordinate at a time: numpy runs an (M, 3) op (3,) broadcast with an inner loop of
+        3, which made `lookup` 3x slower than its table reads."""
+        flat = None
+        for axis, coord in enumerate((x, y, z)):
+            key = ((coord - self.origin[axis]) * (1.0 / self.voxel)).astype(np.int64)   # exact floor where >= 0
+            np.clip(key, 0, self.shape[axis] - 1, out=key)
+            if flat is None:
+                flat = key * self._strides[0]
+            else:
+                if self._strides[axis] != 1:
+                    key *= self._strides[axis]
+                flat += key
         return self.table[flat].astype(np.int64)
-
-    def _tiled(self, m: int) -> tuple[np.ndarray, np.ndarray]:
-        """The origin and the largest cell key repeated for m points, (3m,) each; grown (at
-        least doubled) as larger queries come, never shrunk; replaced whole, so a thread that
-        still reads the old pair reads a complete one."""
-        tile = self._tile
-        if tile is None or len(tile[0]) < 3 * m:
-            count = max(m, 4096, 0 if tile is None else 2 * len(tile[0]) // 3)
-            tile = (np.tile(self.origin.astype(np.float64), count), np.tile(self._shape - 1, count))
-            self._tile = tile
-        return tile[0][:3 * m], tile[1][:3 * m]
 
 
 class IcpTarget:
@@ -293,35 +280,44 @@ class IcpTarget:
         dist, idx = self.tree.query(world, k=1, distance_upper_bound=radius)
         return np.where(np.isfinite(dist), idx, 0), dist
 
-    def match(self, world: np.ndarray, radius: float,
-              exact: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """`nearest`, with what point-to-plane ICP needs of each match: (M,) index (within
-        range, undefined where none), (M, 3) world minus the target point, (M, 3) its normal,
-        (M,) bool found within radius."""
+    def match(self, world: np.ndarray, radius: float, exact: bool = False,
+              axis: int = -1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`nearest`, with what point-to-plane ICP needs of each match: index (within range,
+        undefined where none), world minus the target point, its normal, and found within
+        radius (bool). world: points with their coordinates along `axis`: (M, 3) by default,
+        (K, 3, M) with axis=-2 (the batched ICP's layout); the point and normal come back in
+        the same layout, index and found without that axis."""
         if self.grid is not None and not exact:
-            idx, diff, nrm, found, _ = self._grid_match(world, radius)
+            idx, diff, nrm, found, _ = self._grid_match(world, radius, axis=axis)
             return idx, diff, nrm, found
-        idx, dist = self.nearest(world, radius, exact)
-        return idx, world - np.take(self.points, idx, axis=0), np.take(self.normals, idx, axis=0), np.isfinite(dist)
+        rows = np.moveaxis(world, axis, -1)
+        idx, dist = self.nearest(rows.reshape(-1, 3), radius, exact)
+        back = lambda a: np.moveaxis(a.reshape(rows.shape), -1, axis)   # noqa: E731
+        return (idx.reshape(rows.shape[:-1]), back(rows.reshape(-1, 3) - np.take(self.points, idx, axis=0)),
+                back(np.take(self.normals, idx, axis=0)), np.isfinite(dist).reshape(rows.shape[:-1]))
 
-    def _grid_match(self, world: np.ndarray, radius: float, normals: bool = True):
-        """The grid's answer for (M, 3) points: index (within range), world minus the target
-        point, its normal (None unless `normals`), found within radius, squared distance.
-        np.take, not fancy indexing: 4x faster for a (9600,) gather from (N, 3)."""
+    def _grid_match(self, world: np.ndarray, radius: float, normals: bool = True, axis: int = -1):
+        """The grid's answer for points with coordinates along `axis` (see `match`): index
+        (within range), world minus the target point, its normal (None unless `normals`),
+        found within radius, squared distance. np.take, not fancy indexing: 4x faster for a
+        (9600,) gather from (N, 3)."""
+        x, y, z = np.moveaxis(world, axis, 0)
         if radius < self.grid.margin:
-            idx, outside = self.grid.cells(world), None
+            idx, outside = self.grid.cells(x, y, z), None
         else:   # a point outside the grid could be within radius of a vertex: look it up as such
-            idx = self.grid.lookup(world)
+            idx = self.grid.lookup(np.stack([x.reshape(-1), y.reshape(-1), z.reshape(-1)], axis=1)).reshape(x.shape)
             outside = idx < 0
             idx = np.maximum(idx, 0)
-        diff = world - np.take(self.points, idx, axis=0)
-        sq = diff * diff
-        dsq = sq[:, 0] + sq[:, 1]
-        dsq += sq[:, 2]
+        diff = world - np.moveaxis(np.take(self.points, idx, axis=0), -1, axis)
+        dx, dy, dz = np.moveaxis(diff, axis, 0)
+        dsq = dx * dx
+        dsq += dy * dy
+        dsq += dz * dz
         found = dsq <= radius * radius
         if outside is not None:
             found &= ~outside
-        return idx, diff, np.take(self.normals, idx, axis=0) if normals else None, found, dsq
+        nrm = np.moveaxis(np.take(self.normals, idx, axis=0), -1, axis) if normals else None
+        return idx, diff, nrm, found, dsq
 
     @classmethod
     def from_mesh(cls, vertices: np.ndarray, faces: np.ndarray, static: np.ndarray | None = None,

@@ -252,15 +252,6 @@ def distinct(views: PreparedViews, order: np.ndarray, k: int, separation: tuple[
     return np.asarray(chosen, np.int64)
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """np.cross over the last axis of (..., 3) arrays, without its axis bookkeeping."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
-    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
-    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
-    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-    return out
-
-
 def _transform_many(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
     """(K, 4, 4) poses applied to one (M, 3) cloud -> (K, M, 3)."""
     return np.matmul(points[None], poses[:, :3, :3].transpose(0, 2, 1)) + poses[:, None, :3, 3]
@@ -270,26 +261,37 @@ def batch_icp(poses: np.ndarray, source: np.ndarray, target: IcpTarget, schedule
               huber: float = 0.01, min_points: int = 30) -> np.ndarray:
     """Point-to-plane ICP of one source cloud (M, 3) from K initial poses (K, 4, 4) at once;
     one Gauss-Newton step per entry of `schedule` (the residual gate, metres). A pose whose
-    matches fall below min_points keeps its last value. Returns (K, 4, 4)."""
+    matches fall below min_points keeps its last value. Returns (K, 4, 4).
+
+    The points are held as columns, (K, 3, M) and the Jacobian as (K, 6, M), so that every
+    elementwise step runs over M points at a time rather than over 3 coordinates."""
     pose = np.array(poses, dtype=np.float64)
     kk, m = len(pose), len(source)
     if kk == 0 or m < min_points or target.tree is None:
         return pose
-    jac = np.empty((kk, m, 6))
+    columns = np.ascontiguousarray(np.asarray(source, dtype=np.float64).T)     # (3, M)
+    jac = np.empty((kk, 6, m))
     for max_d in schedule:
-        world = _transform_many(pose, source)
-        _, diff, nrm, found = target.match(world.reshape(-1, 3), max_d)
-        nrm = nrm.reshape(kk, m, 3)
-        res = (diff.reshape(kk, m, 3) * nrm).sum(axis=2)
-        ok = found.reshape(kk, m) & (np.abs(res) < max_d)
-        hub = max(huber, 0.2 * max_d)
+        world = pose[:, :3, :3] @ columns + pose[:, :3, 3:]                      # (K, 3, M)
+        _, diff, nrm, ok = target.match(world, max_d, axis=-2)
+        res = diff[:, 0] * nrm[:, 0]
+        res += diff[:, 1] * nrm[:, 1]
+        res += diff[:, 2] * nrm[:, 2]
         ares = np.abs(res)
+        ok &= ares < max_d
+        hub = max(huber, 0.2 * max_d)
         w = np.where(ok, np.minimum(1.0, hub / np.maximum(ares, 1e-12)), 0.0)
-        jac[..., :3] = _cross(world, nrm)
-        jac[..., 3:] = nrm
-        jw = jac * w[..., None]
-        hess = np.matmul(jw.transpose(0, 2, 1), jac) + 1e-6 * np.eye(6)[None]
-        grad = np.matmul(jw.transpose(0, 2, 1), res[..., None])
+        (wx, wy, wz), (nx, ny, nz) = world.transpose(1, 0, 2), nrm.transpose(1, 0, 2)
+        np.multiply(wy, nz, out=jac[:, 0])
+        jac[:, 0] -= wz * ny
+        np.multiply(wz, nx, out=jac[:, 1])
+        jac[:, 1] -= wx * nz
+        np.multiply(wx, ny, out=jac[:, 2])
+        jac[:, 2] -= wy * nx
+        jac[:, 3:] = nrm
+        jw = jac * w[:, None, :]
+        hess = np.matmul(jw, jac.transpose(0, 2, 1)) + 1e-6 * np.eye(6)[None]
+        grad = np.matmul(jw, res[..., None])
         step = -np.linalg.solve(hess, grad)[..., 0]
         step[ok.sum(axis=1) < min_points] = 0.0
         update = np.tile(np.eye(4), (kk, 1, 1))

@@ -170,3 +170,17 @@ def test_match_is_nearest_with_its_point_and_normal(grid):
     e_safe, _, _, e_found = target.match(q, 0.1, exact=True)
     t_safe, t_dist = target.nearest(q, 0.1, exact=True)
     assert np.array_equal(e_safe, t_safe) and np.array_equal(e_found, np.isfinite(t_dist))
+    # the same points as columns (K, 3, M), the batched ICP's layout, grid or tree alike
+    cols = q[:3000].reshape(6, 500, 3).transpose(0, 2, 1)
+    for exact in (False, True):
+        r_safe, r_diff, r_nrm, r_found = target.match(q[:3000], 0.1, exact)
+        c_safe, c_diff, c_nrm, c_found = target.match(cols, 0.1, exact, axis=-2)
+        assert c_diff.shape == c_nrm.shape == (6, 3, 500) and c_found.shape == (6, 500)
+        assert np.array_equal(c_safe.reshape(-1), r_safe) and np.array_equal(c_found.reshape(-1), r_found)
+        assert np.array_equal(c_diff.transpose(0, 2, 1).reshape(-1, 3), r_diff)
+        assert np.array_equal(c_nrm.transpose(0, 2, 1).reshape(-1, 3), r_nrm)
+    # a radius beyond the grid's margin: points outside the grid are looked up as such
+    far_safe, far_dist = target.nearest(q, 0.9)
+    t_safe, t_dist = target.nearest(q, 0.9, exact=True)
+    assert np.array_equal(np.isfinite(far_dist), np.isfinite(t_dist)) if grid is None else \
+        (np.isfinite(far_dist) <= np.isfinite(t_dist)).all()

@@ -117,18 +117,22 @@ def test_nearest_grid_agrees_with_kdtree():
 def test_nearest_grid_cells_is_lookup_inside_and_the_border_outside():
     """`cells` (the flat arithmetic the ICP uses) reads the same table as `lookup` inside the
     grid; a point outside gets a vertex at least the margin away, so no radius below the
-    margin finds it. Queries of growing and shrinking size reuse the tiled origin."""
+    margin finds it."""
     rng = np.random.default_rng(1)
     pts = rng.uniform(0, 2, (3000, 3))
     grid = NearestGrid(pts, voxel=0.03)
     for n in (10, 5000, 20000, 7):
         q = rng.uniform(-1.5, 3.5, (n, 3))
         inside = grid.lookup(q)
-        got = grid.cells(q)
+        got = grid.cells(q[:, 0], q[:, 1], q[:, 2])
         assert got.dtype == np.int64 and ((got >= 0) & (got < len(pts))).all()
         assert np.array_equal(got[inside >= 0], inside[inside >= 0])
         far = np.linalg.norm(q[inside < 0] - pts[got[inside < 0]], axis=1)
         assert (inside < 0).any() and (far >= grid.margin).all()
+    # any shape of coordinate arrays, e.g. the batched ICP's (K, M) planes
+    q = rng.uniform(-1.5, 3.5, (4, 3, 50))
+    assert np.array_equal(grid.cells(q[:, 0], q[:, 1], q[:, 2]).reshape(-1),
+                          grid.cells(*np.moveaxis(q, 1, 0).reshape(3, -1)))
 
 
 @pytest.mark.parametrize("grid", [True, False])
