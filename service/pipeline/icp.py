@@ -236,7 +236,8 @@ class NearestGrid:
         flat = None
         for axis, coord in enumerate((x, y, z)):
             key = ((coord - self.origin[axis]) * (1.0 / self.voxel)).astype(np.int64)   # exact floor where >= 0
-            np.clip(key, 0, self.shape[axis] - 1, out=key)
+            np.maximum(key, 0, out=key)    # the ufuncs: np.clip's wrapper cost more than the clipping
+            np.minimum(key, self.shape[axis] - 1, out=key)
             if flat is None:
                 flat = key * self._strides[0]
             else:
@@ -301,22 +302,22 @@ class IcpTarget:
         (within range), world minus the target point, its normal (None unless `normals`),
         found within radius, squared distance. np.take, not fancy indexing: 4x faster for a
         (9600,) gather from (N, 3)."""
-        x, y, z = np.moveaxis(world, axis, 0)
+        x, y, z = _coordinates_first(world, axis)
         if radius < self.grid.margin:
             idx, outside = self.grid.cells(x, y, z), None
         else:   # a point outside the grid could be within radius of a vertex: look it up as such
             idx = self.grid.lookup(np.stack([x.reshape(-1), y.reshape(-1), z.reshape(-1)], axis=1)).reshape(x.shape)
             outside = idx < 0
             idx = np.maximum(idx, 0)
-        diff = world - np.moveaxis(np.take(self.points, idx, axis=0), -1, axis)
-        dx, dy, dz = np.moveaxis(diff, axis, 0)
+        diff = world - _coordinates_at(np.take(self.points, idx, axis=0), axis)
+        dx, dy, dz = _coordinates_first(diff, axis)
         dsq = dx * dx
         dsq += dy * dy
         dsq += dz * dz
         found = dsq <= radius * radius
         if outside is not None:
             found &= ~outside
-        nrm = np.moveaxis(np.take(self.normals, idx, axis=0), -1, axis) if normals else None
+        nrm = _coordinates_at(np.take(self.normals, idx, axis=0), axis) if normals else None
         return idx, diff, nrm, found, dsq
 
     @classmethod
@@ -336,6 +337,25 @@ class IcpTarget:
 
     def __len__(self) -> int:
         return len(self.points)
+
+
+def _coordinates_first(a: np.ndarray, axis: int) -> np.ndarray:
+    """View of `a` with its coordinate axis first. np.moveaxis costs ~14 us a call, more than
+    the arithmetic of a 1,200-point ICP step, so the two layouts in use are transposed directly."""
+    if axis == -1 and a.ndim == 2:
+        return a.T
+    if axis == -2 and a.ndim == 3:
+        return a.transpose(1, 0, 2)
+    return np.moveaxis(a, axis, 0)
+
+
+def _coordinates_at(rows: np.ndarray, axis: int) -> np.ndarray:
+    """(..., M, 3) rows (a gather from the target) as a view with the coordinates along `axis`."""
+    if axis == -1:
+        return rows
+    if axis == -2 and rows.ndim == 3:
+        return rows.transpose(0, 2, 1)
+    return np.moveaxis(rows, -1, axis)
 
 
 def icp_source_points(depth: np.ndarray, intr: Intrinsics, config: IcpConfig | None = None,
@@ -466,7 +486,11 @@ def refine_icp(world_from_camera: np.ndarray, camera_points: np.ndarray, target:
         # Huber weights: quadratic near the surface, linear for points on moved objects.
         huber = max(cfg.huber, 0.2 * max_d)
         w = np.where(np.abs(r) <= huber, 1.0, huber / np.maximum(np.abs(r), 1e-12))
-        jac = np.concatenate([np.cross(q, n), n], axis=1)  # (K, 6): d r / d (omega, delta)
+        jac = np.empty((len(q), 6))                         # (K, 6): d r / d (omega, delta)
+        jac[:, 0] = q[:, 1] * n[:, 2] - q[:, 2] * n[:, 1]   # q x n by columns: np.cross's axis
+        jac[:, 1] = q[:, 2] * n[:, 0] - q[:, 0] * n[:, 2]   # handling took 3x its arithmetic
+        jac[:, 2] = q[:, 0] * n[:, 1] - q[:, 1] * n[:, 0]
+        jac[:, 3:] = n
         jw = jac * w[:, None]
         hess = jw.T @ jac + 1e-9 * np.eye(6)
         step = -np.linalg.solve(hess, jw.T @ r)

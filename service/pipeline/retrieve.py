@@ -213,7 +213,8 @@ def view_cost(db_depth: np.ndarray, db_color: np.ndarray | None, q_depth: np.nda
     cost += (mask @ kn + w.sum() - 2.0 * (mask @ w)) / n_known * inv_s2
     if db_color is not None and q_color is not None and cfg.color_weight > 0:
         a = db_color.astype(np.float32).reshape(len(db_color), -1)
-        a2 = np.einsum("vpc,vpc->vp", *(2 * [a.reshape(len(a), -1, 3)]))
+        sq = a * a   # squared norms per pixel from strided sums: 4x faster than einsum("vpc,vpc->vp"),
+        a2 = sq[:, 0::3] + sq[:, 1::3] + sq[:, 2::3]   # and exact either way (sums of int8 squares)
         qc = q_color.astype(np.float32)
         csq = a2 @ w - 2.0 * (a @ (w[:, None] * qc).reshape(-1)) + mask @ (w * (qc * qc).sum(axis=1))
         cost += (cfg.color_weight / (3.0 * COLOR_SCALE ** 2)) * np.maximum(csq, 0.0) / n_both
@@ -235,48 +236,59 @@ def nearest_views(views: PreparedViews, query: QueryThumbnail, cfg: RetrieveConf
 
 def distinct(views: PreparedViews, order: np.ndarray, k: int, separation: tuple[float, float]) -> np.ndarray:
     """The first k of `order` such that no two are within `separation` (metres, degrees) in
-    both camera centre and viewing direction."""
+    both camera centre and viewing direction. Greedy in `order`: each view chosen marks the
+    later ones near it (measuring every view against all those chosen took 1.3 ms a query)."""
     max_d, max_deg = separation
     cos_max = np.cos(np.radians(max_deg))
+    order = np.asarray(order, np.int64)
+    centers, forward = views.centers[order], views.forward[order]
+    blocked = np.zeros(len(order), bool)
     chosen: list[int] = []
-    for i in order:
-        if chosen:
-            c = np.asarray(chosen)
-            near = (np.linalg.norm(views.centers[c] - views.centers[i], axis=1) < max_d) & \
-                   (views.forward[c] @ views.forward[i] > cos_max)
-            if near.any():
-                continue
-        chosen.append(int(i))
+    for i in range(len(order)):
         if len(chosen) == k:
             break
-    return np.asarray(chosen, np.int64)
+        if blocked[i]:
+            continue
+        chosen.append(i)
+        blocked |= (np.linalg.norm(centers - centers[i], axis=1) < max_d) & (forward @ forward[i] > cos_max)
+    return order[np.asarray(chosen, np.int64)]
 
 
-def _transform_many(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(K, 4, 4) poses applied to one (M, 3) cloud -> (K, M, 3)."""
-    return np.matmul(points[None], poses[:, :3, :3].transpose(0, 2, 1)) + poses[:, None, :3, 3]
+def _columns_under(poses: np.ndarray, columns: np.ndarray) -> np.ndarray:
+    """(K, 4, 4) poses applied to one cloud given as columns (3, M) -> (K, 3, M)."""
+    return poses[:, :3, :3] @ columns + poses[:, :3, 3:]
+
+
+def _columns(points: np.ndarray) -> np.ndarray:
+    """(M, 3) -> (3, M) float64, contiguous: the layout of the batched ICP and scores, where
+    every elementwise step runs over M points at a time rather than over 3 coordinates."""
+    return np.ascontiguousarray(np.asarray(points, dtype=np.float64).T)
+
+
+def _plane_residuals(diff: np.ndarray, nrm: np.ndarray) -> np.ndarray:
+    """(K, M) point-to-plane residuals of (K, 3, M) differences and normals."""
+    res = diff[:, 0] * nrm[:, 0]
+    res += diff[:, 1] * nrm[:, 1]
+    res += diff[:, 2] * nrm[:, 2]
+    return res
 
 
 def batch_icp(poses: np.ndarray, source: np.ndarray, target: IcpTarget, schedule: tuple[float, ...],
               huber: float = 0.01, min_points: int = 30) -> np.ndarray:
     """Point-to-plane ICP of one source cloud (M, 3) from K initial poses (K, 4, 4) at once;
     one Gauss-Newton step per entry of `schedule` (the residual gate, metres). A pose whose
-    matches fall below min_points keeps its last value. Returns (K, 4, 4).
-
-    The points are held as columns, (K, 3, M) and the Jacobian as (K, 6, M), so that every
-    elementwise step runs over M points at a time rather than over 3 coordinates."""
+    matches fall below min_points keeps its last value. Returns (K, 4, 4). The points are held
+    as columns (`_columns`), the Jacobian as (K, 6, M)."""
     pose = np.array(poses, dtype=np.float64)
     kk, m = len(pose), len(source)
     if kk == 0 or m < min_points or target.tree is None:
         return pose
-    columns = np.ascontiguousarray(np.asarray(source, dtype=np.float64).T)     # (3, M)
+    columns = _columns(source)
     jac = np.empty((kk, 6, m))
     for max_d in schedule:
-        world = pose[:, :3, :3] @ columns + pose[:, :3, 3:]                      # (K, 3, M)
+        world = _columns_under(pose, columns)
         _, diff, nrm, ok = target.match(world, max_d, axis=-2)
-        res = diff[:, 0] * nrm[:, 0]
-        res += diff[:, 1] * nrm[:, 1]
-        res += diff[:, 2] * nrm[:, 2]
+        res = _plane_residuals(diff, nrm)
         ares = np.abs(res)
         ok &= ares < max_d
         hub = max(huber, 0.2 * max_d)
@@ -308,17 +320,16 @@ def batch_score(poses: np.ndarray, source: np.ndarray, luma: np.ndarray | None, 
     photometric * (1 - r) / 2, r the correlation of the points' luminance (M,) with the mesh's
     at the points that fit (as `icp.photometric_agreement`)."""
     kk, m = len(poses), len(source)
-    world = _transform_many(poses, source).reshape(-1, 3)
-    safe, diff, nrm, found = target.match(world, radius)
-    res = (diff * nrm).sum(axis=1)
-    res = np.where(found, res, np.inf).reshape(kk, m)
+    safe, diff, nrm, found = target.match(_columns_under(np.asarray(poses, np.float64), _columns(source)), radius,
+                                          axis=-2)
+    res = np.where(found, _plane_residuals(diff, nrm), np.inf)
     score = np.minimum(res * res, threshold ** 2).mean(axis=1) / threshold ** 2
     if luma is None or target.luminance is None or photometric <= 0:
         return score
     ok = (np.abs(res) < threshold).astype(np.float64)
     n = np.maximum(ok.sum(axis=1), 1.0)
     a = np.broadcast_to(luma.astype(np.float64), (kk, m))
-    b = target.luminance[safe].reshape(kk, m).astype(np.float64)
+    b = target.luminance[safe].astype(np.float64)
     ma, mb = (a * ok).sum(axis=1) / n, (b * ok).sum(axis=1) / n
     da, db = (a - ma[:, None]) * ok, (b - mb[:, None]) * ok
     denom = np.sqrt((da * da).sum(axis=1) * (db * db).sum(axis=1))
