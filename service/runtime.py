@@ -84,6 +84,7 @@ class Runtime:
         self.register_queue = Admission(2, "registrations", settings.retry_after_s)
         self.localize_config = LocalizeConfig(confidence_threshold=settings.confidence_threshold,
                                               min_valid_depth=settings.min_valid_depth_fraction,
+                                              ambiguity_margin=settings.ambiguity_margin,
                                               method=settings.localize_method)
         self.view_config = ViewIndexConfig(positions=settings.view_positions) if settings.view_positions else None
         self.metrics.gauge("reloc_localize_queue_depth", "localisations pending or running in this worker",

@@ -13,7 +13,7 @@ from typing import Literal
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from service.pipeline.confidence import DEFAULT_THRESHOLD
+from service.pipeline.confidence import AMBIGUITY_MARGIN, DEFAULT_THRESHOLD
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 MiB = 1024 * 1024
@@ -52,6 +52,9 @@ class Settings(BaseSettings):
 
     confidence_threshold: float = Field(DEFAULT_THRESHOLD, ge=0.0, le=1.0, description="below it a pose is 'limited'")
     min_valid_depth_fraction: float = Field(0.05, ge=0.0, le=1.0)
+    ambiguity_margin: float = Field(AMBIGUITY_MARGIN, ge=0.0, le=1.0,
+                                    description="an answer another place scores within this of is 'limited' "
+                                                "(reason ambiguous, confidence at most 0.5); 0 = off")
     cache_scenes: int = Field(8, ge=1, description="prepared scenes each worker keeps (LRU)")
     register_nice: int = Field(10, ge=0, le=19, description="niceness added to the registration thread, so that "
                                "a registration (seconds of CPU) yields the cores to localisations")

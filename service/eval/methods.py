@@ -172,8 +172,9 @@ class OursMethod:
 
         settings = hashlib.sha1(repr((sorted(asdict(RetrieveConfig()).items()), sorted(asdict(ViewIndexConfig()).items())
                                       )).encode()).hexdigest()[:10]
+        status = f":status={self._config.confidence_threshold},{self._config.ambiguity_margin}"
         return (f"{self.name}:model={self.model_name}:version={meta.get('version', '')}:files={stamp}:seed={self.seed}"
-                f":views={settings}:keyframes={self.keyframes}")
+                f":views={settings}:keyframes={self.keyframes}" + status)
 
     def prepare(self, assets: SceneAssets) -> None:
         m = assets.mesh

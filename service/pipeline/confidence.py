@@ -32,6 +32,18 @@ VIEW_FEATURES = ("icp_fitness", "icp_rmse", "photometric", "margin", "depth_cove
 # wrong answers and 74 % of those off by more than 0.5 m are flagged, and 4.7 % of the right
 # ones; 96.7 % of the 'ok' answers are right (93.8 % at 0.5).
 DEFAULT_THRESHOLD = 0.8
+
+# When another place in the room (a verified candidate further than the separation) scores
+# within this of the answer (`RetrieveOutcome.margin`, fit + colour), the frame fits both about
+# as well: the answer is at best a coin toss between them, so its confidence is capped at
+# AMBIGUOUS_CONFIDENCE and the reason says 'ambiguous'. The logistic confidence weighs the
+# margin linearly and kept such answers above the threshold: on calib48's 1,440 validation
+# frames 3 of the 5 answers off by metres (half-turned twins of near-symmetric rooms) that
+# were 'ok' had a margin below 0.01, against 2 of 1,387 right answers (none of the held-out
+# rooms' or the kitchen's right answers).
+AMBIGUITY_MARGIN = 0.01
+AMBIGUOUS_CONFIDENCE = 0.5
+
 DEFAULT_PATH = os.path.join(os.path.dirname(__file__), "confidence.json")
 # The fitted parameters of the 'views' method (VIEW_FEATURES).
 VIEWS_PATH = os.path.join(os.path.dirname(__file__), "confidence_views.json")

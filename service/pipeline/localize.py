@@ -20,8 +20,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.geometry import Intrinsics
-from service.pipeline.confidence import (DEFAULT_THRESHOLD, FEATURES, VIEW_FEATURES, VIEWS_PATH, confidence_features,
-                                         load_model, pose_confidence, view_confidence_features)
+from service.pipeline.confidence import (AMBIGUITY_MARGIN, AMBIGUOUS_CONFIDENCE, DEFAULT_THRESHOLD, FEATURES,
+                                         VIEW_FEATURES, VIEWS_PATH, confidence_features, load_model, pose_confidence,
+                                         view_confidence_features)
 from service.pipeline.correspond import correspondences
 from service.pipeline.encoders import ModelBundle
 from service.pipeline.icp import IcpConfig, icp_source_points, refine_icp
@@ -40,10 +41,12 @@ def reads_embeddings(method: str) -> bool:
 @dataclass
 class LocalizeConfig:
     """confidence_threshold: below it a pose is 'limited'; min_valid_depth: fraction of pixels
-    with depth below which no pose is tried ('depth_mostly_missing'); icp: refine or not."""
+    with depth below which no pose is tried ('depth_mostly_missing'); ambiguity_margin: see
+    AMBIGUITY_MARGIN ('views'; 0 turns it off); icp: refine or not."""
 
     confidence_threshold: float = DEFAULT_THRESHOLD
     min_valid_depth: float = 0.05
+    ambiguity_margin: float = AMBIGUITY_MARGIN
     icp: bool = True
     seed: int = 0
     method: str = "views"
@@ -140,7 +143,11 @@ def _localize_views(scene: PreparedScene, color: np.ndarray, depth: np.ndarray, 
                                      out.constraint)
     confidence = float(load_model(VIEWS_PATH, VIEW_FEATURES).predict(feats))
     confidence = float(np.clip(confidence, 0.0, 1.0)) if np.isfinite(confidence) else 0.0
+    ambiguous = out.margin < cfg.ambiguity_margin
+    if ambiguous:
+        confidence = min(confidence, AMBIGUOUS_CONFIDENCE)
     clock.lap("confidence")
-    status, reason = ("ok", None) if confidence >= cfg.confidence_threshold else ("limited", "low_confidence")
+    status, reason = ("ok", None) if confidence >= cfg.confidence_threshold else \
+        ("limited", "ambiguous" if ambiguous else "low_confidence")
     return LocalizeOutcome(out.world_from_camera, confidence, status, reason, out.inliers, clock.times,
                            n_corr, out.fitness, feats.tolist(), VIEW_FEATURES)

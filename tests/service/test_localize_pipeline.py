@@ -192,3 +192,45 @@ def test_a_paper_worker_keeps_using_embeddings_it_cut_by_level(prepared, frame):
                      frame.intrinsics.cx, frame.intrinsics.cy)
     out = localize(bundle, scene, f.color, f.depth, f.intrinsics, PAPER)
     assert "encode" in out.timing_ms and "route" in out.timing_ms
+
+
+def test_a_room_that_fits_its_half_turned_twin_is_ambiguous(bundles, room):
+    """The box room without its movable box, chequered alike on opposite walls, is the same
+    room turned by 180 degrees about the vertical: a frame fits its true pose and the twin's equally, so
+    the answer is 'limited' with reason 'ambiguous' and a confidence of at most 0.5, whatever the
+    logistic model says. With the rule off (ambiguity_margin=0) only that model decides."""
+    from conftest import look_at
+    from service.geometry import Intrinsics
+    from service.pipeline.confidence import AMBIGUOUS_CONFIDENCE
+    from service.render import MeshRenderer
+
+    bundle = next(iter(bundles.values()))
+    keep = ~room.movable
+    faces = room.faces[keep[room.faces].all(axis=1)]
+    vertices = room.vertices[keep]
+    remap = np.cumsum(keep) - 1
+    faces = remap[faces].astype(np.int32)
+    # a checker of |x|, |y| and z: the same pattern on the twin's walls (the fixture's checker is
+    # not, and the colour check tells the two apart, as it should)
+    a = np.abs(vertices[:, :2])
+    checker = (np.floor(a[:, 0] * 2) + np.floor(a[:, 1] * 2) + np.floor(vertices[:, 2] * 2)) % 2
+    colors = np.where(checker[:, None] > 0, [230, 220, 200], [40, 60, 90]).astype(np.uint8)
+    twin = np.diag([-1.0, -1.0, 1.0])
+    np.testing.assert_allclose(np.sort(vertices @ twin.T, axis=0), np.sort(vertices, axis=0), atol=1e-5)
+    record = prepare_scene(vertices, faces, colors, room.semantic[keep], np.zeros(len(vertices), bool),
+                           np.array([0.0, 0.0, 1.0]), bundle, scene_id="twin")
+    record.version = 1
+    scene = PreparedScene.from_record(record, keep_embeddings=False)
+    intr = Intrinsics(260.0, 260.0, 160.0, 120.0, 320, 240)
+    pose = look_at(np.array([-0.8, -0.5, 0.2]), np.array([2.0, 0.8, -0.5]), np.array([0.0, 0.0, 1.0]))
+    render = MeshRenderer(vertices, faces, colors).render(pose, intr)
+    out = localize(bundle, scene, render.color, render.depth.astype(np.float32), intr, LocalizeConfig())
+    margin = out.confidence_features[VIEW_FEATURES.index("margin")]
+    assert out.world_from_camera is not None and margin < 0.01
+    assert out.status == "limited" and out.reason == "ambiguous" and out.confidence <= AMBIGUOUS_CONFIDENCE
+    # the answer is one of the two poses (the other is its twin)
+    t = out.world_from_camera[:3, 3]
+    assert min(np.linalg.norm(t - pose[:3, 3]), np.linalg.norm(t - twin @ pose[:3, 3])) < 0.05
+    off = localize(bundle, scene, render.color, render.depth.astype(np.float32), intr,
+                   LocalizeConfig(ambiguity_margin=0.0))
+    assert off.reason != "ambiguous" and off.confidence >= out.confidence
