@@ -292,9 +292,13 @@ class IcpTarget:
             idx, diff, nrm, found, _ = self._grid_match(world, radius, axis=axis)
             return idx, diff, nrm, found
         rows = np.moveaxis(world, axis, -1)
-        idx, dist = self.nearest(rows.reshape(-1, 3), radius, exact)
-        back = lambda a: np.moveaxis(a.reshape(rows.shape), -1, axis)   # noqa: E731
-        return (idx.reshape(rows.shape[:-1]), back(rows.reshape(-1, 3) - np.take(self.points, idx, axis=0)),
+        flat = rows.reshape(-1, 3)
+        idx, dist = self.nearest(flat, radius, exact)
+
+        def back(a: np.ndarray) -> np.ndarray:
+            return np.moveaxis(a.reshape(rows.shape), -1, axis)
+
+        return (idx.reshape(rows.shape[:-1]), back(flat - np.take(self.points, idx, axis=0)),
                 back(np.take(self.normals, idx, axis=0)), np.isfinite(dist).reshape(rows.shape[:-1]))
 
     def _grid_match(self, world: np.ndarray, radius: float, normals: bool = True, axis: int = -1):

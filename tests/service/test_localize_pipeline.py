@@ -199,8 +199,7 @@ def test_a_room_that_fits_its_half_turned_twin_is_ambiguous(bundles, room):
     room turned by 180 degrees about the vertical: a frame fits its true pose and the twin's equally, so
     the answer is 'limited' with reason 'ambiguous' and a confidence of at most 0.5, whatever the
     logistic model says. With the rule off (ambiguity_margin=0) only that model decides."""
-    from conftest import look_at
-    from service.geometry import Intrinsics
+    from service.geometry import Intrinsics, look_at
     from service.pipeline.confidence import AMBIGUOUS_CONFIDENCE
     from service.render import MeshRenderer
 
