@@ -45,7 +45,9 @@ class RetrieveConfig:
     depth_sigma: float = 0.3
     color_weight: float = 1.0
     shortlist: int = 300
-    candidates: int = 32   # 24 in sessions 2-5: 32 put 6 more of calib48's 1,440 frames right, for ~10 % more time
+    # 24 in sessions 2-5; 32 in session 6 (6 more of calib48's 1,440 frames right); 48 in session 7, once the
+    # batched ICP had got faster: 11 more right and 1 fewer, 5 fewer off by more than 0.5 m, for ~2.5 ms
+    candidates: int = 48
     separation: tuple[float, float] = (0.3, 20.0)
     refine: int = 2
     photometric: float = 0.5   # weight of (1 - luminance correlation) / 2 beside the fit cost
