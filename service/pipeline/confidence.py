@@ -38,9 +38,9 @@ DEFAULT_THRESHOLD = 0.8
 # as well: the answer is at best a coin toss between them, so its confidence is capped at
 # AMBIGUOUS_CONFIDENCE and the reason says 'ambiguous'. The logistic confidence weighs the
 # margin linearly and kept such answers above the threshold: on calib48's 1,440 validation
-# frames 3 of the 5 answers off by metres (half-turned twins of near-symmetric rooms) that
-# were 'ok' had a margin below 0.01, against 2 of 1,387 right answers (none of the held-out
-# rooms' or the kitchen's right answers).
+# frames (session 7, 32 candidate views) 3 of the 5 answers off by metres (half-turned twins of
+# near-symmetric rooms) that were 'ok' had a margin below 0.01, against 2 of 1,387 right
+# answers (none of the held-out rooms' or the kitchen's right answers).
 AMBIGUITY_MARGIN = 0.01
 AMBIGUOUS_CONFIDENCE = 0.5
 
