@@ -314,10 +314,7 @@ class IcpTarget:
             outside = idx < 0
             idx = np.maximum(idx, 0)
         diff = world - _coordinates_at(np.take(self.points, idx, axis=0), axis)
-        dx, dy, dz = _coordinates_first(diff, axis)
-        dsq = dx * dx
-        dsq += dy * dy
-        dsq += dz * dz
+        dsq = coordinate_dot(diff, diff, axis)
         found = dsq <= radius * radius
         if outside is not None:
             found &= ~outside
@@ -360,6 +357,28 @@ def _coordinates_at(rows: np.ndarray, axis: int) -> np.ndarray:
     if axis == -2 and rows.ndim == 3:
         return rows.transpose(0, 2, 1)
     return np.moveaxis(rows, -1, axis)
+
+
+def coordinate_dot(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
+    """a . b over the coordinate axis of two arrays of one layout (see `IcpTarget.match`), one
+    coordinate at a time (an einsum or a sum over an axis of 3 runs an inner loop of 3)."""
+    (ax, ay, az), (bx, by, bz) = _coordinates_first(a, axis), _coordinates_first(b, axis)
+    out = ax * bx
+    out += ay * by
+    out += az * bz
+    return out
+
+
+def coordinate_cross(out: np.ndarray, a: np.ndarray, b: np.ndarray, axis: int = -1) -> None:
+    """out = a x b over the coordinate axis, written in place (`out` may be a view into a
+    Jacobian), one coordinate at a time: np.cross's axis handling took 3x its arithmetic."""
+    (ox, oy, oz), (ax, ay, az), (bx, by, bz) = (_coordinates_first(v, axis) for v in (out, a, b))
+    np.multiply(ay, bz, out=ox)
+    ox -= az * by
+    np.multiply(az, bx, out=oy)
+    oy -= ax * bz
+    np.multiply(ax, by, out=oz)
+    oz -= ay * bx
 
 
 def icp_source_points(depth: np.ndarray, intr: Intrinsics, config: IcpConfig | None = None,
@@ -417,7 +436,7 @@ def _match(target: IcpTarget, world: np.ndarray, radius: float,
     Returns (M,) int64 index (len(target) where none), (M,) point-to-plane residuals (inf
     where none) and (M, 3) the matched normals (meaningless where none)."""
     safe, diff, nrm, found = target.match(world, radius, exact)
-    res = np.einsum("md,md->m", diff, nrm)
+    res = coordinate_dot(diff, nrm)
     return np.where(found, safe, len(target)), np.where(found, res, np.inf), nrm
 
 
@@ -491,9 +510,7 @@ def refine_icp(world_from_camera: np.ndarray, camera_points: np.ndarray, target:
         huber = max(cfg.huber, 0.2 * max_d)
         w = np.where(np.abs(r) <= huber, 1.0, huber / np.maximum(np.abs(r), 1e-12))
         jac = np.empty((len(q), 6))                         # (K, 6): d r / d (omega, delta)
-        jac[:, 0] = q[:, 1] * n[:, 2] - q[:, 2] * n[:, 1]   # q x n by columns: np.cross's axis
-        jac[:, 1] = q[:, 2] * n[:, 0] - q[:, 0] * n[:, 2]   # handling took 3x its arithmetic
-        jac[:, 2] = q[:, 0] * n[:, 1] - q[:, 1] * n[:, 0]
+        coordinate_cross(jac[:, :3], q, n)
         jac[:, 3:] = n
         jw = jac * w[:, None]
         hess = jw.T @ jac + 1e-9 * np.eye(6)

@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.geometry import Intrinsics, rotation_error_deg, transform_points
-from service.pipeline.icp import (IcpConfig, IcpTarget, fit_cost, icp_source_points, luminance, photometric_agreement,
-                                 refine_icp, rotations_from_vectors)
+from service.pipeline.icp import (IcpConfig, IcpTarget, coordinate_cross, coordinate_dot, fit_cost, icp_source_points,
+                                 luminance, photometric_agreement, refine_icp, rotations_from_vectors)
 from service.pipeline.timing import StageClock
 from service.scene.views import (COARSE_FACTOR, COLOR_SCALE, THUMB_HEIGHT, THUMB_WIDTH, QueryThumbnail, ViewIndex,
                                  box_down, query_thumbnail)
@@ -267,14 +267,6 @@ def _columns(points: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(points, dtype=np.float64).T)
 
 
-def _plane_residuals(diff: np.ndarray, nrm: np.ndarray) -> np.ndarray:
-    """(K, M) point-to-plane residuals of (K, 3, M) differences and normals."""
-    res = diff[:, 0] * nrm[:, 0]
-    res += diff[:, 1] * nrm[:, 1]
-    res += diff[:, 2] * nrm[:, 2]
-    return res
-
-
 def batch_icp(poses: np.ndarray, source: np.ndarray, target: IcpTarget, schedule: tuple[float, ...],
               huber: float = 0.01, min_points: int = 30) -> np.ndarray:
     """Point-to-plane ICP of one source cloud (M, 3) from K initial poses (K, 4, 4) at once;
@@ -290,18 +282,12 @@ def batch_icp(poses: np.ndarray, source: np.ndarray, target: IcpTarget, schedule
     for max_d in schedule:
         world = _columns_under(pose, columns)
         _, diff, nrm, ok = target.match(world, max_d, axis=-2)
-        res = _plane_residuals(diff, nrm)
+        res = coordinate_dot(diff, nrm, axis=-2)
         ares = np.abs(res)
         ok &= ares < max_d
         hub = max(huber, 0.2 * max_d)
         w = np.where(ok, np.minimum(1.0, hub / np.maximum(ares, 1e-12)), 0.0)
-        (wx, wy, wz), (nx, ny, nz) = world.transpose(1, 0, 2), nrm.transpose(1, 0, 2)
-        np.multiply(wy, nz, out=jac[:, 0])
-        jac[:, 0] -= wz * ny
-        np.multiply(wz, nx, out=jac[:, 1])
-        jac[:, 1] -= wx * nz
-        np.multiply(wx, ny, out=jac[:, 2])
-        jac[:, 2] -= wy * nx
+        coordinate_cross(jac[:, :3], world, nrm, axis=-2)
         jac[:, 3:] = nrm
         jw = jac * w[:, None, :]
         hess = np.matmul(jw, jac.transpose(0, 2, 1)) + 1e-6 * np.eye(6)[None]
@@ -324,7 +310,7 @@ def batch_score(poses: np.ndarray, source: np.ndarray, luma: np.ndarray | None, 
     kk, m = len(poses), len(source)
     safe, diff, nrm, found = target.match(_columns_under(np.asarray(poses, np.float64), _columns(source)), radius,
                                           axis=-2)
-    res = np.where(found, _plane_residuals(diff, nrm), np.inf)
+    res = np.where(found, coordinate_dot(diff, nrm, axis=-2), np.inf)
     score = np.minimum(res * res, threshold ** 2).mean(axis=1) / threshold ** 2
     if luma is None or target.luminance is None or photometric <= 0:
         return score
