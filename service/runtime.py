@@ -26,6 +26,7 @@ from service.api.metrics import Metrics
 from service.pipeline.decode import decode_frame
 from service.pipeline.encoders import DEFAULT_MODEL, ModelBundle, available_models
 from service.pipeline.localize import LocalizeConfig, localize, reads_embeddings
+from service.pipeline.retrieve import RetrieveConfig
 from service.scene.load import load_scene_mesh
 from service.scene.registration import PreparedScene, prepare_scene
 from service.scene.views import ViewIndexConfig
@@ -82,10 +83,11 @@ class Runtime:
                                                 initargs=(settings.register_nice,))
         self.localize_queue = Admission(settings.queue_size, "localisations", settings.retry_after_s)
         self.register_queue = Admission(2, "registrations", settings.retry_after_s)
+        retrieve = RetrieveConfig(movable_icp=settings.movable_surfaces, movable_weight=settings.movable_weight)
         self.localize_config = LocalizeConfig(confidence_threshold=settings.confidence_threshold,
                                               min_valid_depth=settings.min_valid_depth_fraction,
                                               ambiguity_margin=settings.ambiguity_margin,
-                                              method=settings.localize_method)
+                                              method=settings.localize_method, retrieve=retrieve)
         self.view_config = ViewIndexConfig(positions=settings.view_positions) if settings.view_positions else None
         self.metrics.gauge("reloc_localize_queue_depth", "localisations pending or running in this worker",
                            lambda: self.localize_queue.inside)

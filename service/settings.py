@@ -55,6 +55,11 @@ class Settings(BaseSettings):
     ambiguity_margin: float = Field(AMBIGUITY_MARGIN, ge=0.0, le=1.0,
                                     description="an answer another place scores within this of is 'limited' "
                                                 "(reason ambiguous, confidence at most 0.5); 0 = off")
+    movable_surfaces: bool = Field(True, description="ICP fits the movable objects' surfaces too (most have not "
+                                   "moved since the scan); false: the static surfaces only")
+    movable_weight: float = Field(0.0, ge=0.0, le=1.0,
+                                  description="weight of the whole mesh's fit, movable objects too, against the "
+                                              "static surfaces' when candidate poses are compared")
     cache_scenes: int = Field(8, ge=1, description="prepared scenes each worker keeps (LRU)")
     register_nice: int = Field(10, ge=0, le=19, description="niceness added to the registration thread, so that "
                                "a registration (seconds of CPU) yields the cores to localisations")

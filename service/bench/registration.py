@@ -101,7 +101,10 @@ def register_once(model_path: str, threads: int, mesh_path: str, semantic_path: 
            "registering_rss_held_mb": (after["VmRSS"] - before["VmRSS"]) / MiB,
            "rss_peak_mb": (after["VmHWM"] - before["VmRSS"]) / MiB, "record_arrays_mb": arrays / MiB,
            "view_index_mb": views / MiB, "views": int(len(prepared.record.view_poses)),
-           "icp_grid_mb": (prepared.icp_target.grid.nbytes / MiB) if prepared.icp_target.grid is not None else 0.0}
+           # the nearest-point tables a worker holds (static surfaces, whole mesh) and their packed size in the record
+           "icp_grid_mb": sum(t.grid.nbytes for t in (prepared.icp_target, prepared.full_target)
+                              if t is not None and t.grid is not None) / MiB,
+           "icp_grids_packed_mb": (prepared.record.icp_grid.nbytes + prepared.record.icp_grid_all.nbytes) / MiB}
     if fpfh:
         from service.eval.fpfh import FpfhBaseline
 

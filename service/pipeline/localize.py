@@ -135,7 +135,7 @@ def _localize_views(scene: PreparedScene, color: np.ndarray, depth: np.ndarray, 
                     n_corr: int = 0) -> LocalizeOutcome:
     """The 'views' method (and the end of 'hybrid'): retrieval + verified ICP + confidence."""
     out = localize_by_views(scene.views, scene.icp_target, color, depth, intr, np.random.default_rng(cfg.seed),
-                            cfg.retrieve, extra_poses)
+                            cfg.retrieve, extra_poses, scene.full_target)
     clock.merge(out.timing_ms)
     if out.world_from_camera is None:
         return _failed("no_hypothesis", clock, 0, n_corr)

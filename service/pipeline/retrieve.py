@@ -10,6 +10,13 @@
 3. The nearest views, thinned so that no two are almost the same pose, are verified by a few
    coarse ICP iterations run for all of them at once (one nearest-vertex query per iteration); the
    best ones get the full ICP, and the pose that fits the static mesh best is the answer.
+4. Movable objects: most of them have not moved since the scan, and their surfaces pin the
+   pose down where the static ones alone let it drift or slide. So when the scene has movable
+   vertices, ICP fits the whole mesh (`full_target`, `RetrieveConfig.movable_icp`), while
+   candidates are compared on the static surfaces (`RetrieveConfig.movable_weight` mixes in
+   the whole mesh's score): a pose that lays a moved object onto where it used to stand fits
+   the whole mesh, not the static surfaces. The answer's fit, colour agreement and
+   constraint (the confidence features) are those of the static surfaces.
 """
 from __future__ import annotations
 
@@ -59,6 +66,13 @@ class RetrieveConfig:
     narrow_keep: int = 10
     narrow_schedule: tuple[float, ...] = NARROW_SCHEDULE
     icp: IcpConfig = field(default_factory=lambda: REFINE_ICP)
+    # whether ICP fits the whole mesh, movable objects too, and the weight of the whole mesh's
+    # score against the static surfaces' when candidates are compared; no effect on a scene
+    # without movable vertices (module docstring, step 4). Session 8, calib48: static only
+    # 0.970; ICP on the whole mesh 0.981 with either weight 0 or 0.5 (they differ on 2 of 1,440
+    # frames), and 0.5 costs a second score of every candidate
+    movable_icp: bool = True
+    movable_weight: float = 0.0
 
 
 @dataclass
@@ -325,6 +339,25 @@ def batch_score(poses: np.ndarray, source: np.ndarray, luma: np.ndarray | None, 
     return score + photometric * (1.0 - r) / 2.0
 
 
+class Scorer:
+    """Scores of candidate poses, lower is better (`batch_score` of the static surfaces,
+    weighed with the whole mesh's by cfg.movable_weight when there is a whole mesh), and the
+    target ICP fits (`fit`)."""
+
+    def __init__(self, static: IcpTarget, full: IcpTarget | None, cfg: RetrieveConfig) -> None:
+        self.static, self.cfg = static, cfg
+        self.full = full if full is not None and cfg.movable_weight > 0 else None
+        self.fit = full if full is not None and cfg.movable_icp else static
+
+    def __call__(self, poses: np.ndarray, source: np.ndarray, luma: np.ndarray | None, threshold: float) -> np.ndarray:
+        cfg = self.cfg
+        static = batch_score(poses, source, luma, self.static, threshold, cfg.icp.search_radius, cfg.photometric)
+        if self.full is None:
+            return static
+        whole = batch_score(poses, source, luma, self.full, threshold, cfg.icp.search_radius, cfg.photometric)
+        return (1.0 - cfg.movable_weight) * static + cfg.movable_weight * whole
+
+
 def slide_directions(pose: np.ndarray, source: np.ndarray, target: IcpTarget, threshold: float,
                      ratio: float) -> np.ndarray:
     """(D, 3) world-frame unit translations along which the depth barely constrains `pose`:
@@ -348,11 +381,13 @@ def _normal_scatter(pose: np.ndarray, source: np.ndarray, target: IcpTarget, thr
 
 
 def slide_search(pose: np.ndarray, source: np.ndarray, luma: np.ndarray, target: IcpTarget,
-                 cfg: RetrieveConfig) -> np.ndarray:
+                 cfg: RetrieveConfig, score: Scorer | None = None) -> np.ndarray:
     """Depth alone cannot place a view of one or two planes along them, so ICP stops wherever
     it arrived; the mesh's colours can. Shift the pose along its weakly constrained directions
-    by +-cfg.slide_steps, score every shift (fit + photometric, as the candidates), and when
-    one beats the pose, refine it again with ICP."""
+    (those of the static surfaces `target`) by +-cfg.slide_steps, score every shift (fit +
+    photometric, as the candidates: `score`, by default of `target` alone), and when one beats
+    the pose, refine it again with ICP."""
+    score = score or Scorer(target, None, cfg)
     dirs = slide_directions(pose, source, target, cfg.icp.fit_threshold, cfg.slide_ratio)
     if len(dirs) == 0:
         return pose
@@ -360,18 +395,17 @@ def slide_search(pose: np.ndarray, source: np.ndarray, luma: np.ndarray, target:
     shifts = (np.concatenate([steps, -steps])[None, :, None] * dirs[:, None, :]).reshape(-1, 3)
     shifted = np.repeat(pose[None], len(shifts) + 1, axis=0)
     shifted[1:, :3, 3] += shifts
-    scores = batch_score(shifted, source, luma, target, cfg.icp.fit_threshold, cfg.icp.search_radius, cfg.photometric)
-    j, score = int(np.argmin(scores)), float(scores[0])
+    scores = score(shifted, source, luma, cfg.icp.fit_threshold)
+    j, own = int(np.argmin(scores)), float(scores[0])
     if j == 0:
         return pose
-    res = refine_icp(shifted[j], source, target, cfg.icp)
-    again = batch_score(res.world_from_camera[None], source, luma, target, cfg.icp.fit_threshold,
-                        cfg.icp.search_radius, cfg.photometric)[0]
-    return res.world_from_camera if again < score else pose
+    res = refine_icp(shifted[j], source, score.fit, cfg.icp)
+    again = score(res.world_from_camera[None], source, luma, cfg.icp.fit_threshold)[0]
+    return res.world_from_camera if again < own else pose
 
 
 def _margin(pose: np.ndarray, candidates: np.ndarray, scores: np.ndarray, source: np.ndarray,
-            luma: np.ndarray | None, target: IcpTarget, cfg: RetrieveConfig) -> float:
+            luma: np.ndarray | None, cfg: RetrieveConfig, score: Scorer) -> float:
     """How much better the answer scores than the best verified candidate that is a different
     place (further than cfg.separation): 1 when every candidate agrees with the answer."""
     far = [i for i, c in enumerate(candidates)
@@ -379,17 +413,19 @@ def _margin(pose: np.ndarray, candidates: np.ndarray, scores: np.ndarray, source
            or rotation_error_deg(c[:3, :3], pose[:3, :3]) > cfg.separation[1]]
     if not far:
         return 1.0
-    own = batch_score(pose[None], source, luma, target, cfg.icp.fit_threshold, cfg.icp.search_radius,
-                      cfg.photometric)[0]
+    own = score(pose[None], source, luma, cfg.icp.fit_threshold)[0]
     return float(np.clip(np.min(scores[far]) - own, 0.0, 1.0))
 
 
 def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray | None, depth: np.ndarray,
                       intr: Intrinsics, rng: np.random.Generator, config: RetrieveConfig | None = None,
-                      extra_poses: np.ndarray | None = None) -> RetrieveOutcome:
+                      extra_poses: np.ndarray | None = None, full_target: IcpTarget | None = None) -> RetrieveOutcome:
     """The pose of one RGB-D frame from the scene's views (and any extra candidate poses,
-    (E, 4, 4), e.g. from correspondences), verified against the static mesh."""
+    (E, 4, 4), e.g. from correspondences), verified against the static mesh `target` and,
+    when given, the whole mesh `full_target` (module docstring, step 4)."""
     cfg = config or RetrieveConfig()
+    score = Scorer(target, full_target, cfg)
+    fit = score.fit
     clock = StageClock()
     lap, times = clock.lap, clock.times
     query = query_thumbnail(depth, color, intr)
@@ -410,28 +446,31 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
     pick = np.arange(len(source)) if len(source) <= cfg.verify_points else \
         np.sort(rng.choice(len(source), cfg.verify_points, replace=False))
     small, small_luma = source[pick], None if source_luma is None else source_luma[pick]
-    verified = batch_icp(init, small, target, cfg.verify_schedule)
-    costs = batch_score(verified, small, small_luma, target, 2.0 * cfg.icp.fit_threshold, cfg.icp.search_radius,
-                        cfg.photometric)
+    verified = batch_icp(init, small, fit, cfg.verify_schedule)
+    costs = score(verified, small, small_luma, 2.0 * cfg.icp.fit_threshold)
     keep = np.argsort(costs, kind="stable")[: cfg.narrow_keep]
-    verified = batch_icp(verified[keep], small, target, cfg.narrow_schedule)
-    costs = batch_score(verified, small, small_luma, target, cfg.icp.fit_threshold, cfg.icp.search_radius,
-                        cfg.photometric)
+    verified = batch_icp(verified[keep], small, fit, cfg.narrow_schedule)
+    costs = score(verified, small, small_luma, cfg.icp.fit_threshold)
     candidate_of = keep
     lap("verify")
     best = None
     for i in np.argsort(costs, kind="stable")[: cfg.refine]:
-        res = refine_icp(verified[i], source, target, cfg.icp)
-        score = min(res.cost_before, res.cost_after)
-        if source_luma is not None and cfg.photometric > 0:
-            agree = photometric_agreement(res.world_from_camera, source, source_luma, target, cfg.icp.fit_threshold)
-            score += cfg.photometric * (1.0 - agree) / 2.0
-        if best is None or score < best[2]:
-            best = (int(i), res, score)
+        res = refine_icp(verified[i], source, fit, cfg.icp)
+        if score.full is None and fit is target:
+            # the static surfaces alone: refine_icp's own costs, as batch_score would give them
+            value = min(res.cost_before, res.cost_after)
+            if source_luma is not None and cfg.photometric > 0:
+                agree = photometric_agreement(res.world_from_camera, source, source_luma, target,
+                                              cfg.icp.fit_threshold)
+                value += cfg.photometric * (1.0 - agree) / 2.0
+        else:
+            value = float(score(res.world_from_camera[None], source, source_luma, cfg.icp.fit_threshold)[0])
+        if best is None or value < best[2]:
+            best = (int(i), res, value)
     i, res, _ = best
     pose = res.world_from_camera
     if source_luma is not None and cfg.photometric > 0 and cfg.slide_steps:
-        pose = slide_search(pose, source, source_luma, target, cfg)
+        pose = slide_search(pose, source, source_luma, target, cfg, score)
     lap("refine")
     cost, fitness, rmse = fit_cost(pose, source, target, cfg.icp.fit_threshold, cfg.icp.search_radius, exact=True)
     agree = 0.0 if source_luma is None else \
@@ -439,7 +478,7 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
     ranked = candidate_of[np.argsort(costs, kind="stable")]
     return RetrieveOutcome(pose, fitness, rmse, cost, int(round(fitness * len(source))),
                            chosen[ranked[ranked < len(chosen)]], len(source),
-                           agree, _margin(pose, verified, costs, small, small_luma, target, cfg),
+                           agree, _margin(pose, verified, costs, small, small_luma, cfg, score),
                            constraint(pose, source, target, cfg.icp.fit_threshold), times)
 
 

@@ -4,9 +4,9 @@ PreparedScene that localisation uses (record + ICP target, built once per scene 
 Steps: vertex normals, normalisation into [-1, 1], neighbour lists, the 12 vertex features,
 the mesh encoder (ONNX, float16 output), the static mask from the movable classes, the
 view index (a few thousand small renders, `service.scene.views`) with its coarse thumbnails,
-and the nearest-point table of the ICP target (the static vertices and points inside large
-static faces, `service.pipeline.icp.target_arrays`), stored packed: workers do not compute
-them again.
+and the nearest-point tables of the two ICP targets (the static vertices and points inside
+large static faces, `service.pipeline.icp.target_arrays`; and the same of the whole mesh,
+movable objects too), stored packed: workers do not compute them again.
 """
 from __future__ import annotations
 
@@ -32,6 +32,7 @@ GRID_VOXEL = 0.03  # metres; the nearest-vertex table of the ICP target (service
 # extra["view_coarse"] of a record whose coarse thumbnails this code made; workers pool them
 # again for any other value (a record stored before, or by other pooling code)
 COARSE_FORMAT = 1
+_NO_GRID = np.zeros(0, np.uint8)  # no packed table stored
 
 
 def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray,
@@ -77,13 +78,14 @@ def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarr
     lap("views")
     # the distance transform behind the ICP grid is most of what a worker spends on a scene it
     # has not cached (0.56 s of 1 s at 60k vertices): done once here, stored packed (1.5 MB)
-    points, _, _ = target_arrays(vertices, faces, normals, None, static)
-    grid = NearestGrid.for_points(points, GRID_VOXEL)
-    grid_blob, grid_meta = grid.pack() if grid is not None else (np.zeros(0, np.uint8), None)
+    grid_blob, grid_meta = _packed_grid(vertices, faces, normals, static)
+    all_blob, all_meta = _packed_grid(vertices, faces, normals, None) if not static.all() else (_NO_GRID, None)
     lap("icp_grid")
     extra = {"model_version": str(bundle.meta.get("version", "")), "neighbours": int(bundle.neighbours)}
     if grid_meta is not None:
         extra["icp_grid"] = grid_meta
+    if all_meta is not None:
+        extra["icp_grid_all"] = all_meta
     if len(index):
         extra["view_coarse"] = COARSE_FORMAT
     record = SceneRecord(
@@ -92,11 +94,29 @@ def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarr
         static=static, embeddings=embeddings, center=np.asarray(center, np.float64), scale=float(scale),
         up=np.asarray(up, np.float64),
         registered_at=datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ"),
-        extra=extra, icp_grid=grid_blob, view_coarse_depth=coarse_depth, view_coarse_color=coarse_color,
+        extra=extra, icp_grid=grid_blob, icp_grid_all=all_blob, view_coarse_depth=coarse_depth, view_coarse_color=coarse_color,
         **index.arrays(),
     )
     record.check()
     return record
+
+
+def _packed_grid(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray,
+                 static: np.ndarray | None) -> tuple[np.ndarray, dict | None]:
+    """The packed nearest-point table of the ICP target over `static` (None = every vertex)."""
+    points, _, _ = target_arrays(vertices, faces, normals, None, static)
+    grid = NearestGrid.for_points(points, GRID_VOXEL)
+    return grid.pack() if grid is not None else (_NO_GRID, None)
+
+
+def _target(record: SceneRecord, static: np.ndarray | None, blob: np.ndarray, meta: dict | None) -> IcpTarget:
+    """The ICP target over `static` (None = every vertex), with the stored table when it is the
+    one this code would build (`NearestGrid.unpack` checks), else a new one."""
+    points, normals, colors = target_arrays(record.vertices, record.faces, record.normals, record.colors, static)
+    grid, voxel = None, NearestGrid.voxel_for(points, GRID_VOXEL)
+    if blob.size and voxel:
+        grid = NearestGrid.unpack(blob, meta, points, voxel)
+    return IcpTarget.from_arrays(points, normals, grid_voxel=GRID_VOXEL, colors=colors, grid=grid)
 
 
 @dataclass
@@ -107,7 +127,8 @@ class PreparedScene:
     inside large static faces, with normals, luminance, k-d tree and nearest-point grid
     (`service.pipeline.icp.target_arrays`); static_count: number of static
     vertices; views: the view index ready for comparison (None when the scene was registered
-    without one).
+    without one); full_target: the same over every vertex, movable objects too (None when no
+    vertex is movable: icp_target is then the whole mesh).
     """
 
     record: SceneRecord
@@ -115,6 +136,7 @@ class PreparedScene:
     static_count: int
     views: PreparedViews | None = None
     built_ms: float = 0.0
+    full_target: IcpTarget | None = None
     extra: dict = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
     _levels: list[np.ndarray] | None = field(default=None, repr=False, compare=False)
@@ -164,15 +186,12 @@ class PreparedScene:
         if not keep_embeddings and record.embeddings.size and len(record.view_poses):
             record = dataclasses.replace(record, embeddings=np.zeros((len(record.vertices), 0), np.float16))
         static = np.asarray(record.static, dtype=bool)
-        points, normals, colors = target_arrays(record.vertices, record.faces, record.normals, record.colors, static)
-        grid, voxel = None, NearestGrid.voxel_for(points, GRID_VOXEL)
-        if record.icp_grid.size and voxel:  # the stored table, when it is the one this code would build
-            grid = NearestGrid.unpack(record.icp_grid, record.extra.get("icp_grid"), points, voxel)
-        target = IcpTarget.from_arrays(points, normals, grid_voxel=GRID_VOXEL, colors=colors, grid=grid)
+        target = _target(record, static, record.icp_grid, record.extra.get("icp_grid"))
+        full = None if static.all() else _target(record, None, record.icp_grid_all, record.extra.get("icp_grid_all"))
         views = None
         if len(record.view_poses):
             # from_index pools them again when they do not fit the index (none stored: 0 rows)
             stored = record.extra.get("view_coarse") == COARSE_FORMAT
             coarse = (record.view_coarse_depth, record.view_coarse_color) if stored else None
             views = PreparedViews.from_index(ViewIndex(record.view_poses, record.view_depth, record.view_color), coarse)
-        return cls(record, target, int(static.sum()), views, (time.perf_counter() - t0) * 1000.0)
+        return cls(record, target, int(static.sum()), views, (time.perf_counter() - t0) * 1000.0, full_target=full)

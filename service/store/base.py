@@ -36,6 +36,9 @@ ARRAY_SPECS: dict[str, tuple[str, tuple[int, ...] | None]] = {
     # the ICP target's nearest-vertex table, packed (service.pipeline.icp.NearestGrid.pack; its
     # layout is in extra["icp_grid"]); empty when none: workers then build it themselves
     "icp_grid": ("uint8", ()),
+    # the same of the whole mesh, movable objects too (extra["icp_grid_all"]); empty when the
+    # scene has no movable vertex (the table above is then the whole mesh's) or none was stored
+    "icp_grid_all": ("uint8", ()),
 }
 PER_VERTEX = ("vertices", "normals", "colors", "static", "embeddings")
 PER_VIEW = ("view_poses", "view_depth", "view_color")
@@ -75,7 +78,8 @@ class SceneRecord:
     view_coarse_depth (V, p), view_coarse_color (V, p, 3): the view index's coarse thumbnails
     (V = 0 when not stored);
     icp_grid: (B,) uint8, the packed nearest-vertex table of the static vertices (empty when
-    none). A record stored before these two existed reads back without them.
+    none); icp_grid_all: the same of every vertex (empty when none, or when no vertex is
+    movable). A record stored before these existed reads back without them.
     version is 0 until the store assigns one.
     """
 
@@ -99,6 +103,7 @@ class SceneRecord:
     view_coarse_depth: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
     view_coarse_color: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3), np.float32))
     icp_grid: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint8))
+    icp_grid_all: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint8))
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {name: getattr(self, name) for name in ARRAY_SPECS}

@@ -27,7 +27,7 @@ def test_bench_registration_reports_time_and_memory(model_root, tmp_path, monkey
         assert s["record_arrays_mb"] > 0 and s["rss_peak_mb"] >= 0
         assert s["fpfh_prepare_ms"] > 0
     # a worker holds the arrays of the record: the per-vertex ones grow with the mesh, the view
-    # index does not
-    per_vertex = [s["record_arrays_mb"] - s["view_index_mb"] for s in f["sizes"]]
+    # index and the nearest-point tables (sized by the room) do not
+    per_vertex = [s["record_arrays_mb"] - s["view_index_mb"] - s["icp_grids_packed_mb"] for s in f["sizes"]]
     assert len(per_vertex) == 1 or per_vertex[1] > 1.5 * per_vertex[0]
     assert "registration per scene" in capsys.readouterr().out

@@ -211,14 +211,18 @@ def test_sample_scene_frames_localise():
     static = ~np.asarray(mesh.movable, bool)
     views = PreparedViews.from_index(build_view_index(mesh.vertices, mesh.faces, mesh.colors, mesh.up))
     target = IcpTarget.from_mesh(mesh.vertices, mesh.faces, static, GRID_VOXEL, mesh.colors)
-    good = n = 0
+    # with the whole mesh too (registration's default): the objects that moved must not drag the pose
+    full = IcpTarget.from_mesh(mesh.vertices, mesh.faces, None, GRID_VOXEL, mesh.colors)
+    good, n = {"static": 0, "whole mesh": 0}, 0
     for fr in ds.frames(ds.sequences()[0]):
-        out = localize_by_views(views, target, fr.color, fr.depth, fr.intrinsics, np.random.default_rng(0))
         n += 1
-        good += out.world_from_camera is not None and \
-            np.linalg.norm(out.world_from_camera[:3, 3] - fr.world_from_camera[:3, 3]) < 0.05 and \
-            rotation_error_deg(out.world_from_camera[:3, :3], fr.world_from_camera[:3, :3]) < 5
-    assert n >= 10 and good >= n - 2, f"{good} of {n} frames within 5 cm, 5 degrees"
+        for name, whole in (("static", None), ("whole mesh", full)):
+            out = localize_by_views(views, target, fr.color, fr.depth, fr.intrinsics, np.random.default_rng(0),
+                                    full_target=whole)
+            good[name] += out.world_from_camera is not None and \
+                np.linalg.norm(out.world_from_camera[:3, 3] - fr.world_from_camera[:3, 3]) < 0.05 and \
+                rotation_error_deg(out.world_from_camera[:3, :3], fr.world_from_camera[:3, :3]) < 5
+    assert n >= 10 and min(good.values()) >= n - 2, f"frames within 5 cm, 5 degrees of {n}: {good}"
 
 
 def test_nearest_grid_pack_unpack_is_the_same_table():

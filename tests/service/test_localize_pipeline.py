@@ -194,42 +194,74 @@ def test_a_paper_worker_keeps_using_embeddings_it_cut_by_level(prepared, frame):
     assert "encode" in out.timing_ms and "route" in out.timing_ms
 
 
-def test_a_room_that_fits_its_half_turned_twin_is_ambiguous(bundles, room):
-    """The box room without its movable box, chequered alike on opposite walls, is the same
-    room turned by 180 degrees about the vertical: a frame fits its true pose and the twin's equally, so
-    the answer is 'limited' with reason 'ambiguous' and a confidence of at most 0.5, whatever the
-    logistic model says. With the rule off (ambiguity_margin=0) only that model decides."""
-    from service.geometry import Intrinsics, look_at
-    from service.pipeline.confidence import AMBIGUOUS_CONFIDENCE
-    from service.render import MeshRenderer
+TWIN = np.diag([-1.0, -1.0, 1.0])   # half a turn about the vertical
 
-    bundle = next(iter(bundles.values()))
-    keep = ~room.movable
+
+def _twin_room(room, keep_box: bool):
+    """The box room, chequered alike on opposite walls (a checker of |x|, |y| and z; the
+    fixture's checker is not, and the colour check tells the two apart, as it should): without
+    its movable box, the same room turned by half a turn (TWIN). Returns vertices, faces,
+    colours, semantic colours and the movable mask."""
+    keep = np.ones(len(room.vertices), bool) if keep_box else ~room.movable
     faces = room.faces[keep[room.faces].all(axis=1)]
     vertices = room.vertices[keep]
-    remap = np.cumsum(keep) - 1
-    faces = remap[faces].astype(np.int32)
-    # a checker of |x|, |y| and z: the same pattern on the twin's walls (the fixture's checker is
-    # not, and the colour check tells the two apart, as it should)
+    faces = (np.cumsum(keep) - 1)[faces].astype(np.int32)
     a = np.abs(vertices[:, :2])
     checker = (np.floor(a[:, 0] * 2) + np.floor(a[:, 1] * 2) + np.floor(vertices[:, 2] * 2)) % 2
     colors = np.where(checker[:, None] > 0, [230, 220, 200], [40, 60, 90]).astype(np.uint8)
-    twin = np.diag([-1.0, -1.0, 1.0])
-    np.testing.assert_allclose(np.sort(vertices @ twin.T, axis=0), np.sort(vertices, axis=0), atol=1e-5)
-    record = prepare_scene(vertices, faces, colors, room.semantic[keep], np.zeros(len(vertices), bool),
-                           np.array([0.0, 0.0, 1.0]), bundle, scene_id="twin")
+    movable = room.movable[keep]
+    colors[movable] = room.colors[keep][movable]
+    walls = vertices[~movable]
+    np.testing.assert_allclose(np.sort(walls @ TWIN.T, axis=0), np.sort(walls, axis=0), atol=1e-5)
+    return vertices, faces, colors, room.semantic[keep], movable
+
+
+def _localize_twin(bundles, room, keep_box: bool, configs):
+    from service.geometry import Intrinsics, look_at
+    from service.render import MeshRenderer
+
+    bundle = next(iter(bundles.values()))
+    vertices, faces, colors, semantic, movable = _twin_room(room, keep_box)
+    record = prepare_scene(vertices, faces, colors, semantic, movable, np.array([0.0, 0.0, 1.0]), bundle,
+                           scene_id="twin")
     record.version = 1
     scene = PreparedScene.from_record(record, keep_embeddings=False)
     intr = Intrinsics(260.0, 260.0, 160.0, 120.0, 320, 240)
     pose = look_at(np.array([-0.8, -0.5, 0.2]), np.array([2.0, 0.8, -0.5]), np.array([0.0, 0.0, 1.0]))
     render = MeshRenderer(vertices, faces, colors).render(pose, intr)
-    out = localize(bundle, scene, render.color, render.depth.astype(np.float32), intr, LocalizeConfig())
+    if keep_box:  # the box is in view: the frame sees where it stands
+        assert movable[render.vertex[render.vertex >= 0]].mean() > 0.05
+    return pose, [localize(bundle, scene, render.color, render.depth.astype(np.float32), intr, c) for c in configs]
+
+
+def test_a_room_that_fits_its_half_turned_twin_is_ambiguous(bundles, room):
+    """The twin room without its box: a frame fits its true pose and the twin's equally, so
+    the answer is 'limited' with reason 'ambiguous' and a confidence of at most 0.5, whatever the
+    logistic model says. With the rule off (ambiguity_margin=0) only that model decides."""
+    from service.pipeline.confidence import AMBIGUOUS_CONFIDENCE
+
+    pose, (out, off) = _localize_twin(bundles, room, False, [LocalizeConfig(), LocalizeConfig(ambiguity_margin=0.0)])
     margin = out.confidence_features[VIEW_FEATURES.index("margin")]
     assert out.world_from_camera is not None and margin < 0.01
     assert out.status == "limited" and out.reason == "ambiguous" and out.confidence <= AMBIGUOUS_CONFIDENCE
     # the answer is one of the two poses (the other is its twin)
     t = out.world_from_camera[:3, 3]
-    assert min(np.linalg.norm(t - pose[:3, 3]), np.linalg.norm(t - twin @ pose[:3, 3])) < 0.05
-    off = localize(bundle, scene, render.color, render.depth.astype(np.float32), intr,
-                   LocalizeConfig(ambiguity_margin=0.0))
+    assert min(np.linalg.norm(t - pose[:3, 3]), np.linalg.norm(t - TWIN @ pose[:3, 3])) < 0.05
     assert off.reason != "ambiguous" and off.confidence >= out.confidence
+
+
+def test_a_movable_object_that_has_not_moved_tells_the_room_from_its_twin_when_weighed(bundles, room):
+    """The same twin room with its box, a movable object that stands where it was scanned. The
+    static surfaces alone fit the frame at the true pose and the twin's alike, so by default
+    (candidates compared on the static surfaces) the answer is ambiguous, as above; with the
+    whole mesh's fit weighed in (movable_weight), only the true pose fits."""
+    from service.pipeline.confidence import AMBIGUITY_MARGIN
+    from service.pipeline.retrieve import RetrieveConfig
+
+    weighed = LocalizeConfig(retrieve=RetrieveConfig(movable_weight=0.5))
+    pose, (default, out) = _localize_twin(bundles, room, True, [LocalizeConfig(), weighed])
+    assert default.reason == "ambiguous" and default.status == "limited"
+    assert out.status == "ok" and out.reason is None
+    assert np.linalg.norm(out.world_from_camera[:3, 3] - pose[:3, 3]) < 0.05
+    margin = VIEW_FEATURES.index("margin")
+    assert default.confidence_features[margin] < AMBIGUITY_MARGIN < out.confidence_features[margin]

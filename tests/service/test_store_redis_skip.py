@@ -39,9 +39,10 @@ def test_redis_get_keeps_embeddings_of_a_scene_without_views(redis_url, bundles,
 
 
 def test_stored_icp_grid_is_read_back_and_used(redis_url, bundles, room, monkeypatch):
-    """Registration stores the packed nearest-vertex table; a worker that reads the record back
-    uses it instead of running the distance transform again, and rebuilds it when the stored
-    one does not fit."""
+    """Registration stores the packed nearest-vertex tables (of the static surfaces and of the
+    whole mesh); a worker that reads the record back uses them instead of running the distance
+    transform again, and rebuilds one when the stored one does not fit or is missing (a record
+    stored before the whole mesh's table existed)."""
     from service.pipeline import icp
     from service.scene.registration import PreparedScene, prepare_scene
 
@@ -52,11 +53,14 @@ def test_stored_icp_grid_is_read_back_and_used(redis_url, bundles, room, monkeyp
     # the table covers the whole target: the static vertices and the points inside the room's large faces
     assert record.icp_grid.size > 0 and record.extra["icp_grid"]["points"] == len(target) > int(record.static.sum())
     built = target.grid
+    full = PreparedScene.from_record(record).full_target
+    assert record.icp_grid_all.size > 0 and record.extra["icp_grid_all"]["points"] == len(full) > len(target)
     store = RedisStore(redis_url, prefix=f"test-grid-{uuid.uuid4().hex[:8]}:")
     version, _ = store.put(record)
     got = store.get("grid", version, skip=("embeddings",))
     np.testing.assert_array_equal(got.icp_grid, record.icp_grid)
     assert got.extra["icp_grid"] == record.extra["icp_grid"]
+    np.testing.assert_array_equal(got.icp_grid_all, record.icp_grid_all)
 
     calls = []
     original = icp.NearestGrid.__init__
@@ -69,6 +73,7 @@ def test_stored_icp_grid_is_read_back_and_used(redis_url, bundles, room, monkeyp
     scene = PreparedScene.from_record(got, keep_embeddings=False)
     assert calls == []                                       # no distance transform
     np.testing.assert_array_equal(scene.icp_target.grid.table, built.table)
+    np.testing.assert_array_equal(scene.full_target.grid.table, full.grid.table)
 
     damaged = got.icp_grid.copy()
     damaged[len(damaged) // 2:] = 0
@@ -76,6 +81,9 @@ def test_stored_icp_grid_is_read_back_and_used(redis_url, bundles, room, monkeyp
     rebuilt = PreparedScene.from_record(dataclasses.replace(got, icp_grid=damaged))
     assert calls == [1]                                      # built again, and the same
     np.testing.assert_array_equal(rebuilt.icp_target.grid.table, built.table)
+    older = PreparedScene.from_record(dataclasses.replace(got, icp_grid_all=np.zeros(0, np.uint8)))
+    assert calls == [1, 1]
+    np.testing.assert_array_equal(older.full_target.grid.table, full.grid.table)
     store.delete("grid")
 
 
