@@ -25,8 +25,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.geometry import Intrinsics, rotation_error_deg, transform_points
-from service.pipeline.icp import (IcpConfig, IcpTarget, coordinate_cross, coordinate_dot, fit_cost, icp_source_points,
-                                 luminance, photometric_agreement, refine_icp, rotations_from_vectors)
+from service.pipeline.icp import (IcpConfig, IcpResult, IcpTarget, coordinate_cross, coordinate_dot, fit_cost,
+                                 icp_source_points, luminance, photometric_agreement, refine_icp,
+                                 rotations_from_vectors)
 from service.pipeline.timing import StageClock
 from service.scene.views import (COARSE_FACTOR, COLOR_SCALE, THUMB_HEIGHT, THUMB_WIDTH, QueryThumbnail, ViewIndex,
                                  box_down, query_thumbnail)
@@ -357,6 +358,18 @@ class Scorer:
         whole = batch_score(poses, source, luma, self.full, threshold, cfg.icp.search_radius, cfg.photometric)
         return (1.0 - cfg.movable_weight) * static + cfg.movable_weight * whole
 
+    def refined(self, res: IcpResult, source: np.ndarray, luma: np.ndarray | None) -> float:
+        """The score of the pose refine_icp gave (against `fit`, cfg.icp). When that is the one
+        target scored, its own costs are the fit part: no second nearest-point query."""
+        cfg = self.cfg
+        if self.full is not None or self.fit is not self.static:
+            return float(self(res.world_from_camera[None], source, luma, cfg.icp.fit_threshold)[0])
+        value = min(res.cost_before, res.cost_after)
+        if luma is not None and cfg.photometric > 0:
+            agree = photometric_agreement(res.world_from_camera, source, luma, self.static, cfg.icp.fit_threshold)
+            value += cfg.photometric * (1.0 - agree) / 2.0
+        return value
+
 
 def slide_directions(pose: np.ndarray, source: np.ndarray, target: IcpTarget, threshold: float,
                      ratio: float) -> np.ndarray:
@@ -380,15 +393,13 @@ def _normal_scatter(pose: np.ndarray, source: np.ndarray, target: IcpTarget, thr
     return nrm.T @ nrm / len(nrm) if len(nrm) >= 20 else None
 
 
-def slide_search(pose: np.ndarray, source: np.ndarray, luma: np.ndarray, target: IcpTarget,
-                 cfg: RetrieveConfig, score: Scorer | None = None) -> np.ndarray:
+def slide_search(pose: np.ndarray, source: np.ndarray, luma: np.ndarray, score: Scorer,
+                 cfg: RetrieveConfig) -> np.ndarray:
     """Depth alone cannot place a view of one or two planes along them, so ICP stops wherever
     it arrived; the mesh's colours can. Shift the pose along its weakly constrained directions
-    (those of the static surfaces `target`) by +-cfg.slide_steps, score every shift (fit +
-    photometric, as the candidates: `score`, by default of `target` alone), and when one beats
-    the pose, refine it again with ICP."""
-    score = score or Scorer(target, None, cfg)
-    dirs = slide_directions(pose, source, target, cfg.icp.fit_threshold, cfg.slide_ratio)
+    (those of the static surfaces) by +-cfg.slide_steps, score every shift (fit + photometric,
+    as the candidates), and when one beats the pose, refine it again with ICP."""
+    dirs = slide_directions(pose, source, score.static, cfg.icp.fit_threshold, cfg.slide_ratio)
     if len(dirs) == 0:
         return pose
     steps = np.asarray(cfg.slide_steps)
@@ -456,21 +467,13 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
     best = None
     for i in np.argsort(costs, kind="stable")[: cfg.refine]:
         res = refine_icp(verified[i], source, fit, cfg.icp)
-        if score.full is None and fit is target:
-            # the static surfaces alone: refine_icp's own costs, as batch_score would give them
-            value = min(res.cost_before, res.cost_after)
-            if source_luma is not None and cfg.photometric > 0:
-                agree = photometric_agreement(res.world_from_camera, source, source_luma, target,
-                                              cfg.icp.fit_threshold)
-                value += cfg.photometric * (1.0 - agree) / 2.0
-        else:
-            value = float(score(res.world_from_camera[None], source, source_luma, cfg.icp.fit_threshold)[0])
+        value = score.refined(res, source, source_luma)
         if best is None or value < best[2]:
             best = (int(i), res, value)
     i, res, _ = best
     pose = res.world_from_camera
     if source_luma is not None and cfg.photometric > 0 and cfg.slide_steps:
-        pose = slide_search(pose, source, source_luma, target, cfg, score)
+        pose = slide_search(pose, source, source_luma, score, cfg)
     lap("refine")
     cost, fitness, rmse = fit_cost(pose, source, target, cfg.icp.fit_threshold, cfg.icp.search_radius, exact=True)
     agree = 0.0 if source_luma is None else \

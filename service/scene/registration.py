@@ -94,7 +94,8 @@ def prepare_scene(mesh_vertices: np.ndarray, faces: np.ndarray, colors: np.ndarr
         static=static, embeddings=embeddings, center=np.asarray(center, np.float64), scale=float(scale),
         up=np.asarray(up, np.float64),
         registered_at=datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ"),
-        extra=extra, icp_grid=grid_blob, icp_grid_all=all_blob, view_coarse_depth=coarse_depth, view_coarse_color=coarse_color,
+        extra=extra, icp_grid=grid_blob, icp_grid_all=all_blob,
+        view_coarse_depth=coarse_depth, view_coarse_color=coarse_color,
         **index.arrays(),
     )
     record.check()
