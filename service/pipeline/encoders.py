@@ -48,14 +48,20 @@ class Heads:
 
     def confidence(self, level: int, f: np.ndarray, e: np.ndarray) -> np.ndarray:
         """(M,) float32 sigmoid(w . |f - e| + b) for (M, dim) cell and vertex embeddings."""
-        logit = np.abs(f.astype(np.float32) - e.astype(np.float32)) @ self.conf_w[level] + self.conf_b[level]
+        logit = np.abs(_float32(f) - _float32(e)) @ self.conf_w[level] + self.conf_b[level]
         return _sigmoid(logit)
 
     def offset(self, f: np.ndarray, e: np.ndarray) -> np.ndarray:
         """(M, 2) float32 position in the final cell, each in (0, 1), (x along width, y along height)."""
         d = f.shape[1]
-        logit = f.astype(np.float32) @ self.offset_w[:, :d].T + e.astype(np.float32) @ self.offset_w[:, d:].T
+        logit = _float32(f) @ self.offset_w[:, :d].T + _float32(e) @ self.offset_w[:, d:].T
         return _sigmoid(logit + self.offset_b)
+
+
+def _float32(x: np.ndarray) -> np.ndarray:
+    """x as float32 without a copy when it is already (routing converts its float16 rows itself,
+    `service.pipeline.routing.as_float32`)."""
+    return x.astype(np.float32, copy=False)
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:

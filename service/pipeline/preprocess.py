@@ -79,11 +79,15 @@ def resize_depth(depth: np.ndarray, width: int = NET_WIDTH, height: int = NET_HE
 
 def normalise_rgbd(color: np.ndarray, depth: np.ndarray,
                    norm: Normalisation = DEFAULT_NORMALISATION) -> np.ndarray:
-    """(H, W, 3) uint8 + (H, W) metres -> (4, H, W) float32 network channels."""
+    """(H, W, 3) uint8 + (H, W) metres -> (4, H, W) float32 network channels.
+
+    Each colour channel is read through a table of its 256 normalised values, computed with the
+    same float32 operations as the whole image would be ((v / 255 - mean) / std): the same
+    bits at a fraction of the cost of converting every pixel."""
     out = np.empty((4,) + depth.shape, dtype=np.float32)
-    rgb = color.astype(np.float32) / 255.0
+    levels = np.arange(256, dtype=np.uint8).astype(np.float32) / 255.0
     for c in range(3):
-        out[c] = (rgb[..., c] - norm.rgb_mean[c]) / norm.rgb_std[c]
+        np.take((levels - norm.rgb_mean[c]) / norm.rgb_std[c], color[..., c], out=out[c])
     out[3] = (depth - norm.depth_mean) / norm.depth_std
     return out
 
@@ -103,7 +107,6 @@ def prepare_frame(color: np.ndarray, depth: np.ndarray, intr: Intrinsics,
     if (intr.width, intr.height) != (color.shape[1], color.shape[0]):
         raise ValueError("intrinsics width/height must match the image")
     intr.validate()
-    depth = np.where(np.isfinite(depth) & (depth > 0) & (depth <= norm.max_depth), depth, 0.0)
     camera_from_net = np.eye(4)
     rotated = color.shape[0] > color.shape[1]
     if rotated:
@@ -112,7 +115,9 @@ def prepare_frame(color: np.ndarray, depth: np.ndarray, intr: Intrinsics,
         intr = intr.rotated_to_landscape()
         camera_from_net = invert_rigid(ROTATED_FROM_PORTRAIT)
     net_color = resize_color(color)
-    net_depth = resize_depth(depth.astype(np.float32))
+    net_depth = resize_depth(depth.astype(np.float32, copy=False))
+    # nearest-neighbour resizing picks pixels, so testing them after it is the same as before
+    net_depth = np.where(np.isfinite(net_depth) & (net_depth > 0) & (net_depth <= norm.max_depth), net_depth, 0.0)
     net_intr = intr.scaled(NET_WIDTH, NET_HEIGHT)
     rgbd = normalise_rgbd(net_color, net_depth, norm)[None]
     return NetFrame(rgbd, net_color, net_depth, net_intr, camera_from_net, rotated)

@@ -32,6 +32,7 @@ import numpy as np
 from service.pipeline.kabsch import kabsch, kabsch_batched
 
 SCORES = ("msac", "inliers", "inverse_mse")
+_MAX_BLOCK_CHUNKS = 16  # chunks drawn and checked in one go at most (more measured no faster)
 
 
 @dataclass
@@ -86,14 +87,57 @@ def _failed(reason: str, static_count: int = 0, hypotheses: int = 0, inliers: in
     return PoseEstimate(None, inliers, float("nan"), float("nan"), reason, None, static_count, hypotheses)
 
 
-def sample_triplets(n: int, attempts: int, p: np.ndarray | None, rng: np.random.Generator) -> np.ndarray:
-    """(attempts, 3) int64 indices into n points; p: (n,) sampling probabilities or None."""
-    if p is None:
-        return rng.integers(0, n, size=(attempts, 3))
-    # Inverse-CDF sampling: one searchsorted is much cheaper than rng.choice with p.
-    cdf = np.cumsum(p)
-    cdf /= cdf[-1]
-    return np.minimum(np.searchsorted(cdf, rng.random((attempts, 3)), side="right"), n - 1)
+class TripletSampler:
+    """Draws triplets of point indices into n points, uniformly or proportionally to weights.
+
+    Drawing k and then l triplets consumes the generator exactly as drawing k + l at once and
+    gives the same triplets (Generator.random and .integers fill arrays value by value from
+    the bit stream), so rounds of drawing can be merged into one call.
+    """
+
+    def __init__(self, n: int, p: np.ndarray | None) -> None:
+        """p: (n,) positive sampling weights (any scale), or None for uniform sampling."""
+        self.n = n
+        self.cdf = self.guide = None
+        if p is None:
+            return
+        self.cdf = np.cumsum(p)
+        self.cdf /= self.cdf[-1]
+        if self.cdf[-1] == 1.0:  # else the weights' sum overflowed: plain searchsorted copes
+            # Guide table for the inverse CDF: guide[j] = #(cdf <= j / buckets) =
+            # #(ceil(cdf * buckets) <= j), exactly, since scaling by a power of two is exact.
+            self.buckets = 1 << (2 * n - 1).bit_length()
+            self.guide = np.cumsum(np.bincount(np.ceil(self.cdf * self.buckets).astype(np.intp),
+                                               minlength=self.buckets + 1))
+
+    def draw(self, count: int, rng: np.random.Generator) -> np.ndarray:
+        """(count, 3) int64 indices."""
+        if self.cdf is None:
+            return rng.integers(0, self.n, size=(count, 3))
+        # Inverse-CDF sampling: much cheaper than rng.choice with p.
+        return np.minimum(self._search(rng.random((count, 3))), self.n - 1)
+
+    def _search(self, u: np.ndarray) -> np.ndarray:
+        """np.searchsorted(cdf, u, side='right') for u in [0, 1), through the guide table.
+
+        b = floor(u * buckets) is exact, so the answer lies in [guide[b], guide[b + 1]]: one
+        comparison settles it when that range holds one cdf step (most do, with at least two
+        buckets per point), and a binary search only where it holds more.
+        """
+        if self.guide is None:
+            return np.searchsorted(self.cdf, u, side="right")
+        flat = u.ravel()
+        bucket = (flat * self.buckets).astype(np.intp)
+        idx, hi = self.guide[bucket], self.guide[bucket + 1]
+        width = hi - idx
+        one = np.flatnonzero(width == 1)
+        idx[one] += self.cdf[idx[one]] <= flat[one]
+        many = np.flatnonzero(width > 1)
+        idx[many] = np.searchsorted(self.cdf, flat[many], side="right")
+        return idx.reshape(u.shape)
+
+
+_FIRST, _SECOND = [0, 0, 1], [1, 2, 2]  # the three point pairs of a triplet
 
 
 def valid_triplets(cam: np.ndarray, world: np.ndarray, cfg: RansacConfig) -> np.ndarray:
@@ -102,20 +146,54 @@ def valid_triplets(cam: np.ndarray, world: np.ndarray, cfg: RansacConfig) -> np.
     cam, world: (H, 3, 3) float64, the camera and world points of H triplets.
     Returns (H,) bool.
     """
-    first, second = [0, 0, 1], [1, 2, 2]
-    e_cam = cam[:, second] - cam[:, first]  # (H, 3 pairs, 3)
-    e_world = world[:, second] - world[:, first]
+    return _valid_edges(cam[:, _SECOND] - cam[:, _FIRST], world[:, _SECOND] - world[:, _FIRST], cfg)
+
+
+def _valid_edges(e_cam: np.ndarray, e_world: np.ndarray, cfg: RansacConfig) -> np.ndarray:
+    """`valid_triplets` from the triplets' edges (H, 3 pairs, 3) in both frames.
+
+    Each triplet's answer is computed on its own, whatever else is checked with it, so many
+    rounds of triplets can be checked in one call.
+    """
     d_cam = np.sqrt(np.einsum("hpd,hpd->hp", e_cam, e_cam))
     d_world = np.sqrt(np.einsum("hpd,hpd->hp", e_world, e_world))
-    far = (d_cam.min(axis=1) >= cfg.min_sample_distance) & (d_world.min(axis=1) >= cfg.min_sample_distance)
-    tol = cfg.rigid_tolerance + cfg.rigid_relative * d_world
-    rigid = np.all(np.abs(d_cam - d_world) <= tol, axis=1)
+    # Per pair, then over the three pairs (cheaper than reducing along an axis of length 3).
+    pair_ok = (d_cam >= cfg.min_sample_distance) & (d_world >= cfg.min_sample_distance)
+    pair_ok &= np.abs(d_cam - d_world) <= cfg.rigid_tolerance + cfg.rigid_relative * d_world
+    ok = pair_ok[:, 0] & pair_ok[:, 1] & pair_ok[:, 2]
     # Height of the triangle over its longest side: small means the points are nearly on a
-    # line, and Kabsch cannot fix the rotation about that line.
-    longest = np.maximum(d_cam.max(axis=1), 1e-12)
-    area2 = np.linalg.norm(np.cross(e_cam[:, 0], e_cam[:, 1]), axis=1)
-    not_line = area2 / longest >= cfg.min_triangle_height
-    return far & rigid & not_line
+    # line, and Kabsch cannot fix the rotation about that line. Only for the triplets that
+    # passed so far (few under outliers).
+    sel = np.flatnonzero(ok)
+    e, d = e_cam[sel], d_cam[sel]
+    longest = np.maximum(np.maximum(np.maximum(d[:, 0], d[:, 1]), d[:, 2]), 1e-12)
+    area2 = np.linalg.norm(np.cross(e[:, 0], e[:, 1]), axis=1)
+    ok[sel] = area2 / longest >= cfg.min_triangle_height
+    return ok
+
+
+def _valid_indices(cam: np.ndarray, world: np.ndarray, tri: np.ndarray, cfg: RansacConfig) -> np.ndarray:
+    """`valid_triplets` for index triplets tri (K, 3) into the points cam, world (n, 3).
+
+    Under outliers most triplets already fail farEnough or rigidity on their first pair, so
+    that pair is screened first, with a margin far above rounding error (the screen computes
+    the distances its own way): a triplet that passes `valid_triplets` always passes the
+    screen, and `valid_triplets`' own computation decides for those that do.
+    """
+    a, b = tri[:, 0], tri[:, 1]
+    e_cam = np.take(cam, b, axis=0) - np.take(cam, a, axis=0)
+    e_world = np.take(world, b, axis=0) - np.take(world, a, axis=0)
+    d_cam = np.sqrt(np.einsum("hd,hd->h", e_cam, e_cam))
+    d_world = np.sqrt(np.einsum("hd,hd->h", e_world, e_world))
+    slack = 1e-9 * (1.0 + d_cam + d_world)
+    screen = ((np.minimum(d_cam, d_world) >= cfg.min_sample_distance - slack)
+              & (np.abs(d_cam - d_world) <= cfg.rigid_tolerance + cfg.rigid_relative * d_world + slack))
+    ok = np.zeros(len(tri), dtype=bool)
+    sel = np.flatnonzero(screen)
+    ends, starts = tri[sel][:, _SECOND], tri[sel][:, _FIRST]
+    ok[sel] = _valid_edges(np.take(cam, ends, axis=0) - np.take(cam, starts, axis=0),
+                           np.take(world, ends, axis=0) - np.take(world, starts, axis=0), cfg)
+    return ok
 
 
 class PointPairs:
@@ -207,32 +285,56 @@ def _draw_hypotheses(cam: np.ndarray, world: np.ndarray, p: np.ndarray | None, c
     as the classic RANSAC bound says that, at the best inlier ratio seen so far, an all-inlier
     triplet was drawn with that probability (without the rigidity check's help, so the bound
     is conservative).
+
+    Per-chunk numpy calls cost more than their work, so sampling, the checks and Kabsch run on
+    blocks of chunks (1, 2, 4, ... up to `_MAX_BLOCK_CHUNKS`, never past the draws the bound
+    still allows), and the chunk loop then walks the block: it stops at the same chunk and
+    keeps the same hypotheses, and scores each chunk's hypotheses in a call of their own (the
+    residual product can differ in the last bit with how many hypotheses share it). When it
+    stops inside a block, `rng` is rewound to where chunk-by-chunk drawing leaves it, since
+    callers go on drawing from it. The result is that of drawing chunk by chunk, bit for bit.
     """
     m = len(cam)
     sub = rng.choice(m, size=cfg.preemptive_points, replace=False) if m > cfg.preemptive_points else np.arange(m)
     subset = PointPairs(cam[sub], world[sub])
+    sampler = TripletSampler(m, p)
     tau2 = cfg.inlier_threshold ** 2
     max_draws = max(cfg.max_draws, cfg.attempts)
     needed = max_draws
     drawn = kept = 0
     best_ratio = 0.0
+    block = 1
     hyp_chunks, score_chunks = [], []
     while drawn < min(needed, max_draws) and kept < cfg.attempts:
-        k = min(cfg.chunk, max_draws - drawn)
-        tri = sample_triplets(m, k, p, rng)
-        drawn += k
-        tri = tri[valid_triplets(cam[tri], world[tri], cfg)][: cfg.attempts - kept]
-        if len(tri) == 0:
-            continue
-        h = kabsch_batched(cam[tri], world[tri])
-        r2 = subset.squared_residuals(h)
-        hyp_chunks.append(h)
-        score_chunks.append(score_hypotheses(r2, cfg))
-        kept += len(h)
-        best_ratio = max(best_ratio, float((r2 < tau2).sum(axis=1).max()) / len(sub))
-        if cfg.confidence < 1.0 and best_ratio > 0:
-            all_inlier = best_ratio ** 3
-            needed = drawn if all_inlier >= 1.0 else int(np.ceil(np.log(1.0 - cfg.confidence) / np.log(1.0 - all_inlier)))
+        chunks = min(block, -(-(min(needed, max_draws) - drawn) // cfg.chunk))
+        block = min(2 * block, _MAX_BLOCK_CHUNKS)
+        block_start = drawn
+        state = rng.bit_generator.state
+        tri = sampler.draw(min(chunks * cfg.chunk, max_draws - drawn), rng)
+        pos = np.flatnonzero(_valid_indices(cam, world, tri, cfg))[: cfg.attempts - kept]
+        hyps = kabsch_batched(np.take(cam, tri[pos], axis=0), np.take(world, tri[pos], axis=0))
+        # Hypotheses of chunk j of the block: hyps[bounds[j - 1]:bounds[j]].
+        bounds = np.searchsorted(pos, np.arange(1, chunks + 1) * cfg.chunk)
+        start = 0
+        for end in bounds.tolist():
+            if not (drawn < min(needed, max_draws) and kept < cfg.attempts):
+                rng.bit_generator.state = state  # redraw only what the chunks drew
+                sampler.draw(drawn - block_start, rng)
+                break
+            drawn = min(drawn + cfg.chunk, max_draws)
+            if end == start:
+                continue
+            h = hyps[start:end]
+            start = end
+            r2 = subset.squared_residuals(h)
+            hyp_chunks.append(h)
+            score_chunks.append(score_hypotheses(r2, cfg))
+            kept += len(h)
+            best_ratio = max(best_ratio, float((r2 < tau2).sum(axis=1).max()) / len(sub))
+            if cfg.confidence < 1.0 and best_ratio > 0:
+                all_inlier = best_ratio ** 3
+                needed = drawn if all_inlier >= 1.0 else int(np.ceil(np.log(1.0 - cfg.confidence)
+                                                                      / np.log(1.0 - all_inlier)))
     if not hyp_chunks:
         return np.zeros((0, 4, 4)), np.zeros(0)
     return np.concatenate(hyp_chunks), np.concatenate(score_chunks)

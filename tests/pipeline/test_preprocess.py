@@ -48,3 +48,29 @@ def test_bad_inputs_raise():
     with pytest.raises(ValueError):
         prepare_frame(np.zeros((480, 640, 3), np.uint8), np.zeros((480, 640), np.float32),
                       Intrinsics(-1.0, 500.0, 320.0, 240.0, 640, 480))
+
+
+def test_network_input_is_the_per_pixel_formula():
+    """The colour tables and the depth test after resizing give exactly what converting every
+    pixel would: (v / 255 - mean) / std in float32, invalid depth (NaN, inf, <= 0, beyond
+    max_depth) as 0 m."""
+    from PIL import Image
+
+    rng = np.random.default_rng(3)
+    intr = Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
+    color = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    depth = rng.uniform(-1.0, 12.0, (480, 640)).astype(np.float32)
+    depth[rng.random((480, 640)) < 0.05] = np.nan
+    depth[rng.random((480, 640)) < 0.05] = np.inf
+    norm = DEFAULT_NORMALISATION
+    nf = prepare_frame(color, depth, intr, norm)
+
+    small = np.asarray(Image.fromarray(color).resize((512, 288), Image.BILINEAR)).astype(np.float32) / 255.0
+    rows = np.minimum(((np.arange(288) + 0.5) * 480 / 288).astype(np.int64), 479)
+    cols = np.minimum(((np.arange(512) + 0.5) * 640 / 512).astype(np.int64), 639)
+    d = depth[rows[:, None], cols[None, :]]
+    d = np.where(np.isfinite(d) & (d > 0) & (d <= norm.max_depth), d, 0.0).astype(np.float32)
+    expected = np.stack([(small[..., c] - norm.rgb_mean[c]) / norm.rgb_std[c] for c in range(3)]
+                        + [(d - norm.depth_mean) / norm.depth_std])
+    assert np.array_equal(nf.rgbd[0].view(np.uint32), expected.astype(np.float32).view(np.uint32))
+    assert np.array_equal(nf.depth, d) and nf.depth.min() == 0.0 and nf.depth.max() <= norm.max_depth

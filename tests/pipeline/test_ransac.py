@@ -5,6 +5,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from service.geometry import rotation_error_deg
+from service.pipeline import ransac
 from service.pipeline.kabsch import kabsch, kabsch_batched
 from service.pipeline.ransac import PoseEstimate, RansacConfig, solve_pose, valid_triplets
 
@@ -197,3 +198,61 @@ def test_paper_configuration_solves_clean_input():
     cam, world, gt = make_problem(rng, n=200, noise=0.002)
     est = solve_pose(cam, world, np.ones(200, bool), config=RansacConfig.paper(), rng=rng)
     assert pose_ok(est, gt) and est.hypotheses <= 1024
+
+
+def _same_estimate(a: PoseEstimate, b: PoseEstimate) -> bool:
+    def same(x, y):
+        return (x is None and y is None) or (x is not None and y is not None and np.array_equal(x, y, equal_nan=True))
+    return (same(a.world_from_camera, b.world_from_camera) and same(a.inlier_mask, b.inlier_mask)
+            and same(a.inlier_rmse, b.inlier_rmse) and same(a.score, b.score)
+            and (a.inliers, a.reason, a.static_count, a.hypotheses)
+            == (b.inliers, b.reason, b.static_count, b.hypotheses))
+
+
+@pytest.mark.parametrize("outliers", [0.5, 0.9, 0.95])
+@pytest.mark.parametrize("config", [RansacConfig(), RansacConfig(confidence=1.0), RansacConfig.paper(),
+                                    RansacConfig(attempts=40, chunk=7)])
+def test_drawing_in_blocks_gives_the_chunk_by_chunk_result(monkeypatch, outliers, config):
+    """Same estimate, and the generator left where chunk-by-chunk drawing leaves it (callers
+    draw on from it), also when the loop stops inside a block."""
+    rng = np.random.default_rng(16)
+    cam, world, _ = make_problem(rng, n=1500, noise=0.01, outliers=outliers)
+    weights = rng.uniform(0.2, 1.0, len(cam))
+    for w in (None, weights):
+        results = []
+        for block in (1, ransac._MAX_BLOCK_CHUNKS):
+            monkeypatch.setattr(ransac, "_MAX_BLOCK_CHUNKS", block)
+            gen = np.random.default_rng(3)
+            results.append((solve_pose(cam, world, np.ones(len(cam), bool), w, config, gen), gen.bit_generator.state))
+        (a, state_a), (b, state_b) = results
+        assert _same_estimate(a, b) and state_a == state_b
+
+
+@pytest.mark.parametrize("kind", ["uniform", "spread", "concentrated"])
+def test_triplet_sampler_is_inverse_cdf_sampling_and_sequential(kind):
+    rng = np.random.default_rng(17)
+    n = 3000
+    p = {"uniform": np.ones(n), "spread": rng.uniform(0.01, 1.0, n),
+         "concentrated": np.where(rng.random(n) < 0.05, 1.0, 1e-12)}[kind]
+    sampler = ransac.TripletSampler(n, p)
+    cdf = np.cumsum(p)
+    cdf /= cdf[-1]
+    expected = np.minimum(np.searchsorted(cdf, np.random.default_rng(1).random((5000, 3)), side="right"), n - 1)
+    gen = np.random.default_rng(1)
+    np.testing.assert_array_equal(np.concatenate([sampler.draw(1000, gen), sampler.draw(4000, gen)]), expected)
+    uniform = ransac.TripletSampler(n, None)
+    a, b = np.random.default_rng(2), np.random.default_rng(2)
+    np.testing.assert_array_equal(np.concatenate([uniform.draw(7, a), uniform.draw(300, a)]), uniform.draw(307, b))
+    assert a.bit_generator.state == b.bit_generator.state
+
+
+def test_screened_checks_agree_with_valid_triplets():
+    """Including many triplets whose first pair is within a millimetre of the rigidity tolerance."""
+    rng = np.random.default_rng(18)
+    cfg = RansacConfig()
+    cam = rng.uniform(-2.0, 2.0, (400, 3))
+    world = cam * rng.choice([1.0, 1.02, 1.05, 1.1], (400, 1)) + rng.normal(0.0, 0.02, (400, 3))
+    tri = rng.integers(0, 400, (20000, 3))
+    expected = valid_triplets(cam[tri], world[tri], cfg)
+    assert 0 < expected.sum() < len(tri)
+    np.testing.assert_array_equal(ransac._valid_indices(cam, world, tri, cfg), expected)

@@ -160,3 +160,15 @@ def test_prepared_scene_splits_its_embeddings_once(bundle):
     assert scene.record.embeddings.shape == (400, 0) and record.embeddings.shape == (400, 768)
     assert scene.embedding_levels(LEVEL_DIMS) is first
     np.testing.assert_array_equal(np.concatenate(first, axis=1), record.embeddings)
+
+
+def test_float16_rows_convert_to_the_same_bits():
+    from service.pipeline.routing import as_float32
+
+    every = np.arange(1 << 16, dtype=np.uint32).astype(np.uint16).view(np.float16)   # NaNs, infs, subnormals too
+    rows = np.random.default_rng(0).permutation(every).reshape(256, 256)[:, ::3]     # a strided view
+    for x in (every, rows):
+        assert np.array_equal(as_float32(x).view(np.uint32), x.astype(np.float32).view(np.uint32))
+        assert as_float32(x).shape == x.shape and as_float32(x).dtype == np.float32
+    f = np.ones((4, 3), np.float32)
+    assert as_float32(f) is f
