@@ -161,9 +161,11 @@ class OursMethod:
         import os
 
         meta = getattr(self.bundle, "meta", {}) or {}
-        # Retrained weights under the same name must not reuse cached frames.
+        # Retrained weights under the same name must not reuse cached frames; the model card and
+        # figures beside them may change without invalidating anything.
         files = sorted((f, os.path.getsize(os.path.join(self.model_dir, f)), int(os.path.getmtime(os.path.join(self.model_dir, f))))
-                       for f in os.listdir(self.model_dir) if os.path.isfile(os.path.join(self.model_dir, f)))
+                       for f in os.listdir(self.model_dir)
+                       if f.endswith((".onnx", ".npz")) and os.path.isfile(os.path.join(self.model_dir, f)))
         stamp = hashlib.sha1(repr(files).encode()).hexdigest()[:10]
         from dataclasses import asdict
 

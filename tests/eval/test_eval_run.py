@@ -123,3 +123,21 @@ def test_mesh_vertices_registers_a_decimated_mesh_cached_apart(dataset, tmp_path
     signatures = {json.loads(line)["signature"] for line in (tmp_path / "r.frames.jsonl").read_text().splitlines()}
     assert len(signatures) == 2 and any(s.endswith(f":mesh={target}") for s in signatures)
     assert list((tmp_path / "meshes").glob("mesh-*.npz"))   # the decimation is cached for the next run
+
+
+def test_ours_signature_follows_the_weights_not_the_model_card(tmp_path):
+    """Cached frames are reused across edits of the model card, never across retrained weights."""
+    import os
+    import shutil
+
+    from service.eval.methods import OursMethod
+
+    root = tmp_path / "models"
+    shutil.copytree("models/gatsloc-cpu", root / "gatsloc-cpu")
+    model = root / "gatsloc-cpu"
+    before = OursMethod(models_root=str(root)).signature()
+    (model / "MODEL_CARD.md").write_text("edited\n")
+    assert OursMethod(models_root=str(root)).signature() == before
+    heads = model / "heads.npz"
+    os.utime(heads, (heads.stat().st_atime, heads.stat().st_mtime + 10))
+    assert OursMethod(models_root=str(root)).signature() != before
