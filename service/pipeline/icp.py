@@ -14,11 +14,17 @@ of a few planes cannot slide along them.
 """
 from __future__ import annotations
 
+import threading
 import zlib
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
+
+try:  # Intel's ISA-L inflates the packed nearest-point tables in half zlib's time, same bytes
+    from isal.isal_zlib import decompressobj as _inflater, error as _inflate_error
+except ImportError:  # pragma: no cover - isal is a dependency; zlib reads the same blobs
+    from zlib import decompressobj as _inflater, error as _inflate_error
 
 from service.geometry import Intrinsics, backproject_depth, surface_samples, transform_points
 
@@ -182,14 +188,14 @@ class NearestGrid:
             if tuple(int(x) for x in meta["shape"]) != shape or not np.allclose(origin, meta["origin"], rtol=0, atol=1e-9):
                 return None
             expected = 4 * int(np.prod(shape))
-            inflate = zlib.decompressobj()   # bounded: a damaged blob cannot inflate past the table
+            inflate = _inflater()   # bounded: a damaged blob cannot inflate past the table
             raw = inflate.decompress(np.ascontiguousarray(blob, np.uint8).tobytes(), expected + 1)
             if len(raw) != expected or inflate.unconsumed_tail or not inflate.eof:
                 return None
             table = np.frombuffer(raw, "<i4").astype(np.int32, copy=False)
             if table.view(np.uint32).max() >= len(points):  # one pass: a negative index reads as >= 2**31
                 return None
-        except (KeyError, TypeError, ValueError, zlib.error):
+        except (KeyError, TypeError, ValueError, zlib.error, _inflate_error):
             return None
         grid = cls.__new__(cls)
         grid._set(voxel, margin, origin, shape, table, len(points))
@@ -249,7 +255,9 @@ class NearestGrid:
 
 class IcpTarget:
     """Static mesh vertices with unit normals, a k-d tree and optionally a NearestGrid, built
-    once per scene."""
+    once per scene. The k-d tree is built on first use: with a grid only exact queries read
+    it, and a target that never gets one (the whole mesh's, in the default method) saves its
+    30-40 ms on every scene-cache miss."""
 
     def __init__(self, points: np.ndarray, normals: np.ndarray, grid_voxel: float | None = None,
                  colors: np.ndarray | None = None, grid: NearestGrid | None = None) -> None:
@@ -259,8 +267,22 @@ class IcpTarget:
         nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
         length = np.linalg.norm(nrm, axis=1, keepdims=True)
         self.normals = np.where(length > 1e-12, nrm / np.maximum(length, 1e-12), 0.0)
-        self.tree = cKDTree(self.points) if len(self.points) else None
+        self._tree: cKDTree | None = None
+        self._tree_lock = threading.Lock()   # localisation threads of one worker share the target
         self.grid = grid if grid is not None else NearestGrid.for_points(self.points, grid_voxel)
+
+    @property
+    def empty(self) -> bool:
+        return len(self.points) == 0
+
+    @property
+    def tree(self) -> cKDTree | None:
+        """The k-d tree of the points (None for an empty target), built on first use."""
+        if self._tree is None and len(self.points):
+            with self._tree_lock:
+                if self._tree is None:
+                    self._tree = cKDTree(self.points)
+        return self._tree
 
     @classmethod
     def from_arrays(cls, points: np.ndarray, normals: np.ndarray, grid_voxel: float | None = None,
@@ -447,7 +469,7 @@ def fit_cost(world_from_camera: np.ndarray, camera_points: np.ndarray, target: I
     Returns (cost = mean(min(r^2, threshold^2)) / threshold^2 in [0, 1], fitness = fraction
     of points with |r| < threshold to a vertex within `radius`, rmse of those).
     """
-    if len(camera_points) == 0 or target.tree is None:
+    if len(camera_points) == 0 or target.empty:
         return 1.0, 0.0, float("nan")
     world = transform_points(world_from_camera, camera_points)
     _, res, _ = _match(target, world, radius, exact)
@@ -486,7 +508,7 @@ def refine_icp(world_from_camera: np.ndarray, camera_points: np.ndarray, target:
     init = np.asarray(world_from_camera, dtype=np.float64)
     src = np.asarray(camera_points, dtype=np.float64).reshape(-1, 3)
     src = src[np.isfinite(src).all(axis=1)]
-    if len(src) < cfg.min_points or target.tree is None or not np.isfinite(init).all():
+    if len(src) < cfg.min_points or target.empty or not np.isfinite(init).all():
         cost0, fit0, rmse0 = fit_cost(init, src, target, cfg.fit_threshold, cfg.search_radius)
         return IcpResult(init, fit0, rmse0, False, cost0, cost0, 0)
     # The first iteration's nearest neighbours also give the input pose's fit when the radii agree.

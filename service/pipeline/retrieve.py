@@ -290,7 +290,7 @@ def batch_icp(poses: np.ndarray, source: np.ndarray, target: IcpTarget, schedule
     as columns (`_columns`), the Jacobian as (K, 6, M)."""
     pose = np.array(poses, dtype=np.float64)
     kk, m = len(pose), len(source)
-    if kk == 0 or m < min_points or target.tree is None:
+    if kk == 0 or m < min_points or target.empty:
         return pose
     columns = _columns(source)
     jac = np.empty((kk, 6, m))

@@ -184,3 +184,29 @@ def test_match_is_nearest_with_its_point_and_normal(grid):
     t_safe, t_dist = target.nearest(q, 0.9, exact=True)
     assert np.array_equal(np.isfinite(far_dist), np.isfinite(t_dist)) if grid is None else \
         (np.isfinite(far_dist) <= np.isfinite(t_dist)).all()
+
+
+def test_target_builds_its_kdtree_once_on_first_use():
+    """The k-d tree is built when an exact query first needs it (a scene-cache miss no longer
+    pays for the tree of a target only the grid answers for), once even when threads ask at
+    the same time, and it answers as scipy's own tree does."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(0, 2, (3000, 3))
+    target = IcpTarget.from_arrays(pts, rng.normal(size=(3000, 3)), grid_voxel=0.04)
+    q = rng.uniform(-0.2, 2.2, (500, 3))
+    target.nearest(q, 0.3)                                   # the grid answers
+    fit_cost(np.eye(4), q, target, 0.05, 0.3)
+    assert target._tree is None and not target.empty
+    with ThreadPoolExecutor(8) as pool:
+        trees = list(pool.map(lambda _: target.tree, range(8)))
+    assert trees[0] is not None and all(t is trees[0] for t in trees)
+    idx, dist = target.nearest(q, 0.3, exact=True)
+    true_d, true_i = cKDTree(pts).query(q, distance_upper_bound=0.3)
+    np.testing.assert_array_equal(dist, true_d)
+    np.testing.assert_array_equal(idx[np.isfinite(dist)], true_i[np.isfinite(true_d)])
+    empty = IcpTarget.from_arrays(np.zeros((0, 3)), np.zeros((0, 3)), grid_voxel=0.04)
+    assert empty.empty and empty.tree is None

@@ -72,6 +72,9 @@ def test_stored_icp_grid_is_read_back_and_used(redis_url, bundles, room, monkeyp
     monkeypatch.setattr(icp.NearestGrid, "__init__", counting)
     scene = PreparedScene.from_record(got, keep_embeddings=False)
     assert calls == []                                       # no distance transform
+    # the static target's k-d tree is ready (every final fit reads it); the whole mesh's,
+    # which only the grid answers for, is left to first use
+    assert scene.icp_target._tree is not None and scene.full_target._tree is None
     np.testing.assert_array_equal(scene.icp_target.grid.table, built.table)
     np.testing.assert_array_equal(scene.full_target.grid.table, full.grid.table)
 
