@@ -14,8 +14,13 @@ def test_bench_scenes_hit_and_miss(model_root, redis_url, tmp_path, monkeypatch,
                  "--redis-url", redis_url, "--out", str(out)]) == 0
     f = json.loads(out.read_text())
     assert set(f["phases"]) == {"hit", "miss", "spread"}
+    # the records are what a PUT to these workers stores: the default method reads no embeddings
+    assert f["embeddings"] == "auto" and f["record_embedding_columns"] == 0
     for p in f["phases"].values():
         assert p["errors"] == {} and p["latency_ms"]["n"] == 4
+    # warmed until no worker misses a hot scene; then the hit phase hits and the miss phase misses
+    assert f["warm_passes"] >= 6 and f["phases"]["hit"]["cache_misses"] == 0
+    assert f["phases"]["miss"]["cache_misses"] == 4
     # a miss fetches and prepares the scene; a hit does not
     assert f["phases"]["miss"]["server_scene_ms"]["median"] > f["phases"]["hit"]["server_scene_ms"]["median"]
     assert "cache miss costs" in capsys.readouterr().out
