@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
                                    "server_scene_ms": common.summarise(scene_ms),
                                    "server_total_ms": common.summarise(res.server_total_ms),
                                    "requests_per_s": res.requests_per_s, "errors": res.errors,
-                                   "cache_misses": int(sum(ms >= HIT_MS for ms in scene_ms)),
+                                   "cache_misses": sum(map(_missed, res.server_timing)),
                                    "statuses": res.statuses,
                                    "concurrency": args.concurrency if name == "spread" else 1}
     _report(figures)
@@ -116,6 +116,11 @@ def run(args: argparse.Namespace) -> int:
 # A scene lookup that found the prepared scene in the worker's cache takes well under a
 # millisecond (0.3-0.4 ms here); one that read it from Redis and prepared it, 50 ms or more.
 HIT_MS = 10.0
+
+
+def _missed(timing: dict) -> bool:
+    """Whether the request's scene lookup (its server timing) was a cache miss."""
+    return not float(timing.get("scene", np.nan)) < HIT_MS
 
 
 def _warm(url: str, hot: list[str], uploads: list, workers: int, most: int = 30) -> int:
@@ -129,8 +134,7 @@ def _warm(url: str, hot: list[str], uploads: list, workers: int, most: int = 30)
     while clean < 3 * workers and passes < most:
         res = common.closed_loop(url, hot, uploads, 2, 2 * len(hot), pick="cycle")
         passes += 1
-        missed = [t for t in res.server_timing if not float(t.get("scene", np.inf)) < HIT_MS]
-        clean = clean + 1 if not missed and not res.errors else 0
+        clean = clean + 1 if not any(map(_missed, res.server_timing)) and not res.errors else 0
     if clean < 3 * workers:
         print(f"WARNING: the workers still missed hot scenes after {passes} warming passes")
     return passes

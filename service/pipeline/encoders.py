@@ -48,20 +48,27 @@ class Heads:
 
     def confidence(self, level: int, f: np.ndarray, e: np.ndarray) -> np.ndarray:
         """(M,) float32 sigmoid(w . |f - e| + b) for (M, dim) cell and vertex embeddings."""
-        logit = np.abs(_float32(f) - _float32(e)) @ self.conf_w[level] + self.conf_b[level]
+        logit = np.abs(as_float32(f) - as_float32(e)) @ self.conf_w[level] + self.conf_b[level]
         return _sigmoid(logit)
 
     def offset(self, f: np.ndarray, e: np.ndarray) -> np.ndarray:
         """(M, 2) float32 position in the final cell, each in (0, 1), (x along width, y along height)."""
         d = f.shape[1]
-        logit = _float32(f) @ self.offset_w[:, :d].T + _float32(e) @ self.offset_w[:, d:].T
+        logit = as_float32(f) @ self.offset_w[:, :d].T + as_float32(e) @ self.offset_w[:, d:].T
         return _sigmoid(logit + self.offset_b)
 
 
-def _float32(x: np.ndarray) -> np.ndarray:
-    """x as float32 without a copy when it is already (routing converts its float16 rows itself,
-    `service.pipeline.routing.as_float32`)."""
+def as_float32(x: np.ndarray) -> np.ndarray:
+    """x as float32, without a copy when it is already. float16 goes through a 65,536-entry
+    table: numpy's own cast of float16 runs without SIMD here (2.5 ns a value, 1.6 ms for the
+    6,000 x 128 rows of routing's level 1) and the table gives the same bits in half the time."""
+    if x.dtype == np.float16:
+        return np.take(_HALF_TO_FLOAT, x.view(np.uint16))
     return x.astype(np.float32, copy=False)
+
+
+_HALF_TO_FLOAT = np.arange(1 << 16, dtype=np.uint32).astype(np.uint16).view(np.float16).astype(np.float32)
+_HALF_TO_FLOAT.flags.writeable = False
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:

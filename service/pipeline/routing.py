@@ -14,7 +14,7 @@ from typing import Sequence
 import numpy as np
 
 from service.geometry import children_table, parent_cell, pixel_of_cell
-from service.pipeline.encoders import ImageEmbedding, ModelBundle
+from service.pipeline.encoders import ImageEmbedding, ModelBundle, as_float32
 
 
 @dataclass
@@ -116,19 +116,6 @@ def _top_k_per_row(dist: np.ndarray, k: int) -> np.ndarray:
         idx = np.broadcast_to(np.arange(dist.shape[1]), dist.shape).copy()
     order = np.argsort(np.take_along_axis(dist, idx, axis=1), axis=1)
     return np.take_along_axis(idx, order, axis=1)
-
-
-def as_float32(x: np.ndarray) -> np.ndarray:
-    """x as float32. float16 goes through a 65,536-entry table: numpy's own cast of float16 runs
-    without SIMD here (2.5 ns a value, 1.6 ms for the 6,000 x 128 rows of level 1) and the table
-    gives the same bits in half the time."""
-    if x.dtype == np.float16:
-        return np.take(_HALF_TO_FLOAT, x.view(np.uint16))
-    return x.astype(np.float32, copy=False)
-
-
-_HALF_TO_FLOAT = np.arange(1 << 16, dtype=np.uint32).astype(np.uint16).view(np.float16).astype(np.float32)
-_HALF_TO_FLOAT.flags.writeable = False
 
 
 def _descend(e: np.ndarray, f: np.ndarray, hv: np.ndarray, hc: np.ndarray,

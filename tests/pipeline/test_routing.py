@@ -163,7 +163,7 @@ def test_prepared_scene_splits_its_embeddings_once(bundle):
 
 
 def test_float16_rows_convert_to_the_same_bits():
-    from service.pipeline.routing import as_float32
+    from service.pipeline.encoders import as_float32
 
     every = np.arange(1 << 16, dtype=np.uint32).astype(np.uint16).view(np.float16)   # NaNs, infs, subnormals too
     rows = np.random.default_rng(0).permutation(every).reshape(256, 256)[:, ::3]     # a strided view
