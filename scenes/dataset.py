@@ -10,24 +10,8 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
-from service.geometry import Intrinsics
-
-
-@dataclass
-class SceneMesh:
-    """A triangle mesh with per-vertex appearance and semantics.
-
-    vertices: (N, 3) float32 metres, world frame; faces: (M, 3) int32;
-    colors: (N, 3) uint8 appearance; semantic_colors: (N, 3) uint8 class colours;
-    movable: (N,) bool, True for vertices of movable classes; up: (3,) world up direction.
-    """
-
-    vertices: np.ndarray
-    faces: np.ndarray
-    colors: np.ndarray
-    semantic_colors: np.ndarray
-    movable: np.ndarray
-    up: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+from core.geometry import Intrinsics
+from core.mesh import SceneMesh
 
 
 @dataclass

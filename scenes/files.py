@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 from PIL import Image
 
-from service.geometry import orthonormalize
+from core.geometry import orthonormalize
 
 
 def read_color(path: str) -> np.ndarray:

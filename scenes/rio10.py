@@ -33,7 +33,7 @@ import numpy as np
 from scenes.dataset import Frame, SceneMesh, SequenceRef
 from scenes.files import read_color, read_depth, read_pose, resize_depth_nearest
 from scenes.plyio import read_ply
-from service.geometry import Intrinsics
+from core.geometry import Intrinsics
 
 _SEQ = re.compile(r"^seq(\d+)_(\d+)$")
 # NYU40 ids of classes that move between RIO10 scans (chair, pillow, clothes, books, paper,

@@ -13,7 +13,7 @@ import numpy as np
 from scenes.dataset import Frame, SceneMesh, SequenceRef
 from scenes.files import read_color, read_depth, read_pose
 from scenes.synthetic import mesh_from_files
-from service.geometry import Intrinsics
+from core.geometry import Intrinsics
 
 SCENE = "sample"
 SEQUENCE = SequenceRef(SCENE, "sample_02", "test", True)

@@ -11,7 +11,7 @@ import numpy as np
 from scenes.dataset import Frame, SceneMesh, SequenceRef
 from scenes.files import read_color, read_depth, read_pose
 from scenes.plyio import read_ply
-from service.geometry import Intrinsics
+from core.geometry import Intrinsics
 
 FORMAT = "reloc-synth"
 

@@ -1,7 +1,7 @@
 """The FastAPI application: factory and lifespan.
 
-The lifespan opens the store, loads every installed model's ONNX sessions once, and registers
-the sample scene when configured (the default of `make run`), before the first request.
+The lifespan opens the store, loads every installed model's ONNX sessions once (when a method
+it runs reads them), and registers the sample scene when configured (the default of `make run`), before the first request.
 """
 from __future__ import annotations
 
@@ -15,10 +15,11 @@ from fastapi import FastAPI
 
 from service.api import admin, health, scenes
 from service.api.errors import install_error_handlers
-from service.api.metrics import Metrics
+from service.metrics import Metrics
 from service.api.middleware import BodyLimitMiddleware, RequestContextMiddleware
-from service.pipeline.encoders import ModelBundle
-from service.runtime import Runtime, load_bundles
+from methods import method_class
+from methods.paper.encoders import ModelBundle
+from service.runtime import RETRY_AFTER_S, Runtime, load_bundles
 from service.settings import Settings, get_settings
 from service.store import SceneStore, open_store
 
@@ -49,9 +50,13 @@ def create_app(settings: Settings | None = None, *, store: SceneStore | None = N
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        runtime = Runtime(settings, store if store is not None else open_store(settings),
-                          bundles if bundles is not None else load_bundles(settings.models_dir, settings.onnx_threads),
-                          metrics)
+        if bundles is None:
+            # models cost memory and start-up time: loaded only when a method run here reads them
+            wanted = any(method_class(name).needs_models for name in settings.method_names)
+            loaded = load_bundles(settings.models_dir, settings.onnx_threads) if wanted else {}
+        else:
+            loaded = bundles
+        runtime = Runtime(settings, store if store is not None else open_store(settings), loaded, metrics)
         app.state.runtime = runtime
         log.info("starting", extra={"store": settings.store, "models": sorted(runtime.bundles),
                                     "onnx_threads": settings.onnx_threads, "queue_size": settings.queue_size})
@@ -80,6 +85,6 @@ def create_app(settings: Settings | None = None, *, store: SceneStore | None = N
         return runtime is not None and runtime.localize_queue.full
 
     app.add_middleware(BodyLimitMiddleware, limit=body_limit, saturated=saturated,
-                       retry_after_s=settings.retry_after_s, on_reject=metrics.rejected.inc)
+                       retry_after_s=RETRY_AFTER_S, on_reject=metrics.rejected.inc)
     app.add_middleware(RequestContextMiddleware, metrics=metrics, templates=lambda: list(app.openapi()["paths"]))
     return app

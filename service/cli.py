@@ -15,10 +15,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "openapi": ("service.openapi_cmd", "write the OpenAPI file generated from the app"),
     "synth": ("scenes.synth.cli", "generate a synthetic RGB-D dataset of changing rooms"),
     "render-bench": ("scenes.synth.bench", "time the RGB-D renderer"),
-    "eval": ("service.eval.run", "evaluate localisation on a dataset split (RIO10 metrics)"),
+    "eval": ("tools.eval.run", "evaluate localisation on a dataset split (RIO10 metrics)"),
     "train": ("models.train.cli", "train the GATs-Loc networks (PyTorch)"),
     "export": ("models.train.export", "export trained networks to ONNX"),
-    "bench": ("service.bench.cli", "latency, throughput and scale benchmarks"),
+    "bench": ("tools.bench.cli", "latency, throughput and scale benchmarks"),
 }
 
 

@@ -20,17 +20,16 @@ from typing import Any, Callable, TypeVar
 
 import numpy as np
 
-from service.api.admission import Admission
-from service.api.errors import NotReady, Saturated, SceneNotFound, UnknownModel
-from service.api.metrics import Metrics
-from service.pipeline.decode import decode_frame
-from service.pipeline.encoders import DEFAULT_MODEL, ModelBundle, available_models
-from service.pipeline.localize import LocalizeConfig, localize, reads_embeddings
-from service.pipeline.retrieve import RetrieveConfig
+import methods as registry
+from methods.base import Frame, LoadedScene, Method, MethodUnavailable, Resources
+from methods.paper.encoders import DEFAULT_MODEL, ModelBundle, available_models
+from service.admission import Admission
+from service.decode import decode_frame
+from service.errors import MethodNotAvailable, NotReady, Saturated, SceneNotFound, UnknownModel
+from service.metrics import Metrics
 from service.scene.load import load_scene_mesh
-from service.scene.registration import PreparedScene, prepare_scene
-from service.scene.views import ViewIndexConfig
-from service.settings import Settings
+from service.scene.registration import load_record, prepare_record
+from service.settings import REPO_ROOT, Settings
 from service.store.base import SceneStore, StoreUnavailable, VersionConflict
 from service.store.cache import SceneCache
 
@@ -62,33 +61,37 @@ def lower_priority(nice: int) -> None:
         log.warning("registration priority unchanged", extra={"error": str(exc)})
 
 
-def registers_embeddings(settings: Settings) -> bool:
-    """Whether registrations under `settings` run the mesh encoder and store its output."""
-    return settings.embeddings == "always" or reads_embeddings(settings.localize_method) or not settings.view_positions
+# niceness added to the registration thread: a registration (seconds of CPU) yields the
+# cores to localisations
+REGISTER_NICE = 10
+RETRY_AFTER_S = 1
+SAMPLE_SCENE_DIR = REPO_ROOT / "scenes" / "sample"
+SAMPLE_SCENE_ID = "sample"
 
 
 class Runtime:
+    """overrides: method name -> nested dict merged over its preset (tests and tools; an
+    operator chooses presets with RELOC_PRESET)."""
+
     def __init__(self, settings: Settings, store: SceneStore, bundles: dict[str, ModelBundle],
-                 metrics: Metrics | None = None) -> None:
+                 metrics: Metrics | None = None, overrides: dict[str, dict[str, Any]] | None = None) -> None:
         self.settings, self.store, self.bundles = settings, store, bundles
         self.metrics = metrics or Metrics()
-        keep = reads_embeddings(settings.localize_method)
-        self.cache: SceneCache[PreparedScene] = SceneCache(
-            store, functools.partial(PreparedScene.from_record, keep_embeddings=keep), settings.cache_scenes,
-            skip=() if keep else ("embeddings",))
+        self.resources = Resources(bundles, self.default_model)
+        presets = settings.presets
+        self.methods: dict[str, Method[Any, Any]] = {
+            name: registry.build(name, presets, self.resources, (overrides or {}).get(name))
+            for name in settings.method_names}
+        self.cache: SceneCache[LoadedScene] = SceneCache(
+            store, functools.partial(load_record, methods=list(self.methods.values())), settings.cache_scenes,
+            methods=tuple(self.methods))
         self.localize_pool = ThreadPoolExecutor(settings.localize_threads, thread_name_prefix="localize")
         # each localisation decodes its colour image here while its own thread decodes the depth
         self.decode_pool = ThreadPoolExecutor(settings.localize_threads, thread_name_prefix="decode")
         self.register_pool = ThreadPoolExecutor(1, thread_name_prefix="register", initializer=lower_priority,
-                                                initargs=(settings.register_nice,))
-        self.localize_queue = Admission(settings.queue_size, "localisations", settings.retry_after_s)
-        self.register_queue = Admission(2, "registrations", settings.retry_after_s)
-        retrieve = RetrieveConfig(movable_icp=settings.movable_surfaces, movable_weight=settings.movable_weight)
-        self.localize_config = LocalizeConfig(confidence_threshold=settings.confidence_threshold,
-                                              min_valid_depth=settings.min_valid_depth_fraction,
-                                              ambiguity_margin=settings.ambiguity_margin,
-                                              method=settings.localize_method, retrieve=retrieve)
-        self.view_config = ViewIndexConfig(positions=settings.view_positions) if settings.view_positions else None
+                                                initargs=(REGISTER_NICE,))
+        self.localize_queue = Admission(settings.queue_size, "localisations", RETRY_AFTER_S)
+        self.register_queue = Admission(2, "registrations", RETRY_AFTER_S)
         self.metrics.gauge("reloc_localize_queue_depth", "localisations pending or running in this worker",
                            lambda: self.localize_queue.inside)
         self.metrics.gauge("reloc_scene_cache_entries", "prepared scenes cached by this worker", lambda: len(self.cache))
@@ -98,24 +101,29 @@ class Runtime:
     # ------------------------------------------------------------------ models
     @property
     def default_model(self) -> str:
-        if self.settings.default_model:
-            return self.settings.default_model
         if DEFAULT_MODEL in self.bundles or not self.bundles:
             return DEFAULT_MODEL
         return sorted(self.bundles)[0]
 
-    def bundle(self, name: str | None) -> ModelBundle:
-        if not self.bundles:
-            raise NotReady(f"no model is installed under {self.settings.models_dir}")
+    @property
+    def needs_models(self) -> bool:
+        return any(m.needs_models for m in self.methods.values())
+
+    def model_name(self, name: str | None) -> str:
+        """The model a registration names (default: the default one); UnknownModel when a
+        method this deployment runs reads models and it is not installed."""
         name = name or self.default_model
-        if name not in self.bundles:
-            raise UnknownModel(f"model {name!r} is not installed; installed: {', '.join(sorted(self.bundles))}")
-        return self.bundles[name]
+        if self.needs_models:
+            if not self.bundles:
+                raise NotReady(f"no model is installed under {self.settings.models_dir}")
+            if name not in self.bundles:
+                raise UnknownModel(f"model {name!r} is not installed; installed: {', '.join(sorted(self.bundles))}")
+        return name
 
     def readiness_problem(self) -> str | None:
-        if not self.bundles:
+        if self.needs_models and not self.bundles:
             return f"no model loaded (none installed under {self.settings.models_dir})"
-        if self.default_model not in self.bundles:
+        if self.needs_models and self.default_model not in self.bundles:
             return f"default model {self.default_model!r} is not installed"
         try:
             self.store.ping()
@@ -156,24 +164,25 @@ class Runtime:
     def register_sync(self, scene_id: str, mesh: bytes, mesh_name: str | None, semantic: bytes | None,
                       semantic_name: str | None, dynamic_classes: str | None, model: str | None,
                       up: str | None, if_absent: bool = False) -> tuple[dict, bool]:
-        """Validate, embed and store; nothing is written unless every step succeeded."""
+        """Validate, prepare every method's artifacts and store; nothing is written unless
+        every step succeeded."""
         t0 = time.perf_counter()
-        bundle = self.bundle(model)
+        model_name = self.model_name(model)
         scene_mesh = load_scene_mesh(mesh, mesh_name, semantic, semantic_name, dynamic_classes, up,
                                      self.settings.max_vertices)
         t_load = time.perf_counter()
         steps: dict[str, float] = {}
-        record = prepare_scene(scene_mesh.vertices, scene_mesh.faces, scene_mesh.colors,
-                               scene_mesh.semantic_colors, scene_mesh.movable, scene_mesh.up, bundle,
-                               scene_id=scene_id, model_name=model or self.default_model, timing_ms=steps,
-                               views=self.view_config, embed=registers_embeddings(self.settings))
+        try:
+            record = prepare_record(scene_mesh, list(self.methods.values()), scene_id, model_name, timing_ms=steps)
+        except MethodUnavailable as exc:
+            raise NotReady(str(exc)) from exc
         version, replaced = self.store.put(record, if_absent=if_absent)
         t_stored = time.perf_counter()
-        # This worker's first localisation in the new version should not pay for its ICP target,
-        # grid and view arrays (about a second): build them now, while registration is waiting anyway.
+        # This worker's first localisation in the new version should not pay for loading it:
+        # load it now, while registration is waiting anyway.
         self._warm(scene_id)
         log.info("scene registered", extra={
-            "scene_id": scene_id, "version": version, "replaced": replaced, "vertices": len(record.vertices),
+            "scene_id": scene_id, "version": version, "replaced": replaced, "vertices": len(record.mesh),
             "load_ms": round((t_load - t0) * 1000, 1), "steps_ms": steps,
             "warm_ms": round((time.perf_counter() - t_stored) * 1000, 1),
             "total_ms": round((time.perf_counter() - t0) * 1000, 1)})
@@ -202,16 +211,35 @@ class Runtime:
 
     # ------------------------------------------------------------------ localisation
     async def localize(self, scene_id: str, rgb: bytes, depth: bytes, fx: float, fy: float, cx: float,
-                       cy: float, depth_scale: float) -> dict:
+                       cy: float, depth_scale: float, method: str | None = None) -> dict[str, Any]:
         try:
             return await self._run(self.localize_pool, self.localize_queue, self.localize_sync, scene_id, rgb,
-                                   depth, fx, fy, cx, cy, depth_scale, time.perf_counter())
+                                   depth, fx, fy, cx, cy, depth_scale, method, time.perf_counter())
         except Saturated:
             self.metrics.rejected.inc()
             raise
 
+    def method_for(self, scene: LoadedScene, name: str | None) -> Method[Any, Any]:
+        """The method that answers: the one named, else the configured one; MethodNotAvailable
+        when the scene or this deployment has no such method, NotReady when it cannot load here."""
+        name = name or self.settings.method
+        if name not in self.methods:
+            raise MethodNotAvailable(f"method {name!r} is not run by this service; it runs: "
+                                     f"{', '.join(self.methods)}")
+        if name not in scene.artifacts:
+            raise MethodNotAvailable(f"scene {scene.scene_id!r} has no {name!r} artifacts; it answers with: "
+                                     f"{', '.join(self.answers_with(scene)) or 'nothing (register it again)'}")
+        if name not in scene.states:
+            raise NotReady(f"method {name!r} cannot run in this worker for scene {scene.scene_id!r} "
+                           f"(model {scene.model!r} not installed)")
+        return self.methods[name]
+
+    def answers_with(self, scene: LoadedScene) -> list[str]:
+        return [name for name in self.methods if name in scene.states]
+
     def localize_sync(self, scene_id: str, rgb: bytes, depth: bytes, fx: float, fy: float, cx: float,
-                      cy: float, depth_scale: float, t_queued: float | None = None) -> dict:
+                      cy: float, depth_scale: float, method: str | None = None,
+                      t_queued: float | None = None) -> dict[str, Any]:
         t0 = time.perf_counter()
         timing: dict[str, float] = {}
         if t_queued is not None:
@@ -220,15 +248,13 @@ class Runtime:
         if found is None:
             raise SceneNotFound(scene_id)
         scene, version, stale = found
-        bundle = self.bundles.get(scene.record.model)
-        if bundle is None:
-            raise NotReady(f"model {scene.record.model!r} of scene {scene_id!r} is not installed in this worker")
+        chosen = self.method_for(scene, method)
         t1 = time.perf_counter()
         timing["scene"] = round((t1 - t0) * 1000.0, 3)
-        frame = decode_frame(rgb, depth, fx, fy, cx, cy, depth_scale, self.settings.max_depth_m,
-                             self.settings.max_image_pixels, self.decode_pool)
+        decoded = decode_frame(rgb, depth, fx, fy, cx, cy, depth_scale, self.settings.max_depth_m,
+                               self.settings.max_image_pixels, self.decode_pool)
         timing["decode"] = round((time.perf_counter() - t1) * 1000.0, 3)
-        outcome = localize(bundle, scene, frame.color, frame.depth, frame.intrinsics, self.localize_config)
+        outcome = chosen.localize(Frame(decoded.color, decoded.depth, decoded.intrinsics), scene)
         timing.update(outcome.timing_ms)
         timing["total"] = round((time.perf_counter() - (t_queued or t0)) * 1000.0, 3)
         for stage, ms in outcome.timing_ms.items():
@@ -242,24 +268,23 @@ class Runtime:
             "nan": not ok, "status": outcome.status if ok else "failed",
             "reason": outcome.reason if ok else (outcome.reason or "no_hypothesis"),
             "confidence": float(outcome.confidence) if ok else 0.0, "inliers": int(outcome.inliers),
-            "correspondences": int(outcome.correspondences),
-            "timing_ms": timing, "scene_vertices": int(len(scene.record.vertices)), "model": scene.record.model,
+            "correspondences": int(outcome.correspondences), "method": outcome.method,
+            "timing_ms": timing, "scene_vertices": len(scene.mesh), "model": scene.model,
             "served_from_cache": stale,
         }
 
     # ------------------------------------------------------------------ lifecycle
     def autoload_sample(self) -> None:
-        s = self.settings
-        directory = Path(s.sample_scene_dir)
-        if not s.sample_scene or not (directory / "mesh.ply").exists():
+        directory, scene_id = SAMPLE_SCENE_DIR, SAMPLE_SCENE_ID
+        if not self.settings.sample_scene or not (directory / "mesh.ply").exists():
             return
         try:
-            if self.store.head(s.sample_scene_id) is not None:
+            if self.store.head(scene_id) is not None:
                 return
-            info, _ = self.register_directory(s.sample_scene_id, directory)
-            log.info("sample scene registered", extra={"scene_id": s.sample_scene_id, "version": info["version"]})
+            info, _ = self.register_directory(scene_id, directory)
+            log.info("sample scene registered", extra={"scene_id": scene_id, "version": info["version"]})
         except VersionConflict:
-            log.info("sample scene registered meanwhile by another worker", extra={"scene_id": s.sample_scene_id})
+            log.info("sample scene registered meanwhile by another worker", extra={"scene_id": scene_id})
         except Exception as exc:  # the service still serves other scenes; readyz tells about models
             log.error("sample scene not registered", extra={"error": f"{type(exc).__name__}: {exc}"})
 

@@ -1,7 +1,7 @@
 """Request and response models of the HTTP API; the OpenAPI file is generated from these."""
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -20,6 +20,8 @@ class Readiness(BaseModel):
     status: Literal["ready"] = "ready"
     models: list[str] = Field(..., description="installed model names")
     default_model: str
+    methods: list[str] = Field(default_factory=list, description="methods this service runs; the first answers "
+                                                                 "when a localisation names none")
     store: Literal["memory", "redis"]
     scenes_cached: int = Field(..., description="prepared scenes held by the worker that answered")
 
@@ -27,7 +29,8 @@ class Readiness(BaseModel):
 class SceneInfo(BaseModel):
     model_config = ConfigDict(json_schema_extra={"example": {
         "scene_id": "office", "version": 3, "vertices": 61234, "faces": 120003, "static_vertices": 55012,
-        "registered_at": "2026-12-12T09:00:00Z", "model": "gatsloc-cpu"}})
+        "registered_at": "2026-12-12T09:00:00Z", "model": "gatsloc-cpu",
+        "methods": ["views"], "learning": None}})
 
     scene_id: str
     version: int = Field(..., ge=1, description="grows with every replacement of the scene")
@@ -35,10 +38,13 @@ class SceneInfo(BaseModel):
     faces: int = Field(..., ge=0)
     static_vertices: int = Field(..., ge=0, description="vertices that may vote for a pose")
     registered_at: str = Field(..., description="ISO 8601 UTC time of this version's registration")
-    model: str = Field(..., description="name of the model whose mesh encoder embedded the scene")
+    model: str = Field(..., description="name of the installed model the scene was registered with (read by "
+                                        "the methods that run networks)")
     up: list[float] | None = Field(None, min_length=3, max_length=3, description="the mesh's up direction")
-    embedding_dim: int | None = Field(None, description="width of the stored vertex embeddings")
-    views: int | None = Field(None, ge=0, description="rendered views in the scene's view index (0: none)")
+    methods: list[str] = Field(default_factory=list, description="localisation methods this version can answer "
+                                                                 "with now")
+    learning: dict[str, Any] | None = Field(None, description="the Job of the per-scene learning that runs after "
+                                                             "registration, or null")
 
 
 class SceneList(BaseModel):
@@ -50,7 +56,7 @@ class LocalizeResult(BaseModel):
         "scene_id": "office", "scene_version": 3,
         "pose": [[1, 0, 0, 0.5], [0, 1, 0, 1.2], [0, 0, 1, -0.3], [0, 0, 0, 1]],
         "nan": False, "status": "ok", "reason": None, "confidence": 0.93, "inliers": 412,
-        "timing_ms": {"decode": 3.1, "encode": 21.0}}})
+        "method": "views", "timing_ms": {"decode": 3.1, "encode": 21.0}}})
 
     scene_id: str
     scene_version: int = Field(..., description="version of the scene that answered")
@@ -67,6 +73,7 @@ class LocalizeResult(BaseModel):
     confidence: float = Field(..., ge=0.0, le=1.0)
     inliers: int = Field(..., ge=0)
     timing_ms: dict[str, float] = Field(..., description="milliseconds per stage, and total")
+    method: str | None = Field(None, description="the method that answered")
     correspondences: int | None = Field(None, description="3D-3D matches the pose solver received")
     scene_vertices: int | None = Field(None, description="vertices of the scene version that answered")
     model: str | None = Field(None, description="model that answered")

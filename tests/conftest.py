@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from service.geometry import Intrinsics, look_at
+from core.geometry import Intrinsics, look_at
 
-# Services started by the tests (in process and as subprocesses) render a smaller view index
-# than the default 160 positions, so that the many registrations stay quick; the tests of the
+# Services started by the tests (in process and as subprocesses) render a sparse view index
+# (preset `sparse`), so that the many registrations stay quick; the tests of the
 # view index itself and of localisation accuracy set their own sizes.
-os.environ.setdefault("RELOC_VIEW_POSITIONS", "24")
+os.environ.setdefault("RELOC_PRESET", "sparse")
 
 ROOM_EXTENTS = (4.0, 3.0, 2.5)
 MOVABLE_COLOR = (200, 30, 30)
@@ -33,7 +33,7 @@ WALL_COLOR = (90, 90, 200)
 def model_root(tmp_path_factory) -> Path:
     """A models/ folder holding one random-weight model named like the default model."""
     from models.train.export import export_random_model
-    from service.pipeline.encoders import DEFAULT_MODEL
+    from methods.paper.encoders import DEFAULT_MODEL
 
     root = tmp_path_factory.mktemp("models")
     export_random_model(str(root / DEFAULT_MODEL), seed=0)
@@ -128,7 +128,7 @@ class RgbdFrame:
 
 @pytest.fixture(scope="session")
 def frame(room) -> RgbdFrame:
-    from service.render import MeshRenderer
+    from core.render import MeshRenderer
 
     intr = Intrinsics(260.0, 260.0, 160.0, 120.0, 320, 240)
     world_from_camera = look_at(np.array([-0.8, -0.5, 0.2]), np.array([2.0, 0.8, -0.5]), np.array([0.0, 0.0, 1.0]))

@@ -10,8 +10,8 @@ import time
 
 import numpy as np
 
-from service.geometry import Intrinsics
-from service.pipeline.encoders import ModelBundle
+from core.geometry import Intrinsics
+from methods.paper.encoders import ModelBundle
 
 
 def bench(model: str, vertices: int = 100000, runs: int = 20, threads: int = 2) -> dict:

@@ -11,10 +11,10 @@ import numpy as np
 
 from models.train.labels import DepthTest, FrameLabels, frame_labels
 from scenes.dataset import Dataset, SceneMesh, SequenceRef
-from service.pipeline.preprocess import prepare_frame
-from service.progress import Progress
-from service.scene.features import (DEFAULT_NEIGHBOURS, neighbour_lists, normalisation, vertex_features,
-                                    vertex_normals)
+from methods.paper.preprocess import prepare_frame
+from core.progress import Progress
+from methods.paper.features import (DEFAULT_NEIGHBOURS, neighbour_lists, normalisation, vertex_features)
+from core.mesh import vertex_normals
 
 
 @dataclass

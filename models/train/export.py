@@ -16,9 +16,9 @@ import onnx
 import torch
 
 from models.train.networks import GatsLoc, NetConfig
-from service.geometry import NET_HEIGHT, NET_WIDTH
-from service.pipeline.preprocess import DEFAULT_NORMALISATION, Normalisation
-from service.scene.features import NUM_FEATURES
+from core.geometry import NET_HEIGHT, NET_WIDTH
+from methods.paper.preprocess import DEFAULT_NORMALISATION, Normalisation
+from methods.paper.features import NUM_FEATURES
 
 FORMAT_VERSION = 1
 

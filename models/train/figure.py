@@ -21,9 +21,9 @@ import numpy as np
 from models.train.data import mesh_inputs
 from models.train.labels import frame_labels
 from scenes import open_dataset
-from service.geometry import NUM_LEVELS
-from service.pipeline.encoders import ModelBundle
-from service.pipeline.routing import Routed, RoutingConfig, route
+from core.geometry import NUM_LEVELS
+from methods.paper.encoders import ModelBundle
+from methods.paper.routing import Routed, RoutingConfig, route
 
 
 def level_rates(routed: Routed, labels, n_vertices: int) -> dict[str, list[float]]:
@@ -52,14 +52,14 @@ def scene_state(bundle: ModelBundle, mesh, adapt: bool, gate_k: int = 4):
     emb = bundle.embed_mesh(inp["features"], inp["neighbours"])
     if not adapt:
         return emb, None
-    from service.scene.adapt import adapt_scene
+    from methods.paper.adapt import adapt_scene
     return adapt_scene(bundle, mesh.vertices, mesh.faces, mesh.colors, mesh.up, emb)
 
 
 def _route(bundle, emb, views, image, config, gate_k: int = 4):
     cand = None
     if views is not None:
-        from service.scene.adapt import gate_vertices
+        from methods.paper.adapt import gate_vertices
         cand = gate_vertices(views, image, gate_k)
     return route(bundle, emb, image, _with_trace(config), candidates=cand)
 
@@ -145,7 +145,7 @@ def draw(bundle: ModelBundle, root: str, out_png: str, config: RoutingConfig, he
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from service.geometry import pixel_of_cell
+    from core.geometry import pixel_of_cell
 
     ds = open_dataset(root)
     seqs = [s for s in ds.sequences(held_out=held_out) if s.split != "train"] or ds.sequences()

@@ -4,7 +4,7 @@ A vertex is visible when, projected with the frame's true pose into the net imag
 inside the image in front of the camera AND the frame's own depth at that pixel agrees with
 its depth. The depth test makes vertices of objects that moved since the mesh was made (and
 occluded vertices) negatives, which is what the level-0 classifier must learn. Numpy only,
-through service/geometry.py.
+through core/geometry.py.
 """
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.geometry import (NET_HEIGHT, NET_WIDTH, NUM_LEVELS, cell_of_pixel, cell_offset, in_image,
+from core.geometry import (NET_HEIGHT, NET_WIDTH, NUM_LEVELS, cell_of_pixel, cell_offset, in_image,
                               invert_rigid, project, sample_depth, transform_points)
-from service.pipeline.preprocess import NetFrame
+from methods.paper.preprocess import NetFrame
 
 
 @dataclass

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from models.train.networks import MatchHeads
-from service.geometry import NUM_LEVELS, children_table, parent_cell
+from core.geometry import NUM_LEVELS, children_table, parent_cell
 
 # margin^l for levels 1..6
 MARGINS: tuple[float, ...] = (0.35, 0.3, 0.25, 0.2, 0.15, 0.1)

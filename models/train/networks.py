@@ -1,7 +1,7 @@
 """The GATs-Loc networks in PyTorch: the Darknet-style image encoder with one prediction block
 per grid level, the GATNorm mesh encoder, and the matching heads.
 
-Shapes follow service/geometry.py (LEVEL_SHAPES, LEVEL_DIMS); the runtime reads them back
+Shapes follow core/geometry.py (LEVEL_SHAPES, LEVEL_DIMS); the runtime reads them back
 from the exported files, never from here.
 """
 from __future__ import annotations
@@ -13,8 +13,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from service.geometry import LEVEL_DIMS, LEVEL_SHAPES, NET_HEIGHT, NET_WIDTH
-from service.scene.features import NUM_FEATURES
+from core.geometry import LEVEL_DIMS, LEVEL_SHAPES, NET_HEIGHT, NET_WIDTH
+from methods.paper.features import NUM_FEATURES
 
 
 @dataclass

@@ -24,8 +24,8 @@ import torch.nn.functional as F
 from models.train.data import CachedFrame, SceneData, layer_plan
 from models.train.losses import as_batch, frame_losses, split_levels
 from models.train.networks import GatsLoc, NetConfig
-from service.pipeline.preprocess import DEFAULT_NORMALISATION, Normalisation
-from service.progress import Progress
+from methods.paper.preprocess import DEFAULT_NORMALISATION, Normalisation
+from core.progress import Progress
 
 
 @dataclass

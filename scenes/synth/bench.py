@@ -1,6 +1,6 @@
 """`reloc render-bench`: time one 640x480 frame render of a generated room (median over N).
 
-Reports the ray-cast mesh render (`service.render.MeshRenderer.render`: depth, colour,
+Reports the ray-cast mesh render (`core.render.MeshRenderer.render`: depth, colour,
 triangle, normal, vertex maps) and the full synthetic RGB-D frame (`FrameRenderer.render`: the
 ray cast plus shading with lights and shadows, camera effects and depth-sensor noise). The
 budget (exit code) applies to the full frame, which is what a generated frame costs.
@@ -23,7 +23,7 @@ from scenes.synth.renderer import FrameRenderer, SensorModel
 from scenes.synth.rooms import occupancy
 from scenes.synth.trajectories import handheld_trajectory, interest_points
 from scenes.synth.writer import generate_scene, random_intrinsics
-from service.progress import Progress
+from core.progress import Progress
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

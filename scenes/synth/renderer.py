@@ -1,6 +1,6 @@
 """RGB-D frames of a configuration: shaded colour and Kinect-like depth.
 
-On top of `service.render.MeshRenderer` (exact z-depth, albedo, normals) this adds Lambert +
+On top of `core.render.MeshRenderer` (exact z-depth, albedo, normals) this adds Lambert +
 ambient shading from the configuration's lights, a fine procedural detail fixed to the world
 (so it is consistent between views), camera effects (exposure, white balance, vignetting,
 gamma, blur, noise) and a depth sensor model: depth-dependent Gaussian noise, disparity
@@ -16,8 +16,8 @@ from scipy import ndimage
 from scipy.special import ndtri
 
 from scenes.synth.configurations import Lighting, SceneArrays, irradiance, light_terms
-from service.geometry import Intrinsics, pixel_rays
-from service.render import MeshRenderer, Render
+from core.geometry import Intrinsics, pixel_rays
+from core.render import MeshRenderer, Render
 
 # standard normal quantiles of 65536 equally likely bins, for `_normal`
 _GAUSS = ndtri((np.arange(65536) + 0.5) / 65536).astype(np.float32)

@@ -22,7 +22,7 @@ from scenes.synth.renderer import FrameRenderer, SensorModel
 from scenes.synth.rooms import generate_layout, occupancy
 from scenes.synth.trajectories import ViewCheck, handheld_trajectory, interest_points
 from scenes.synth.writer import UP, random_intrinsics
-from service.geometry import Intrinsics
+from core.geometry import Intrinsics
 
 
 def write_sample(out: str, seed: int = 8, n_frames: int = 12, target_vertices: int = 26_000) -> dict:

@@ -15,8 +15,8 @@ import numpy as np
 from scipy import ndimage
 
 from scenes.synth.rooms import CELL
-from service.geometry import Intrinsics, look_at
-from service.render import MeshRenderer
+from core.geometry import Intrinsics, look_at
+from core.render import MeshRenderer
 
 
 @dataclass

@@ -32,9 +32,9 @@ from scenes.synth.objects import CLASSES, dynamic_colors
 from scenes.synth.renderer import FrameRenderer, SensorModel
 from scenes.synth.rooms import Layout, generate_layout, occupancy
 from scenes.synth.trajectories import handheld_trajectory, interest_points
-from service.geometry import Intrinsics
-from service.progress import Progress
-from service.render import MeshRenderer
+from core.geometry import Intrinsics
+from core.progress import Progress
+from core.render import MeshRenderer
 
 FORMAT = "reloc-synth"
 UP = [0.0, 0.0, 1.0]

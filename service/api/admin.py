@@ -6,7 +6,8 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, Response, UploadFile
 
 from service.api.deps import AdminAuth, RuntimeDep, SceneId
-from service.api.errors import SceneNotFound, error_responses
+from service.api.errors import error_responses
+from service.errors import SceneNotFound
 from service.schemas import SceneInfo
 
 router = APIRouter(prefix="/admin", tags=["admin"], dependencies=[AdminAuth])

@@ -9,34 +9,14 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.api.middleware import template_regex
-from service.pipeline.decode import DecodeError
+from service.decode import DecodeError
+from service.errors import MethodNotAvailable, NotReady, Saturated, SceneNotFound, UnknownModel
 from service.scene.load import MeshError
 from service.store.base import StoreUnavailable, VersionConflict
 
 log = logging.getLogger("reloc.errors")
 
 SCENE_ID_RULE = "scene_id must be 1 to 64 characters of A-Z a-z 0-9 _ . - and must not start with '.'"
-
-
-class SceneNotFound(LookupError):
-    def __init__(self, scene_id: str) -> None:
-        super().__init__(f"scene {scene_id!r} is not registered")
-
-
-class UnknownModel(ValueError):
-    """Registration named a model that is not installed (422)."""
-
-
-class NotReady(RuntimeError):
-    """The worker cannot serve this call now (no model loaded, ...): 503."""
-
-
-class Saturated(RuntimeError):
-    """The bounded queue is full: 429 with Retry-After."""
-
-    def __init__(self, what: str, retry_after_s: int) -> None:
-        super().__init__(f"too many {what} pending; retry later")
-        self.retry_after_s = retry_after_s
 
 
 def _detail(status: int, detail: str, headers: dict[str, str] | None = None) -> JSONResponse:
@@ -85,7 +65,7 @@ def install_error_handlers(app: FastAPI) -> None:
         return _detail(422, _validation_message(exc))
 
     # errors whose message is the whole answer
-    for exc_type, status in ((DecodeError, 422), (MeshError, 422), (UnknownModel, 422),
+    for exc_type, status in ((DecodeError, 422), (MeshError, 422), (UnknownModel, 422), (MethodNotAvailable, 422),
                              (SceneNotFound, 404), (VersionConflict, 409)):
         app.add_exception_handler(exc_type, _plain_handler(status))
 

@@ -23,6 +23,7 @@ def readyz(runtime: RuntimeDep) -> Readiness | JSONResponse:
     if problem is not None:
         return JSONResponse({"detail": problem}, status_code=503, headers={"Retry-After": "5"})
     return Readiness(models=sorted(runtime.bundles), default_model=runtime.default_model,
+                     methods=[runtime.settings.method, *(m for m in runtime.methods if m != runtime.settings.method)],
                      store=runtime.settings.store, scenes_cached=len(runtime.cache))
 
 

@@ -13,7 +13,7 @@ import uuid
 from typing import Callable
 
 from service.api.logs import request_id_var
-from service.api.metrics import Metrics
+from service.metrics import Metrics
 
 log = logging.getLogger("reloc.access")
 _REQUEST_ID_RE = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")

@@ -6,7 +6,8 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, Request, UploadFile
 
 from service.api.deps import ApiKeyAuth, RuntimeDep, SceneId
-from service.api.errors import SceneNotFound, error_responses
+from service.api.errors import error_responses
+from service.errors import SceneNotFound
 from service.schemas import LocalizeResult, SceneInfo, SceneList
 
 router = APIRouter(tags=["scenes"])
@@ -41,7 +42,9 @@ async def localize(
     cx: Annotated[float, Form(description="principal point, rgb pixels")],
     cy: Annotated[float, Form(description="principal point, rgb pixels")],
     depth_scale: Annotated[float, Form(description="depth units per metre")] = 1000.0,
+    method: Annotated[str | None, Form(description="a name from the scene's methods (default: the service's "
+                                                   "configured method); another name is 422")] = None,
 ) -> LocalizeResult:
     rgb_bytes, depth_bytes = await rgb.read(), await depth.read()
-    result = await runtime.localize(scene_id, rgb_bytes, depth_bytes, fx, fy, cx, cy, depth_scale)
+    result = await runtime.localize(scene_id, rgb_bytes, depth_bytes, fx, fy, cx, cy, depth_scale, method or None)
     return LocalizeResult(**result, request_id=request.scope.get("state", {}).get("request_id"))

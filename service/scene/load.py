@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scenes.dataset import SceneMesh
+from core.mesh import SceneMesh
 
 MESH_TYPES = ("ply", "obj", "glb", "gltf", "off")
 DEFAULT_UP = (0.0, 0.0, 1.0)

@@ -25,10 +25,10 @@ class SceneCache(Generic[T]):
     """
 
     def __init__(self, store: SceneStore, build: Callable[[SceneRecord], T], capacity: int = 8,
-                 skip: tuple[str, ...] = ()) -> None:
-        """skip: arrays the builder does not need (see SceneStore.get)."""
+                 methods: tuple[str, ...] | None = None) -> None:
+        """methods: those whose artifacts the builder reads (see SceneStore.get)."""
         self.store, self.build, self.capacity = store, build, max(1, int(capacity))
-        self.skip = tuple(skip)
+        self.methods = methods
         self._lock = threading.Lock()
         self._items: OrderedDict[tuple[str, int], T] = OrderedDict()
         self._building: dict[tuple[str, int], threading.Lock] = {}
@@ -65,7 +65,7 @@ class SceneCache(Generic[T]):
                         self.hits += 1
                         return self._items[key], key[1], False
                 self.misses += 1
-                record = self.store.get(scene_id, key[1], skip=self.skip)
+                record = self.store.get(scene_id, key[1], methods=self.methods)
                 if record is None:
                     return None
                 prepared = self.build(record)

@@ -42,7 +42,8 @@ class MemoryStore(SceneStore):
         rec = self._scenes.get(scene_id)
         return None if rec is None else rec.info()
 
-    def get(self, scene_id: str, version: int | None = None, skip: tuple[str, ...] = ()) -> SceneRecord | None:
+    def get(self, scene_id: str, version: int | None = None,
+            methods: tuple[str, ...] | None = None) -> SceneRecord | None:
         return self._scenes.get(scene_id)
 
     def list(self) -> list[dict[str, Any]]:

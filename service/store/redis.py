@@ -22,8 +22,7 @@ from typing import Any
 import numpy as np
 import redis
 
-from service.store.base import (ARRAY_SPECS, PER_VERTEX, SceneRecord, SceneStore, StoreUnavailable, VersionConflict,
-                                valid_scene_id)
+from service.store.base import MESH_SPECS, SceneRecord, SceneStore, StoreUnavailable, VersionConflict, valid_scene_id
 
 # Lua helpers shared by both scripts: the keys of one version, from its manifest.
 _VERSION_KEYS = """
@@ -138,7 +137,8 @@ class RedisStore(SceneStore):
             raw = self._r.get(self._ptr(scene_id))
         return None if raw is None else json.loads(raw)
 
-    def get(self, scene_id: str, version: int | None = None, skip: tuple[str, ...] = ()) -> SceneRecord | None:
+    def get(self, scene_id: str, version: int | None = None,
+            methods: tuple[str, ...] | None = None) -> SceneRecord | None:
         # A version can expire between reading the pointer and reading its chunks (it was
         # replaced more than grace_s ago); then follow the pointer again.
         for _ in range(4):
@@ -147,13 +147,14 @@ class RedisStore(SceneStore):
                 if info is None:
                     return None
                 version = int(info["version"])
-            record = self._read_version(scene_id, version, skip)
+            record = self._read_version(scene_id, version, methods)
             if record is not None:
                 return record
             version = None
         raise StoreUnavailable(f"scene {scene_id!r} kept changing while it was read")
 
-    def _read_version(self, scene_id: str, version: int, skip: tuple[str, ...] = ()) -> SceneRecord | None:
+    def _read_version(self, scene_id: str, version: int,
+                      methods: tuple[str, ...] | None = None) -> SceneRecord | None:
         self._ptr(scene_id)
         base = self._base(scene_id, version)
         with _unavailable_as_error():
@@ -162,13 +163,11 @@ class RedisStore(SceneStore):
                 return None
             meta = json.loads(raw)
             arrays: dict[str, np.ndarray] = {}
-            # a record without a view index is localised by the network, which needs everything
-            has_views = meta["manifest"].get("view_poses", {}).get("shape", [0])[0] > 0
             for name, spec in meta["manifest"].items():
-                if name not in ARRAY_SPECS:
+                method = name.partition(".")[0] if "." in name else None
+                if method is None and name not in MESH_SPECS:
                     continue
-                if name in skip and name in PER_VERTEX and ARRAY_SPECS[name][1] is None and has_views:
-                    arrays[name] = np.zeros((spec["shape"][0], 0), dtype=spec["dtype"])
+                if method is not None and methods is not None and method not in methods:
                     continue
                 arr = self._read_array(f"{base}a:{name}:", spec)
                 if arr is None:

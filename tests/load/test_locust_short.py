@@ -13,8 +13,8 @@ import httpx
 import numpy as np
 import pytest
 
-from scenes.dataset import SceneMesh
-from service.bench.common import ServerProcess
+from core.mesh import SceneMesh
+from tools.bench.common import ServerProcess
 from tests.conftest import MOVABLE_COLOR
 
 LOCUSTFILE = Path(__file__).with_name("locustfile.py")

@@ -7,8 +7,8 @@ import pytest
 from scenes.synth.configurations import Light, Lighting, SceneArrays
 from scenes.synth.primitives import box, merge, quad, vertex_normals
 from scenes.synth.renderer import FrameRenderer, SensorModel
-from service.geometry import Intrinsics, backproject_depth, look_at, transform_points
-from service.render import MeshRenderer
+from core.geometry import Intrinsics, backproject_depth, look_at, transform_points
+from core.render import MeshRenderer
 
 
 def _floor_with_block() -> SceneArrays:

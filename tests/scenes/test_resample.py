@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
-from scenes.dataset import SceneMesh
+from core.mesh import SceneMesh
 from scenes.resample import resample_mesh
 
 

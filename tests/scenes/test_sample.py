@@ -10,7 +10,7 @@ import open3d as o3d
 
 from scenes import open_dataset
 from scenes.samplescene import SampleDataset
-from service.geometry import backproject_depth, transform_points
+from core.geometry import backproject_depth, transform_points
 
 SAMPLE = Path(__file__).resolve().parents[2] / "scenes" / "sample"
 

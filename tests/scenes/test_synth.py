@@ -15,8 +15,8 @@ from scenes.synth.renderer import SensorModel
 from scenes.synth.rooms import generate_layout
 from scenes.synth.writer import generate_scene, write_dataset
 from scenes.synthetic import SyntheticDataset
-from service.geometry import backproject_depth, transform_points
-from service.render import MeshRenderer
+from core.geometry import backproject_depth, transform_points
+from core.render import MeshRenderer
 
 SEED = 5  # the seed tests/scenes/conftest.py generates synth_root with
 

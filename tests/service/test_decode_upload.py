@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from service.pipeline.decode import DecodeError, decode_color, decode_depth, decode_frame, resize_nearest
+from service.decode import DecodeError, decode_color, decode_depth, decode_frame, resize_nearest
 
 
 def png(array: np.ndarray, mode: str | None = None) -> bytes:

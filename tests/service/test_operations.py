@@ -7,10 +7,10 @@ import threading
 
 import pytest
 
-from service.api.admission import Admission
-from service.api.errors import Saturated
+from service.admission import Admission
+from service.errors import Saturated
 from service.api.logs import JsonFormatter, request_id_var
-from service.api.metrics import Metrics
+from service.metrics import Metrics
 from service.settings import Settings
 
 

@@ -1,4 +1,4 @@
-"""service.render.MeshRenderer: z-depth (not ray length), barycentric colours, ids, normals."""
+"""core.render.MeshRenderer: z-depth (not ray length), barycentric colours, ids, normals."""
 from __future__ import annotations
 
 import time
@@ -6,8 +6,8 @@ import time
 import numpy as np
 import pytest
 
-from service.geometry import Intrinsics, backproject_depth, look_at, transform_points
-from service.render import MeshRenderer
+from core.geometry import Intrinsics, backproject_depth, look_at, transform_points
+from core.render import MeshRenderer
 
 
 def _wall(z: float = 2.0, half: float = 3.0, n: int = 30) -> tuple[np.ndarray, np.ndarray]:

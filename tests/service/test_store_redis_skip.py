@@ -43,7 +43,7 @@ def test_stored_icp_grid_is_read_back_and_used(redis_url, bundles, room, monkeyp
     whole mesh); a worker that reads the record back uses them instead of running the distance
     transform again, and rebuilds one when the stored one does not fit or is missing (a record
     stored before the whole mesh's table existed)."""
-    from service.pipeline import icp
+    from core import icp
     from service.scene.registration import PreparedScene, prepare_scene
 
     bundle = next(iter(bundles.values()))
@@ -96,7 +96,7 @@ def test_stored_coarse_thumbnails_are_read_back_and_used(redis_url, bundles, roo
     record without them (stored before they existed) or with a format it does not know."""
     import dataclasses
 
-    from service.pipeline import retrieve
+    from methods.views import retrieve
     from service.scene.registration import COARSE_FORMAT, PreparedScene, prepare_scene
 
     bundle = next(iter(bundles.values()))

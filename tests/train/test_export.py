@@ -10,10 +10,10 @@ import torch
 
 from models.train.export import export_model, export_random_model
 from models.train.networks import GatsLoc, NetConfig
-from service.geometry import LEVEL_DIMS, LEVEL_SHAPES
-from service.pipeline.encoders import ModelBundle
-from service.pipeline.preprocess import NetFrame
-from service.geometry import Intrinsics
+from core.geometry import LEVEL_DIMS, LEVEL_SHAPES
+from methods.paper.encoders import ModelBundle
+from methods.paper.preprocess import NetFrame
+from core.geometry import Intrinsics
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +85,7 @@ def test_planned_mesh_forward_equals_full_forward():
     torch.manual_seed(0)
     enc = GatsLoc(NetConfig.tiny()).mesh.eval()
     m = trimesh.creation.icosphere(subdivisions=4)
-    from service.scene.features import neighbour_lists
+    from methods.paper.features import neighbour_lists
     nbr = neighbour_lists(m.faces, len(m.vertices), 8).astype(np.int64)
     feats = torch.randn(len(m.vertices), 12)
     wanted = np.array([3, 17, 400, 2000])

@@ -5,14 +5,14 @@ import pytest
 
 from models.train.labels import frame_labels
 from scenes.dataset import SequenceRef
-from service.geometry import NET_HEIGHT, NET_WIDTH, Intrinsics, look_at, pixel_of_cell
-from service.pipeline.preprocess import prepare_frame
+from core.geometry import NET_HEIGHT, NET_WIDTH, Intrinsics, look_at, pixel_of_cell
+from methods.paper.preprocess import prepare_frame
 from tiny_scene import INTR, TinyDataset
 
 
 def _frame(ds, seq, pose):
     mesh = ds.sequence_mesh(seq)
-    from service.render import MeshRenderer
+    from core.render import MeshRenderer
     r = MeshRenderer(mesh.vertices, mesh.faces, mesh.colors).render(pose, INTR)
     return prepare_frame(r.color, r.depth.astype(np.float32), INTR)
 

@@ -9,8 +9,8 @@ import numpy as np
 import trimesh
 
 from scenes.dataset import Frame, SceneMesh, SequenceRef
-from service.geometry import Intrinsics, look_at
-from service.render import MeshRenderer
+from core.geometry import Intrinsics, look_at
+from core.render import MeshRenderer
 
 INTR = Intrinsics(320.0, 320.0, 160.0, 120.0, 320, 240)
 

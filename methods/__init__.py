@@ -1,0 +1,88 @@
+"""Localisation methods, by name.
+
+A method is a package (or module) with one `Method` subclass (`methods.base`); this registry
+names it. A composition (`requires`) reads the artifacts and state of the methods it names.
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from typing import Any
+
+from methods.base import Method, Resources, merge
+
+# name -> "module:class"; imported when first used, so a deployment imports only what it runs
+REGISTRY: dict[str, str] = {
+    "views": "methods.views:Views",
+    "paper": "methods.paper:Paper",
+    "hybrid": "methods.hybrid:Hybrid",
+}
+
+
+def method_class(name: str) -> type[Method[Any, Any]]:
+    if name not in REGISTRY:
+        raise ValueError(f"unknown method {name!r}; methods: {', '.join(sorted(REGISTRY))}")
+    module, cls = REGISTRY[name].split(":")
+    return getattr(importlib.import_module(module), cls)  # type: ignore[no-any-return]
+
+
+def with_requirements(names: list[str] | tuple[str, ...]) -> list[str]:
+    """`names` and every method they require, each after what it requires, without repeats."""
+    out: list[str] = []
+
+    def visit(name: str, path: tuple[str, ...]) -> None:
+        if name in path:
+            raise ValueError(f"methods require each other in a circle: {' -> '.join((*path, name))}")
+        for req in method_class(name).requires:
+            visit(req, (*path, name))
+        if name not in out:
+            out.append(name)
+
+    for name in names:
+        visit(name, ())
+    return out
+
+
+def parse_presets(spec: str, names: list[str]) -> dict[str, str]:
+    """RELOC_PRESET: '' (every method's default), a preset name (for every method that has it,
+    the default for the others) or 'method=preset,...'."""
+    spec = spec.strip()
+    out = {name: "default" for name in names}
+    if not spec:
+        return out
+    if "=" not in spec:
+        having = [n for n in names if spec in method_class(n).presets]
+        if not having:
+            raise ValueError(f"no method of {', '.join(names)} has a preset {spec!r}")
+        out.update({n: spec for n in having})
+        return out
+    for part in spec.split(","):
+        name, _, preset = part.partition("=")
+        name, preset = name.strip(), preset.strip()
+        if name not in out:
+            raise ValueError(f"preset for {name!r}, which is not among the methods {', '.join(names)}")
+        if preset not in method_class(name).presets:
+            raise ValueError(f"method {name!r} has no preset {preset!r}")
+        out[name] = preset
+    return out
+
+
+def configure(name: str, presets: dict[str, str] | None = None, overrides: dict[str, Any] | None = None) -> Any:
+    """The config of method `name`: its Config's defaults, then its preset (from `presets`,
+    method -> preset name; 'default' when absent), then `overrides` (a nested dict). The
+    parts of a composition are configured as the methods they are, before its own preset."""
+    presets = presets or {}
+    cls = method_class(name)
+    preset = presets.get(name, "default")
+    if preset not in cls.presets:
+        raise ValueError(f"method {name!r} has no preset {preset!r}; presets: {', '.join(sorted(cls.presets))}")
+    conf = cls.Config()
+    parts = {req: configure(req, presets) for req in cls.requires if hasattr(conf, req)}
+    if parts:
+        conf = dataclasses.replace(conf, **parts)
+    return merge(merge(conf, cls.presets[preset]), overrides or {})
+
+
+def build(name: str, presets: dict[str, str] | None = None, resources: Resources | None = None,
+          overrides: dict[str, Any] | None = None) -> Method[Any, Any]:
+    return method_class(name)(configure(name, presets, overrides), resources)

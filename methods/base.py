@@ -1,0 +1,232 @@
+"""The interface every localisation method implements, and what flows through it.
+
+A method turns a registered mesh into artifacts once per scene version (`prepare`), turns the
+stored artifacts into what a worker keeps in memory (`load`), and answers frames with it
+(`localize`). The store and the runtime see artifacts as named arrays plus JSON metadata and
+never look inside them, so adding a method touches neither.
+
+Configuration follows hloc: each method has a `Config` dataclass of algorithm knobs, a set of
+named `presets` (nested dicts merged over the defaults), and `configure(name, presets, overrides)`
+builds the config a deployment or an evaluation runs (`methods.configure`).
+"""
+from __future__ import annotations
+
+import abc
+import dataclasses
+import threading
+from dataclasses import dataclass, field
+from typing import Any, Callable, ClassVar, Generic, TypeVar
+
+import numpy as np
+
+from core.geometry import Intrinsics
+from core.mesh import MeshArrays
+from core.timing import StageClock
+
+C = TypeVar("C")
+S = TypeVar("S")
+T = TypeVar("T")
+
+# Below it an answer is 'limited'; chosen on validation frames of unseen rooms
+# (`reloc eval --calibrate` prints what each threshold flags).
+DEFAULT_THRESHOLD = 0.8
+
+
+@dataclass
+class Frame:
+    """One query. color: (H, W, 3) uint8; depth: (H, W) float32 metres registered to color,
+    0 = no measurement; intrinsics: of color."""
+
+    color: np.ndarray
+    depth: np.ndarray
+    intrinsics: Intrinsics
+
+    @property
+    def depth_coverage(self) -> float:
+        return float(np.count_nonzero(self.depth > 0)) / max(self.depth.size, 1)
+
+
+@dataclass
+class Outcome:
+    """world_from_camera: (4, 4) float64 or None; confidence in [0, 1]; status 'ok' |
+    'limited' | 'failed'; reason: None for 'ok', else a stable word; timing_ms: per stage;
+    method: the name of the method that answered."""
+
+    world_from_camera: np.ndarray | None
+    confidence: float
+    status: str
+    reason: str | None
+    inliers: int
+    timing_ms: dict[str, float] = field(default_factory=dict)
+    correspondences: int = 0
+    icp_fitness: float | None = None
+    confidence_features: list[float] | None = None
+    feature_names: tuple[str, ...] = ()
+    method: str = ""
+
+
+def failed(reason: str, clock: StageClock, inliers: int = 0, correspondences: int = 0) -> Outcome:
+    return Outcome(None, 0.0, "failed", reason, inliers, clock.times, correspondences)
+
+
+def status_of(confidence: float, threshold: float, low_reason: str = "low_confidence") -> tuple[str, str | None]:
+    return ("ok", None) if confidence >= threshold else ("limited", low_reason)
+
+
+def clipped(confidence: float) -> float:
+    """A model's output as a confidence: in [0, 1], 0 when it is not finite."""
+    return float(np.clip(confidence, 0.0, 1.0)) if np.isfinite(confidence) else 0.0
+
+
+@dataclass
+class Registration:
+    """What a scene is registered from. mesh: the validated mesh; model: the installed model
+    the scene is registered with (methods that read networks use it); keyframes: real frames of
+    the scene with known poses, [(colour or None, depth, intrinsics, world_from_camera)], that
+    methods may learn from."""
+
+    mesh: MeshArrays
+    model: str = ""
+    keyframes: list[tuple[np.ndarray | None, np.ndarray, Intrinsics, np.ndarray]] = field(default_factory=list)
+
+
+class MethodUnavailable(RuntimeError):
+    """The method cannot answer in this worker (a model it reads is not installed)."""
+
+
+@dataclass
+class Artifacts:
+    """What a method keeps of one scene version. arrays: name -> array (names without '.' or
+    ':'); meta: JSON-able; format: the method's artifact format, so that a worker running
+    newer code can tell a record it cannot read."""
+
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
+    format: int = 1
+
+    @property
+    def nbytes(self) -> int:
+        return int(sum(a.nbytes for a in self.arrays.values()))
+
+
+class LoadedScene:
+    """One scene version in one worker: the mesh, each method's artifacts, each method's
+    loaded state, and a memo that lets methods share what they build from the same mesh
+    (the ICP targets) instead of holding it twice."""
+
+    def __init__(self, scene_id: str, version: int, mesh: MeshArrays, artifacts: dict[str, Artifacts],
+                 model: str = "") -> None:
+        self.scene_id, self.version, self.mesh, self.model = scene_id, version, mesh, model
+        self.artifacts = artifacts
+        self.states: dict[str, Any] = {}
+        self.built_ms = 0.0
+        self._shared: dict[str, Any] = {}
+        self._lock = threading.Lock()
+
+    def shared(self, key: str, build: Callable[[], T]) -> T:
+        """The object built under `key` for this scene, built on first use (one builder runs;
+        other threads asking meanwhile wait for it)."""
+        with self._lock:
+            if key not in self._shared:
+                self._shared[key] = build()
+            return self._shared[key]  # type: ignore[no-any-return]
+
+    def put_shared(self, key: str, value: Any) -> None:
+        with self._lock:
+            self._shared.setdefault(key, value)
+
+    def state(self, method: str) -> Any:
+        return self.states[method]
+
+
+class Method(abc.ABC, Generic[C, S]):
+    """A localisation method. Subclasses set `name`, `Config` and `presets`, and implement
+    `prepare`, `load` and `answer`.
+
+    requires: other methods whose artifacts and state this one reads (a composition);
+    needs_models: whether it reads the installed ONNX models (`Resources.models`);
+    learns: whether its artifacts need a learning job after registration.
+    """
+
+    name: ClassVar[str]
+    Config: ClassVar[type]
+    presets: ClassVar[dict[str, dict[str, Any]]] = {"default": {}}
+    requires: ClassVar[tuple[str, ...]] = ()
+    needs_models: ClassVar[bool] = False
+    learns: ClassVar[bool] = False
+    format: ClassVar[int] = 1
+
+    def __init__(self, config: C, resources: "Resources | None" = None) -> None:
+        self.config = config
+        self.resources = resources or Resources()
+
+    @abc.abstractmethod
+    def prepare(self, registration: Registration, clock: StageClock) -> Artifacts:
+        """The artifacts of one scene version (registration; may take seconds)."""
+
+    @abc.abstractmethod
+    def load(self, scene: LoadedScene) -> S:
+        """This method's in-memory state for a scene, from its stored artifacts."""
+
+    @abc.abstractmethod
+    def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
+        """The pose of one frame (its depth coverage already checked)."""
+
+    def localize(self, frame: Frame, scene: LoadedScene) -> Outcome:
+        """answer(), after the check every method shares: a frame with too little depth gets
+        no pose ('depth_mostly_missing')."""
+        clock = StageClock()
+        min_valid = float(getattr(self.config, "min_valid_depth", 0.0))
+        if frame.depth_coverage < min_valid:
+            out = failed("depth_mostly_missing", clock)
+        else:
+            out = self.answer(frame, scene, clock)
+        out.method = self.name
+        return out
+
+
+@dataclass
+class Resources:
+    """What a worker has loaded once for every scene: the ONNX model bundles by name."""
+
+    models: dict[str, Any] = field(default_factory=dict)
+    default_model: str = ""
+
+    def model(self, name: str | None) -> Any:
+        name = name or self.default_model
+        if name not in self.models:
+            raise KeyError(name)
+        return self.models[name]
+
+
+def merge(conf: T, overrides: dict[str, Any]) -> T:
+    """A copy of dataclass `conf` with `overrides` applied; nested dataclasses take nested
+    dicts. An unknown key is a ValueError (a typo must not pass silently)."""
+    if not overrides:
+        return conf
+    names = {f.name for f in dataclasses.fields(conf)}  # type: ignore[arg-type]
+    changes: dict[str, Any] = {}
+    for key, value in overrides.items():
+        if key not in names:
+            raise ValueError(f"{type(conf).__name__} has no field {key!r}")
+        current = getattr(conf, key)
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            changes[key] = merge(current, value)
+        elif isinstance(current, tuple) and isinstance(value, list):
+            changes[key] = tuple(value)
+        else:
+            changes[key] = value
+    return dataclasses.replace(conf, **changes)  # type: ignore[type-var]
+
+
+def describe(conf: Any) -> dict[str, Any]:
+    """A JSON-able dict of a config (evaluation signatures record it)."""
+    return _jsonable(dataclasses.asdict(conf))
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    return value

@@ -1,0 +1,121 @@
+"""'views': the pose from the scene's rendered views and verified ICP, no network.
+
+prepare renders the view index (`index`) and packs the nearest-point tables of the two ICP
+targets (the static surfaces; the whole mesh, movable objects too). localize: thumbnail ->
+retrieve -> verify -> refine (`retrieve`) -> confidence (`confidence`). It needs no training
+and transfers to any mesh.
+"""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.icp import NO_GRID, IcpTarget, packed_grid, target_with_grid
+from core.timing import StageClock
+from methods.base import (DEFAULT_THRESHOLD, Artifacts, Frame, LoadedScene, Method, Outcome, Registration, clipped,
+                          failed)
+from methods.views import confidence
+from methods.views.index import ViewIndex, ViewIndexConfig, build_view_index, concatenate, keyframe_index
+from methods.views.retrieve import PreparedViews, RetrieveConfig, coarse_thumbnails, localize_by_views
+
+
+@dataclass
+class ViewsConfig:
+    """confidence_threshold: below it an answer is 'limited'; min_valid_depth: fraction of
+    pixels with depth below which no pose is tried; ambiguity_margin: see
+    `confidence.AMBIGUITY_MARGIN` (0 turns it off); index: how registration renders the view
+    index; retrieve: how a frame is matched and verified."""
+
+    confidence_threshold: float = DEFAULT_THRESHOLD
+    min_valid_depth: float = 0.05
+    ambiguity_margin: float = confidence.AMBIGUITY_MARGIN
+    seed: int = 0
+    index: ViewIndexConfig = field(default_factory=ViewIndexConfig)
+    retrieve: RetrieveConfig = field(default_factory=RetrieveConfig)
+
+
+@dataclass
+class ViewsState:
+    """What a worker holds of a scene for this method: the view index ready for comparison,
+    the static surfaces' ICP target, and the whole mesh's (None when no vertex is movable:
+    `target` is then the whole mesh)."""
+
+    views: PreparedViews
+    target: IcpTarget
+    full_target: IcpTarget | None
+
+
+class Views(Method[ViewsConfig, ViewsState]):
+    name = "views"
+    Config = ViewsConfig
+    presets = {
+        "default": {},
+        # ICP fits the static surfaces only, for scenes whose movable objects have all moved
+        "static-surfaces": {"retrieve": {"movable_icp": False}},
+        # a denser view index: more positions, for large or cluttered rooms
+        "dense": {"index": {"positions": 320}},
+        # a sparse view index: registration in a fraction of the time, for small rooms and
+        # for services that register many scenes quickly (tests, demos)
+        "sparse": {"index": {"positions": 24}},
+    }
+    format = 1
+
+    def prepare(self, registration: Registration, clock: StageClock) -> Artifacts:
+        mesh = registration.mesh
+        index = build_view_index(mesh.vertices, mesh.faces, mesh.colors, mesh.up, self.config.index)
+        if registration.keyframes:
+            index = concatenate(index, keyframe_index(registration.keyframes))
+        coarse_depth, coarse_color = coarse_thumbnails(index)
+        clock.lap("views")
+        grid, grid_meta = packed_grid(mesh.vertices, mesh.faces, mesh.normals, mesh.static)
+        all_grid, all_meta = (NO_GRID, None) if mesh.static.all() else \
+            packed_grid(mesh.vertices, mesh.faces, mesh.normals, None)
+        clock.lap("icp_grid")
+        arrays = {**index.arrays(), "coarse_depth": coarse_depth, "coarse_color": coarse_color,
+                  "icp_grid": grid, "icp_grid_all": all_grid}
+        return Artifacts(arrays, {"icp_grid": grid_meta, "icp_grid_all": all_meta, "views": len(index)}, self.format)
+
+    def load(self, scene: LoadedScene) -> ViewsState:
+        art, mesh = scene.artifacts[self.name], scene.mesh
+
+        def target(static: np.ndarray | None, key: str) -> IcpTarget:
+            return target_with_grid(mesh.vertices, mesh.faces, mesh.normals, mesh.colors, static, art.arrays[key],
+                                    art.meta.get(key))
+
+        # the two targets on two threads: inflating the tables and most of numpy let go of the GIL
+        with ThreadPoolExecutor(1, thread_name_prefix="scene-target") as pool:
+            pending = None if mesh.static.all() else pool.submit(target, None, "icp_grid_all")
+            static = scene.shared("icp:static", lambda: target(mesh.static, "icp_grid"))
+            static.tree   # every localisation's final fit reads it; the whole mesh's builds on first use
+            full = None if pending is None else scene.shared("icp:all", pending.result)
+        a = art.arrays
+        index = ViewIndex(a["view_poses"], a["view_depth"], a["view_color"])
+        views = PreparedViews.from_index(index, (a["coarse_depth"], a["coarse_color"]))
+        return ViewsState(views, static, full)
+
+    def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
+        return self.verify(frame, scene.state(self.name), clock)
+
+    def verify(self, frame: Frame, state: ViewsState, clock: StageClock, extra_poses: np.ndarray | None = None,
+               correspondences: int = 0) -> Outcome:
+        """Retrieval + verified ICP + confidence; extra_poses (E, 4, 4) join the retrieved views
+        as candidates (a composition's own hypotheses)."""
+        cfg = self.config
+        out = localize_by_views(state.views, state.target, frame.color, frame.depth, frame.intrinsics,
+                                np.random.default_rng(cfg.seed), cfg.retrieve, extra_poses, state.full_target)
+        clock.merge(out.timing_ms)
+        if out.world_from_camera is None:
+            return failed("no_hypothesis", clock, 0, correspondences)
+        feats = confidence.view_confidence_features(out.fitness, out.rmse, out.photometric, out.margin,
+                                                    frame.depth_coverage, out.source_points, out.constraint)
+        conf = clipped(float(confidence.stored().predict(feats)))
+        ambiguous = out.margin < cfg.ambiguity_margin
+        if ambiguous:
+            conf = min(conf, confidence.AMBIGUOUS_CONFIDENCE)
+        clock.lap("confidence")
+        status, reason = ("ok", None) if conf >= cfg.confidence_threshold else \
+            ("limited", "ambiguous" if ambiguous else "low_confidence")
+        return Outcome(out.world_from_camera, conf, status, reason, out.inliers, clock.times, correspondences,
+                       out.fitness, feats.tolist(), confidence.FEATURES)

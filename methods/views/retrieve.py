@@ -1,0 +1,497 @@
+"""Pose from the view index: nearest rendered views of the query, then ICP from their poses.
+
+1. The query's depth and colour are resampled into the canonical view camera
+   (`methods.views.index.VIEW_INTRINSICS`): every query pixel falls into one thumbnail pixel
+   (same camera centre and axes, only the intrinsics differ), thumbnail pixels the query's
+   field of view does not cover are `unknown` and left out of the comparison.
+2. Distance to every view: clipped squared depth error where both see a surface, a penalty
+   for pixels that only one of them sees, and the normalised colour error. A first pass on
+   8 x 6 thumbnails over the whole index, the full 32 x 24 comparison on a shortlist.
+3. The nearest views, thinned so that no two are almost the same pose, are verified by a few
+   coarse ICP iterations run for all of them at once (one nearest-vertex query per iteration); the
+   best ones get the full ICP, and the pose that fits the static mesh best is the answer.
+4. Movable objects: most of them have not moved since the scan, and their surfaces pin the
+   pose down where the static ones alone let it drift or slide. So when the scene has movable
+   vertices, ICP fits the whole mesh (`full_target`, `RetrieveConfig.movable_icp`), while
+   candidates are compared on the static surfaces (`RetrieveConfig.movable_weight` mixes in
+   the whole mesh's score): a pose that lays a moved object onto where it used to stand fits
+   the whole mesh, not the static surfaces. The answer's fit, colour agreement and
+   constraint (the confidence features) are those of the static surfaces.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.geometry import Intrinsics, rotation_error_deg, transform_points
+from core.icp import (IcpConfig, IcpResult, IcpTarget, coordinate_cross, coordinate_dot, fit_cost,
+                                 icp_source_points, luminance, photometric_agreement, refine_icp,
+                                 rotations_from_vectors)
+from core.timing import StageClock
+from methods.views.index import (COARSE_FACTOR, COLOR_SCALE, THUMB_HEIGHT, THUMB_WIDTH, QueryThumbnail, ViewIndex,
+                                 box_down, query_thumbnail)
+
+# From a retrieved view (within ~0.3 m and ~15 degrees): a wide capture range for every
+# candidate, then a narrower one for the better half. Two steps at each of the wide gates:
+# with one each (0.5, 0.35, 0.25), candidates 0.25-0.45 m from the true pose stopped short of
+# it: 3 of 80 held-out frames and 4 of 300 kitchen frames were answered elsewhere, which these
+# five steps put right (`reloc eval`, README Results).
+VERIFY_SCHEDULE = (0.5, 0.5, 0.35, 0.35, 0.25)
+NARROW_SCHEDULE = (0.18, 0.12, 0.08, 0.06)
+COARSE_PIXELS = (THUMB_HEIGHT // COARSE_FACTOR) * (THUMB_WIDTH // COARSE_FACTOR)
+REFINE_ICP = IcpConfig(max_distances=(0.08, 0.06, 0.05, 0.04, 0.03, 0.03, 0.02, 0.02, 0.02), max_points=1200)
+
+
+@dataclass
+class RetrieveConfig:
+    """depth_sigma (m): weight of depth against colour; shortlist: views compared in full after
+    the coarse pass; candidates: distinct poses verified; separation: two views closer than
+    this (m, degrees) count as one; refine: verified poses given the full ICP;
+    verify_points: source points of the verification ICP."""
+
+    depth_sigma: float = 0.3
+    color_weight: float = 1.0
+    shortlist: int = 300
+    # 24 in sessions 2-5; 32 in session 6 (6 more of calib48's 1,440 frames right); 48 in session 7, once the
+    # batched ICP had got faster: 11 more right and 1 fewer, 5 fewer off by more than 0.5 m, for ~2.5 ms
+    candidates: int = 48
+    separation: tuple[float, float] = (0.3, 20.0)
+    refine: int = 2
+    photometric: float = 0.5   # weight of (1 - luminance correlation) / 2 beside the fit cost
+    verify_points: int = 300
+    verify_schedule: tuple[float, ...] = VERIFY_SCHEDULE
+    # metres, see slide_search; the 0.35 and 0.45 steps (session 6) catch answers that slid further
+    slide_steps: tuple[float, ...] = (0.04, 0.08, 0.12, 0.18, 0.25, 0.35, 0.45)
+    slide_ratio: float = 0.25
+    narrow_keep: int = 10
+    narrow_schedule: tuple[float, ...] = NARROW_SCHEDULE
+    icp: IcpConfig = field(default_factory=lambda: REFINE_ICP)
+    # whether ICP fits the whole mesh, movable objects too, and the weight of the whole mesh's
+    # score against the static surfaces' when candidates are compared; no effect on a scene
+    # without movable vertices (module docstring, step 4). Session 8, calib48: static only
+    # 0.970; ICP on the whole mesh 0.981 with either weight 0 or 0.5 (they differ on 2 of 1,440
+    # frames), and 0.5 costs a second score of every candidate
+    movable_icp: bool = True
+    movable_weight: float = 0.0
+
+
+@dataclass
+class RetrieveOutcome:
+    """world_from_camera None when nothing could be verified; fitness / rmse of the chosen
+    pose against the static mesh (refine config's threshold); views: indices of the verified
+    views, best first; timing_ms per step."""
+
+    world_from_camera: np.ndarray | None
+    fitness: float
+    rmse: float
+    cost: float
+    inliers: int
+    views: np.ndarray
+    source_points: int = 0
+    photometric: float = 0.0   # luminance correlation of the frame with the mesh under the answer
+    margin: float = 1.0        # score of the best verified candidate far from the answer minus the answer's
+    constraint: float = 1.0    # smallest / largest eigenvalue of the matched normals' scatter (0: a plane)
+    timing_ms: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class CoarseTerms:
+    """Per-view sums that turn the coarse comparison into matrix-vector products: with query
+    weights w (P,), sum_p w * mask * (a - b)^2 = (mask * a^2) @ w - 2 a @ (w * b) + mask @ (w * b^2).
+    mask: (V, P) 1 where the view sees a surface; depth, depth2: (V, P) z and z^2 (0 where
+    none); color: (V, 3P) normalised colour (0 where none); color2: (V, P) its squared norm."""
+
+    mask: np.ndarray
+    depth: np.ndarray
+    depth2: np.ndarray
+    color: np.ndarray
+    color2: np.ndarray
+
+    @classmethod
+    def of(cls, depth: np.ndarray, color: np.ndarray) -> "CoarseTerms":
+        mask = (depth > 0).astype(np.float32)
+        return cls(mask, depth, depth * depth, np.ascontiguousarray(color.reshape(len(color), -1)),
+                   (color * color).sum(axis=2))
+
+
+@dataclass
+class PreparedViews:
+    """A ViewIndex with what the comparison needs, made once per scene per worker."""
+
+    index: ViewIndex
+    poses: np.ndarray          # (V, 4, 4) float64
+    depth: np.ndarray          # (V, P) float16, as stored (the shortlist is converted per query)
+    color: np.ndarray          # (V, P, 3) int8, as stored
+    coarse: CoarseTerms        # of the 8 x 6 thumbnails, float32
+    centers: np.ndarray        # (V, 3) camera centres
+    forward: np.ndarray        # (V, 3) viewing directions
+
+    @classmethod
+    def from_index(cls, index: ViewIndex, coarse: tuple[np.ndarray, np.ndarray] | None = None) -> "PreparedViews":
+        """coarse: the index's `coarse_thumbnails`, when stored with it (a scene record keeps
+        them); computed here when absent or of another shape (a record stored before)."""
+        if coarse is None or not coarse_fits(index, *coarse):
+            coarse = coarse_thumbnails(index)
+        cd, cc = coarse
+        poses = index.world_from_camera.astype(np.float64)
+        return cls(index, poses, index.depth, index.color, CoarseTerms.of(cd, cc), poses[:, :3, 3].copy(),
+                   poses[:, :3, 2].copy())
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    @property
+    def nbytes(self) -> int:
+        c = self.coarse
+        return int(self.index.nbytes + self.poses.nbytes + sum(x.nbytes for x in (c.mask, c.depth, c.depth2, c.color,
+                                                                                  c.color2)))
+
+
+def coarse_thumbnails(index: ViewIndex, block: int = 512) -> tuple[np.ndarray, np.ndarray]:
+    """(V, COARSE_PIXELS) float32 depth and (V, COARSE_PIXELS, 3) float32 colour: the 8 x 6
+    thumbnails of the first retrieval pass. Registration stores them with the index, so that a
+    worker does not pool 7,680 views for a scene it has not cached (with that, and hiredis, the
+    scene lookup of a cache miss fell from 155-194 ms to 86-89 ms in `reloc bench scenes`).
+    In blocks of views, converted as they go: converting all of them at once to float32 (70 MB
+    of fresh memory) took longer than the pooling."""
+    parts = [_coarse(index.depth[s:s + block].astype(np.float32),
+                     index.color[s:s + block].astype(np.float32) * (1.0 / COLOR_SCALE))
+             for s in range(0, len(index.depth), block)]
+    if not parts:
+        return np.zeros((0, COARSE_PIXELS), np.float32), np.zeros((0, COARSE_PIXELS, 3), np.float32)
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+def coarse_fits(index: ViewIndex, depth: np.ndarray, color: np.ndarray) -> bool:
+    """Whether stored coarse thumbnails have the shapes and type `coarse_thumbnails` gives `index`."""
+    v = len(index)
+    return (depth.shape == (v, COARSE_PIXELS) and color.shape == (v, COARSE_PIXELS, 3)
+            and depth.dtype == np.float32 and color.dtype == np.float32)
+
+
+def coarse_cost(terms: CoarseTerms, q_depth: np.ndarray, q_color: np.ndarray | None, known: np.ndarray,
+                cfg: RetrieveConfig) -> np.ndarray:
+    """(V,) distance of a coarse query thumbnail to all views, as `view_cost` but with an
+    unclipped depth error (the clipped one needs the elementwise pass), by matrix products."""
+    kn = known.astype(np.float32)
+    if kn.sum() == 0:
+        return np.full(len(terms.mask), np.inf)
+    w = kn * (q_depth > 0)
+    qd = q_depth.astype(np.float32)
+    n_both = np.maximum(terms.mask @ w, 1.0)
+    dsq = terms.depth2 @ w - 2.0 * (terms.depth @ (w * qd)) + terms.mask @ (w * qd * qd)
+    mismatch = terms.mask @ kn + w.sum() - 2.0 * (terms.mask @ w)
+    inv_s2 = 1.0 / cfg.depth_sigma ** 2
+    cost = np.maximum(dsq, 0.0) / n_both * inv_s2 + mismatch / kn.sum() * inv_s2
+    if q_color is not None and cfg.color_weight > 0:
+        qc = q_color.astype(np.float32) / COLOR_SCALE
+        csq = terms.color2 @ w - 2.0 * (terms.color @ (w[:, None] * qc).reshape(-1)) + \
+            terms.mask @ (w * (qc * qc).sum(axis=1))
+        cost += (cfg.color_weight / 3.0) * np.maximum(csq, 0.0) / n_both
+    return cost
+
+
+def _coarse(depth: np.ndarray, color: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+    f = COARSE_FACTOR
+    d = depth.reshape(len(depth), THUMB_HEIGHT, THUMB_WIDTH)
+    c = None if color is None else color.reshape(len(color), THUMB_HEIGHT, THUMB_WIDTH, 3)
+    return box_down(d, c, f, THUMB_HEIGHT // f, THUMB_WIDTH // f)
+
+
+def _coarse_known(known: np.ndarray) -> np.ndarray:
+    f = COARSE_FACTOR
+    k = known.reshape(THUMB_HEIGHT // f, f, THUMB_WIDTH // f, f).astype(np.float32)
+    return k.mean(axis=(1, 3)).reshape(-1) >= 0.5
+
+
+def view_cost(db_depth: np.ndarray, db_color: np.ndarray | None, q_depth: np.ndarray, q_color: np.ndarray | None,
+              known: np.ndarray, cfg: RetrieveConfig) -> np.ndarray:
+    """(V,) distance of a query thumbnail to views (db_depth (V, P) float32 metres, db_color
+    (V, P, 3) int8 as stored), over the `known` pixels only: the clipped squared depth error
+    where both see a surface, the share of pixels only one of them sees, and the normalised
+    colour error where both see a surface."""
+    kn = known.astype(np.float32)
+    n_known = kn.sum()
+    if n_known == 0:
+        return np.full(len(db_depth), np.inf)
+    qd = q_depth.astype(np.float32)
+    mdb = db_depth > 0
+    w = kn * (qd > 0)                                   # query weights: known and seen
+    mask = mdb.astype(np.float32)
+    n_both = np.maximum(mask @ w, 1.0)
+    diff = db_depth - qd[None]
+    np.abs(diff, out=diff)
+    np.minimum(diff, 1.0, out=diff)
+    diff *= diff
+    diff *= mask
+    inv_s2 = 1.0 / cfg.depth_sigma ** 2
+    cost = (diff @ w) / n_both * inv_s2
+    cost += (mask @ kn + w.sum() - 2.0 * (mask @ w)) / n_known * inv_s2
+    if db_color is not None and q_color is not None and cfg.color_weight > 0:
+        a = db_color.astype(np.float32).reshape(len(db_color), -1)
+        sq = a * a   # squared norms per pixel from strided sums: 4x faster than einsum("vpc,vpc->vp"),
+        a2 = sq[:, 0::3] + sq[:, 1::3] + sq[:, 2::3]   # and exact either way (sums of int8 squares)
+        qc = q_color.astype(np.float32)
+        csq = a2 @ w - 2.0 * (a @ (w[:, None] * qc).reshape(-1)) + mask @ (w * (qc * qc).sum(axis=1))
+        cost += (cfg.color_weight / (3.0 * COLOR_SCALE ** 2)) * np.maximum(csq, 0.0) / n_both
+    return cost
+
+
+def nearest_views(views: PreparedViews, query: QueryThumbnail, cfg: RetrieveConfig) -> np.ndarray:
+    """Indices of the shortlisted views ordered by full distance, nearest first."""
+    if len(views) == 0:
+        return np.zeros(0, np.int64)
+    qcd, qcc = _coarse(query.depth[None], None if query.color is None else query.color[None])
+    coarse = coarse_cost(views.coarse, qcd[0], None if qcc is None else qcc[0], _coarse_known(query.known), cfg)
+    n = min(cfg.shortlist, len(coarse))
+    short = np.argpartition(coarse, n - 1)[:n]
+    fine = view_cost(views.depth[short].astype(np.float32), views.color[short] if query.color is not None else None,
+                     query.depth, query.color, query.known, cfg)
+    return short[np.argsort(fine, kind="stable")]
+
+
+def distinct(views: PreparedViews, order: np.ndarray, k: int, separation: tuple[float, float]) -> np.ndarray:
+    """The first k of `order` such that no two are within `separation` (metres, degrees) in
+    both camera centre and viewing direction. Greedy in `order`: each view chosen marks the
+    later ones near it (measuring every view against all those chosen took 1.3 ms a query)."""
+    max_d, max_deg = separation
+    cos_max = np.cos(np.radians(max_deg))
+    order = np.asarray(order, np.int64)
+    centers, forward = views.centers[order], views.forward[order]
+    blocked = np.zeros(len(order), bool)
+    chosen: list[int] = []
+    for i in range(len(order)):
+        if len(chosen) == k:
+            break
+        if blocked[i]:
+            continue
+        chosen.append(i)
+        blocked |= (np.linalg.norm(centers - centers[i], axis=1) < max_d) & (forward @ forward[i] > cos_max)
+    return order[np.asarray(chosen, np.int64)]
+
+
+def _columns_under(poses: np.ndarray, columns: np.ndarray) -> np.ndarray:
+    """(K, 4, 4) poses applied to one cloud given as columns (3, M) -> (K, 3, M)."""
+    return poses[:, :3, :3] @ columns + poses[:, :3, 3:]
+
+
+def _columns(points: np.ndarray) -> np.ndarray:
+    """(M, 3) -> (3, M) float64, contiguous: the layout of the batched ICP and scores, where
+    every elementwise step runs over M points at a time rather than over 3 coordinates."""
+    return np.ascontiguousarray(np.asarray(points, dtype=np.float64).T)
+
+
+def batch_icp(poses: np.ndarray, source: np.ndarray, target: IcpTarget, schedule: tuple[float, ...],
+              huber: float = 0.01, min_points: int = 30) -> np.ndarray:
+    """Point-to-plane ICP of one source cloud (M, 3) from K initial poses (K, 4, 4) at once;
+    one Gauss-Newton step per entry of `schedule` (the residual gate, metres). A pose whose
+    matches fall below min_points keeps its last value. Returns (K, 4, 4). The points are held
+    as columns (`_columns`), the Jacobian as (K, 6, M)."""
+    pose = np.array(poses, dtype=np.float64)
+    kk, m = len(pose), len(source)
+    if kk == 0 or m < min_points or target.empty:
+        return pose
+    columns = _columns(source)
+    jac = np.empty((kk, 6, m))
+    for max_d in schedule:
+        world = _columns_under(pose, columns)
+        _, diff, nrm, ok = target.match(world, max_d, axis=-2)
+        res = coordinate_dot(diff, nrm, axis=-2)
+        ares = np.abs(res)
+        ok &= ares < max_d
+        hub = max(huber, 0.2 * max_d)
+        w = np.where(ok, np.minimum(1.0, hub / np.maximum(ares, 1e-12)), 0.0)
+        coordinate_cross(jac[:, :3], world, nrm, axis=-2)
+        jac[:, 3:] = nrm
+        jw = jac * w[:, None, :]
+        hess = np.matmul(jw, jac.transpose(0, 2, 1)) + 1e-6 * np.eye(6)[None]
+        grad = np.matmul(jw, res[..., None])
+        step = -np.linalg.solve(hess, grad)[..., 0]
+        step[ok.sum(axis=1) < min_points] = 0.0
+        update = np.tile(np.eye(4), (kk, 1, 1))
+        update[:, :3, :3] = rotations_from_vectors(step[:, :3])
+        update[:, :3, 3] = step[:, 3:]
+        pose = update @ pose
+    return pose
+
+
+def batch_score(poses: np.ndarray, source: np.ndarray, luma: np.ndarray | None, target: IcpTarget, threshold: float,
+                radius: float, photometric: float) -> np.ndarray:
+    """(K,) score of K poses (K, 4, 4) for one source cloud (M, 3), lower is better, with one
+    nearest-vertex query for all: the truncated point-to-plane cost (as `icp.fit_cost`) plus
+    photometric * (1 - r) / 2, r the correlation of the points' luminance (M,) with the mesh's
+    at the points that fit (as `icp.photometric_agreement`)."""
+    kk, m = len(poses), len(source)
+    safe, diff, nrm, found = target.match(_columns_under(np.asarray(poses, np.float64), _columns(source)), radius,
+                                          axis=-2)
+    res = np.where(found, coordinate_dot(diff, nrm, axis=-2), np.inf)
+    score = np.minimum(res * res, threshold ** 2).mean(axis=1) / threshold ** 2
+    if luma is None or target.luminance is None or photometric <= 0:
+        return score
+    ok = (np.abs(res) < threshold).astype(np.float64)
+    n = np.maximum(ok.sum(axis=1), 1.0)
+    a = np.broadcast_to(luma.astype(np.float64), (kk, m))
+    b = target.luminance[safe].astype(np.float64)
+    ma, mb = (a * ok).sum(axis=1) / n, (b * ok).sum(axis=1) / n
+    da, db = (a - ma[:, None]) * ok, (b - mb[:, None]) * ok
+    denom = np.sqrt((da * da).sum(axis=1) * (db * db).sum(axis=1))
+    r = np.where((denom > 1e-9) & (ok.sum(axis=1) >= 20), (da * db).sum(axis=1) / np.maximum(denom, 1e-12), 0.0)
+    return score + photometric * (1.0 - r) / 2.0
+
+
+class Scorer:
+    """Scores of candidate poses, lower is better (`batch_score` of the static surfaces,
+    weighed with the whole mesh's by cfg.movable_weight when there is a whole mesh), and the
+    target ICP fits (`fit`)."""
+
+    def __init__(self, static: IcpTarget, full: IcpTarget | None, cfg: RetrieveConfig) -> None:
+        self.static, self.cfg = static, cfg
+        self.full = full if full is not None and cfg.movable_weight > 0 else None
+        self.fit = full if full is not None and cfg.movable_icp else static
+
+    def __call__(self, poses: np.ndarray, source: np.ndarray, luma: np.ndarray | None, threshold: float) -> np.ndarray:
+        cfg = self.cfg
+        static = batch_score(poses, source, luma, self.static, threshold, cfg.icp.search_radius, cfg.photometric)
+        if self.full is None:
+            return static
+        whole = batch_score(poses, source, luma, self.full, threshold, cfg.icp.search_radius, cfg.photometric)
+        return (1.0 - cfg.movable_weight) * static + cfg.movable_weight * whole
+
+    def refined(self, res: IcpResult, source: np.ndarray, luma: np.ndarray | None) -> float:
+        """The score of the pose refine_icp gave (against `fit`, cfg.icp). When that is the one
+        target scored, its own costs are the fit part: no second nearest-point query."""
+        cfg = self.cfg
+        if self.full is not None or self.fit is not self.static:
+            return float(self(res.world_from_camera[None], source, luma, cfg.icp.fit_threshold)[0])
+        value = min(res.cost_before, res.cost_after)
+        if luma is not None and cfg.photometric > 0:
+            agree = photometric_agreement(res.world_from_camera, source, luma, self.static, cfg.icp.fit_threshold)
+            value += cfg.photometric * (1.0 - agree) / 2.0
+        return value
+
+
+def slide_directions(pose: np.ndarray, source: np.ndarray, target: IcpTarget, threshold: float,
+                     ratio: float) -> np.ndarray:
+    """(D, 3) world-frame unit translations along which the depth barely constrains `pose`:
+    eigenvectors of the points' normal scatter sum(n n^T) whose eigenvalue is below `ratio`
+    times the largest (a camera facing one wall may slide along it, and along a floor-wall
+    edge)."""
+    scatter = _normal_scatter(pose, source, target, threshold)
+    if scatter is None:
+        return np.zeros((0, 3))
+    vals, vecs = np.linalg.eigh(scatter)
+    return vecs[:, vals < ratio * vals[-1]].T
+
+
+def _normal_scatter(pose: np.ndarray, source: np.ndarray, target: IcpTarget, threshold: float) -> np.ndarray | None:
+    """(3, 3) mean n n^T of the mesh normals the points land on (within 2 x threshold) under
+    `pose`; None when fewer than 20 do."""
+    world = transform_points(pose, source)
+    safe, dist = target.nearest(world, 2 * threshold)
+    nrm = target.normals[safe[np.isfinite(dist)]]
+    return nrm.T @ nrm / len(nrm) if len(nrm) >= 20 else None
+
+
+def slide_search(pose: np.ndarray, source: np.ndarray, luma: np.ndarray, score: Scorer,
+                 cfg: RetrieveConfig) -> np.ndarray:
+    """Depth alone cannot place a view of one or two planes along them, so ICP stops wherever
+    it arrived; the mesh's colours can. Shift the pose along its weakly constrained directions
+    (those of the static surfaces) by +-cfg.slide_steps, score every shift (fit + photometric,
+    as the candidates), and when one beats the pose, refine it again with ICP."""
+    dirs = slide_directions(pose, source, score.static, cfg.icp.fit_threshold, cfg.slide_ratio)
+    if len(dirs) == 0:
+        return pose
+    steps = np.asarray(cfg.slide_steps)
+    shifts = (np.concatenate([steps, -steps])[None, :, None] * dirs[:, None, :]).reshape(-1, 3)
+    shifted = np.repeat(pose[None], len(shifts) + 1, axis=0)
+    shifted[1:, :3, 3] += shifts
+    scores = score(shifted, source, luma, cfg.icp.fit_threshold)
+    j, own = int(np.argmin(scores)), float(scores[0])
+    if j == 0:
+        return pose
+    res = refine_icp(shifted[j], source, score.fit, cfg.icp)
+    again = score(res.world_from_camera[None], source, luma, cfg.icp.fit_threshold)[0]
+    return res.world_from_camera if again < own else pose
+
+
+def _margin(pose: np.ndarray, candidates: np.ndarray, scores: np.ndarray, source: np.ndarray,
+            luma: np.ndarray | None, cfg: RetrieveConfig, score: Scorer) -> float:
+    """How much better the answer scores than the best verified candidate that is a different
+    place (further than cfg.separation): 1 when every candidate agrees with the answer."""
+    far = [i for i, c in enumerate(candidates)
+           if np.linalg.norm(c[:3, 3] - pose[:3, 3]) > cfg.separation[0]
+           or rotation_error_deg(c[:3, :3], pose[:3, :3]) > cfg.separation[1]]
+    if not far:
+        return 1.0
+    own = score(pose[None], source, luma, cfg.icp.fit_threshold)[0]
+    return float(np.clip(np.min(scores[far]) - own, 0.0, 1.0))
+
+
+def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray | None, depth: np.ndarray,
+                      intr: Intrinsics, rng: np.random.Generator, config: RetrieveConfig | None = None,
+                      extra_poses: np.ndarray | None = None, full_target: IcpTarget | None = None) -> RetrieveOutcome:
+    """The pose of one RGB-D frame from the scene's views (and any extra candidate poses,
+    (E, 4, 4), e.g. from correspondences), verified against the static mesh `target` and,
+    when given, the whole mesh `full_target` (module docstring, step 4)."""
+    cfg = config or RetrieveConfig()
+    score = Scorer(target, full_target, cfg)
+    fit = score.fit
+    clock = StageClock()
+    lap, times = clock.lap, clock.times
+    query = query_thumbnail(depth, color, intr)
+    lap("thumbnail")
+    order = nearest_views(views, query, cfg)
+    chosen = distinct(views, order, cfg.candidates, cfg.separation)
+    lap("retrieve")
+    init = views.poses[chosen]
+    if extra_poses is not None and len(extra_poses):
+        init = np.concatenate([init, np.asarray(extra_poses, np.float64).reshape(-1, 4, 4)])
+    if color is not None:
+        source, source_rgb = icp_source_points(depth, intr, cfg.icp, rng, color)
+        source_luma = luminance(source_rgb)
+    else:
+        source, source_luma = icp_source_points(depth, intr, cfg.icp, rng), None
+    if len(init) == 0 or len(source) < cfg.icp.min_points:
+        return RetrieveOutcome(None, 0.0, float("nan"), 1.0, 0, chosen, len(source), times)
+    pick = np.arange(len(source)) if len(source) <= cfg.verify_points else \
+        np.sort(rng.choice(len(source), cfg.verify_points, replace=False))
+    small, small_luma = source[pick], None if source_luma is None else source_luma[pick]
+    verified = batch_icp(init, small, fit, cfg.verify_schedule)
+    costs = score(verified, small, small_luma, 2.0 * cfg.icp.fit_threshold)
+    keep = np.argsort(costs, kind="stable")[: cfg.narrow_keep]
+    verified = batch_icp(verified[keep], small, fit, cfg.narrow_schedule)
+    costs = score(verified, small, small_luma, cfg.icp.fit_threshold)
+    candidate_of = keep
+    lap("verify")
+    best = None
+    for i in np.argsort(costs, kind="stable")[: cfg.refine]:
+        res = refine_icp(verified[i], source, fit, cfg.icp)
+        value = score.refined(res, source, source_luma)
+        if best is None or value < best[2]:
+            best = (int(i), res, value)
+    i, res, _ = best
+    pose = res.world_from_camera
+    if source_luma is not None and cfg.photometric > 0 and cfg.slide_steps:
+        pose = slide_search(pose, source, source_luma, score, cfg)
+    lap("refine")
+    cost, fitness, rmse = fit_cost(pose, source, target, cfg.icp.fit_threshold, cfg.icp.search_radius, exact=True)
+    agree = 0.0 if source_luma is None else \
+        photometric_agreement(pose, source, source_luma, target, cfg.icp.fit_threshold)
+    ranked = candidate_of[np.argsort(costs, kind="stable")]
+    return RetrieveOutcome(pose, fitness, rmse, cost, int(round(fitness * len(source))),
+                           chosen[ranked[ranked < len(chosen)]], len(source),
+                           agree, _margin(pose, verified, costs, small, small_luma, cfg, score),
+                           constraint(pose, source, target, cfg.icp.fit_threshold), times)
+
+
+def constraint(pose: np.ndarray, source: np.ndarray, target: IcpTarget, threshold: float) -> float:
+    """Smallest over largest eigenvalue of sum(n n^T) over the mesh normals the frame's points
+    land on under `pose`: near 0 when the view shows one plane (free to slide along it), up to
+    1/1 for normals in every direction; 0 when fewer than 20 points fit."""
+    scatter = _normal_scatter(pose, source, target, threshold)
+    if scatter is None:
+        return 0.0
+    vals = np.linalg.eigvalsh(scatter)
+    return float(max(vals[0], 0.0) / max(vals[-1], 1e-12))
+

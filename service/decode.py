@@ -1,0 +1,183 @@
+"""Uploaded RGB-D frame -> validated arrays: colour (H, W, 3) uint8, depth (H, W) float32 metres.
+
+Every defect of the upload raises DecodeError (answered 422) with a sentence for a person:
+unreadable or truncated files, wrong formats and bit depths, images whose header claims more
+pixels than allowed (decompression bombs; checked before any pixel is decoded), depth whose
+aspect differs from the colour image, unusable intrinsics.
+"""
+from __future__ import annotations
+
+import io
+import struct
+import warnings
+from concurrent.futures import Executor
+from dataclasses import dataclass
+
+import numpy as np
+from PIL import Image
+
+from core.geometry import Intrinsics
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+JPEG_SIGNATURE = b"\xff\xd8\xff"
+# PNG colour types (IHDR byte 25)
+_PNG_GREY, _PNG_RGB, _PNG_PALETTE, _PNG_GREY_ALPHA, _PNG_RGBA = 0, 2, 3, 4, 6
+ASPECT_TOLERANCE = 0.02
+
+
+class DecodeError(ValueError):
+    """The upload is not a usable RGB-D frame; the message is for the client."""
+
+
+@dataclass
+class DecodedFrame:
+    """color: (H, W, 3) uint8; depth: (H, W) float32 metric z-depth registered to color, 0 = none;
+    intrinsics: of color; depth_size: (width, height) of the depth image as uploaded."""
+
+    color: np.ndarray
+    depth: np.ndarray
+    intrinsics: Intrinsics
+    depth_size: tuple[int, int]
+
+    @property
+    def valid_depth_fraction(self) -> float:
+        return float(np.count_nonzero(self.depth > 0)) / max(self.depth.size, 1)
+
+
+def _png_header(data: bytes, what: str) -> tuple[int, int, int, int]:
+    """(width, height, bit depth, colour type) from a PNG's IHDR chunk."""
+    if len(data) < 33 or data[12:16] != b"IHDR":
+        raise DecodeError(f"{what} is not a readable PNG (no IHDR header)")
+    width, height, bit_depth, colour_type = struct.unpack(">IIBB", data[16:26])
+    return width, height, bit_depth, colour_type
+
+
+def _check_pixels(width: int, height: int, max_pixels: int, what: str) -> None:
+    if width <= 0 or height <= 0:
+        raise DecodeError(f"{what} has an empty size {width}x{height}")
+    if width * height > max_pixels:
+        raise DecodeError(f"{what} claims {width}x{height} pixels, more than the {max_pixels} allowed")
+
+
+def _open(data: bytes, what: str, max_pixels: int) -> Image.Image:
+    """Open lazily (header only) and refuse oversized images before decoding any pixel."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            img = Image.open(io.BytesIO(data))
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning):
+        raise DecodeError(f"{what} is too large to decode") from None
+    except Exception:
+        raise DecodeError(f"{what} is not a readable PNG or JPEG image") from None
+    _check_pixels(img.width, img.height, max_pixels, what)
+    return img
+
+
+def _load(img: Image.Image, what: str) -> np.ndarray:
+    try:
+        img.load()
+        return np.asarray(img)
+    except Exception:
+        raise DecodeError(f"{what} is truncated or corrupt") from None
+
+
+def decode_color(data: bytes, max_pixels: int = 40_000_000) -> np.ndarray:
+    """PNG or JPEG bytes, 8-bit RGB -> (H, W, 3) uint8."""
+    if not data:
+        raise DecodeError("rgb is empty")
+    if data.startswith(PNG_SIGNATURE):
+        width, height, bit_depth, colour_type = _png_header(data, "rgb")
+        _check_pixels(width, height, max_pixels, "rgb")
+        if colour_type != _PNG_RGB:
+            kinds = {_PNG_GREY: "greyscale", _PNG_PALETTE: "palette", _PNG_GREY_ALPHA: "greyscale with alpha",
+                     _PNG_RGBA: "RGBA (with alpha)"}
+            raise DecodeError(f"rgb must be an 8-bit RGB colour image, got a {kinds.get(colour_type, 'unknown')} PNG")
+        if bit_depth != 8:
+            raise DecodeError(f"rgb must have 8 bits per channel, got {bit_depth}")
+    elif not data.startswith(JPEG_SIGNATURE):
+        raise DecodeError("rgb must be a PNG or JPEG image")
+    img = _open(data, "rgb", max_pixels)
+    if img.mode != "RGB":
+        raise DecodeError(f"rgb must be an 8-bit RGB colour image, got mode {img.mode}")
+    arr = _load(img, "rgb")
+    if arr.ndim != 3 or arr.shape[2] != 3 or arr.dtype != np.uint8:
+        raise DecodeError("rgb must be an 8-bit RGB colour image")
+    return np.ascontiguousarray(arr)
+
+
+def decode_depth(data: bytes, depth_scale: float = 1000.0, max_depth_m: float = 10.0,
+                 max_pixels: int = 40_000_000) -> np.ndarray:
+    """16-bit single-channel PNG in `depth_scale` units per metre -> (H, W) float32 metres.
+
+    0 means no measurement, and so does anything beyond max_depth_m (such as 65535).
+    """
+    if not data:
+        raise DecodeError("depth is empty")
+    if not data.startswith(PNG_SIGNATURE):
+        raise DecodeError("depth must be a 16-bit single-channel PNG")
+    if not (np.isfinite(depth_scale) and depth_scale > 0):
+        raise DecodeError("depth_scale must be a positive finite number (depth units per metre)")
+    width, height, bit_depth, colour_type = _png_header(data, "depth")
+    _check_pixels(width, height, max_pixels, "depth")
+    if colour_type != _PNG_GREY:
+        raise DecodeError("depth must be a single-channel (greyscale) PNG")
+    if bit_depth != 16:
+        raise DecodeError(f"depth must be a 16-bit PNG, got {bit_depth}-bit")
+    img = _open(data, "depth", max_pixels)
+    raw = _load(img, "depth")
+    if raw.ndim != 2:
+        raise DecodeError("depth must be a single-channel PNG")
+    with np.errstate(over="ignore"):   # a tiny depth_scale overflows to inf, which the next line drops
+        depth = raw.astype(np.float32) / np.float32(depth_scale)
+    depth[~(depth <= max_depth_m)] = 0.0
+    return depth
+
+
+def resize_nearest(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(h, w, ...) -> (height, width, ...) by nearest pixel centre (no blending of depths)."""
+    h, w = image.shape[:2]
+    if (w, h) == (width, height):
+        return image
+    rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
+    cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
+    return image[rows[:, None], cols[None, :]]
+
+
+def decode_frame(rgb: bytes, depth: bytes, fx: float, fy: float, cx: float, cy: float,
+                 depth_scale: float = 1000.0, max_depth_m: float = 10.0,
+                 max_pixels: int = 40_000_000, executor: Executor | None = None) -> DecodedFrame:
+    """Both images and the intrinsics of `rgb` -> a DecodedFrame with depth on rgb's pixel grid.
+
+    executor: when given, rgb is decoded on it while this thread decodes depth (Pillow lets go
+    of the GIL while it decodes; a 640x480 frame: 2.6 ms JPEG beside 4.4 ms PNG). The errors are
+    the same either way and come in the same order: rgb's, the intrinsics', depth's.
+    """
+    pending = executor.submit(decode_color, rgb, max_pixels) if executor is not None else None
+    if pending is None:
+        color = decode_color(rgb, max_pixels)
+        intr = _color_intrinsics(color, fx, fy, cx, cy)
+    try:
+        depth_m, depth_error = decode_depth(depth, depth_scale, max_depth_m, max_pixels), None
+    except DecodeError as exc:
+        depth_m, depth_error = None, exc
+    if pending is not None:
+        color = pending.result()
+        intr = _color_intrinsics(color, fx, fy, cx, cy)
+    if depth_error is not None:
+        raise depth_error
+    h, w = color.shape[:2]
+    dh, dw = depth_m.shape
+    if abs((dw / dh) / (w / h) - 1.0) > ASPECT_TOLERANCE:
+        raise DecodeError(f"depth ({dw}x{dh}) and rgb ({w}x{h}) have different aspect ratios; "
+                          "depth must be registered to rgb with the same field of view")
+    return DecodedFrame(color, resize_nearest(depth_m, w, h), intr, (dw, dh))
+
+
+def _color_intrinsics(color: np.ndarray, fx: float, fy: float, cx: float, cy: float) -> Intrinsics:
+    h, w = color.shape[:2]
+    intr = Intrinsics(float(fx), float(fy), float(cx), float(cy), w, h)
+    try:
+        intr.validate()
+    except ValueError as exc:
+        raise DecodeError(f"{exc} (rgb is {w}x{h})") from None
+    return intr

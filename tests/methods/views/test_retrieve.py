@@ -1,0 +1,301 @@
+"""The view index (methods/views/index.py) and localisation from it (methods/views/retrieve.py)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from core.geometry import Intrinsics, look_at, rotation_error_deg
+from core.icp import IcpTarget, NearestGrid, icp_source_points
+from methods.views.retrieve import (PreparedViews, RetrieveConfig, batch_icp, batch_score, localize_by_views,
+                                       nearest_views, query_thumbnail, view_cost)
+from core.render import MeshRenderer
+from methods.views.index import THUMB_HEIGHT, THUMB_WIDTH, VIEW_INTRINSICS, ViewIndexConfig, build_view_index
+
+UP = np.array([0.0, 0.0, 1.0])
+SAMPLE = Path(__file__).resolve().parents[2] / "scenes" / "sample"
+
+
+def painted_room():
+    """A 5 x 4 x 2.6 m box room whose geometry is symmetric under a half turn about the
+    vertical axis, but whose colours are not (one red wall, a dark floor stripe): only
+    appearance tells the true pose from its half-turned twin. Plus a static table."""
+    import trimesh
+
+    walls = trimesh.creation.box(extents=(5.0, 4.0, 2.6))
+    walls.invert()
+    table = trimesh.creation.box(extents=(1.2, 0.8, 0.75))
+    table.apply_translation((0.0, 0.0, -1.3 + 0.375))
+    table2 = trimesh.creation.box(extents=(1.2, 0.8, 0.75))
+    table2.apply_translation((0.0, 0.0, -1.3 + 0.375))
+    parts = [trimesh.remesh.subdivide_to_size(m.vertices, m.faces, max_edge=0.1) for m in (walls, table)]
+    v = np.concatenate([parts[0][0], parts[1][0]]).astype(np.float32)
+    f = np.concatenate([parts[0][1], parts[1][1] + len(parts[0][0])]).astype(np.int32)
+    c = np.full((len(v), 3), 180, np.uint8)
+    c[v[:, 0] > 2.49] = (200, 40, 40)                                    # the red wall
+    c[(v[:, 2] < -1.29) & (np.abs(v[:, 1]) < 0.5) & (v[:, 0] > 0.5)] = (30, 30, 30)
+    c[np.sin(v[:, 0] * 9) * np.sin(v[:, 1] * 7 + v[:, 2] * 5) > 0.6] += np.uint8(40)  # texture
+    return v, f, c
+
+
+@pytest.fixture(scope="module")
+def room():
+    v, f, c = painted_room()
+    renderer = MeshRenderer(v, f, c)
+    index = build_view_index(v, f, c, UP, ViewIndexConfig(positions=60), renderer)
+    target = IcpTarget.from_arrays(v, _normals(v, f), grid_voxel=0.03, colors=c)
+    return v, f, c, renderer, index, PreparedViews.from_index(index), target
+
+
+def _normals(v, f):
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v.astype(np.float64)), o3d.utility.Vector3iVector(f))
+    m.compute_vertex_normals()
+    return np.asarray(m.vertex_normals)
+
+
+def test_view_index_matches_single_renders(room):
+    v, f, c, renderer, index, views, _ = room
+    assert len(index) > 1000 and index.depth.shape == (len(index), THUMB_WIDTH * THUMB_HEIGHT)
+    assert ((index.depth > 0).mean(axis=1) >= 0.6).all()
+    for i in (0, len(index) // 2, len(index) - 1):
+        r = renderer.render(index.world_from_camera[i].astype(np.float64), VIEW_INTRINSICS)
+        np.testing.assert_allclose(index.depth[i].astype(np.float32), r.depth.reshape(-1), atol=3e-3 * 6)
+
+
+def test_query_thumbnail_resamples_any_intrinsics(room):
+    """A 640x480 frame with its own focal length, resampled into the canonical camera, sees
+    the same depths as the view rendered from the same pose, where it covers the view."""
+    v, f, c, renderer, index, views, _ = room
+    pose = index.world_from_camera[len(index) // 3].astype(np.float64)
+    intr = Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)   # 65 x 51 degrees, narrower than the view
+    r = renderer.render(pose, intr)
+    q = query_thumbnail(r.depth, r.color, intr)
+    assert 0.5 < q.known.mean() < 1.0                          # the canonical camera is wider
+    view_depth = index.depth[len(index) // 3].astype(np.float32)
+    both = q.known & (q.depth > 0) & (view_depth > 0)
+    assert both.sum() > 300
+    assert np.median(np.abs(q.depth[both] - view_depth[both])) < 0.02
+
+
+def test_a_rendered_view_retrieves_itself(room):
+    v, f, c, renderer, index, views, _ = room
+    cfg = RetrieveConfig()
+    for i in (5, len(index) // 2):
+        pose = index.world_from_camera[i].astype(np.float64)
+        r = renderer.render(pose, VIEW_INTRINSICS.scaled(320, 240))
+        order = nearest_views(views, query_thumbnail(r.depth, r.color, VIEW_INTRINSICS.scaled(320, 240)), cfg)
+        assert i in order[:3]
+
+
+def test_view_cost_counts_only_known_pixels():
+    db = np.array([[1.0, 2.0, 0.0, 3.0]], np.float32)
+    q = np.array([1.0, 2.5, 2.0, 9.0], np.float32)
+    known = np.array([True, True, True, False])
+    cfg = RetrieveConfig(depth_sigma=1.0)
+    # both seen: pixels 0, 1 -> mean clipped squared error 0.125; seen by one only: pixel 2 -> 1/3
+    np.testing.assert_allclose(view_cost(db, None, q, None, known, cfg), [0.125 + 1 / 3], rtol=1e-5)
+
+
+def test_nearest_grid_agrees_with_kdtree():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 2, (5000, 3))
+    grid = NearestGrid(pts, voxel=0.03)
+    q = rng.uniform(-0.2, 2.2, (2000, 3))
+    got = grid.lookup(q)
+    true_d, _ = cKDTree(pts).query(q)
+    grid_d = np.linalg.norm(q - pts[got], axis=1)
+    assert (got >= 0).all()
+    assert (grid_d <= true_d + 0.03 * np.sqrt(3) + 1e-9).all()
+    assert np.mean(grid_d - true_d < 1e-9) > 0.5
+    assert (grid.lookup(np.array([[50.0, 0, 0]])) == -1).all()
+
+
+def test_nearest_grid_cells_is_lookup_inside_and_the_border_outside():
+    """`cells` (the flat arithmetic the ICP uses) reads the same table as `lookup` inside the
+    grid; a point outside gets a vertex at least the margin away, so no radius below the
+    margin finds it."""
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(0, 2, (3000, 3))
+    grid = NearestGrid(pts, voxel=0.03)
+    for n in (10, 5000, 20000, 7):
+        q = rng.uniform(-1.5, 3.5, (n, 3))
+        inside = grid.lookup(q)
+        got = grid.cells(q[:, 0], q[:, 1], q[:, 2])
+        assert got.dtype == np.int64 and ((got >= 0) & (got < len(pts))).all()
+        assert np.array_equal(got[inside >= 0], inside[inside >= 0])
+        far = np.linalg.norm(q[inside < 0] - pts[got[inside < 0]], axis=1)
+        assert (inside < 0).any() and (far >= grid.margin).all()
+    # any shape of coordinate arrays, e.g. the batched ICP's (K, M) planes
+    q = rng.uniform(-1.5, 3.5, (4, 3, 50))
+    assert np.array_equal(grid.cells(q[:, 0], q[:, 1], q[:, 2]).reshape(-1),
+                          grid.cells(*np.moveaxis(q, 1, 0).reshape(3, -1)))
+
+
+@pytest.mark.parametrize("grid", [True, False])
+def test_batch_icp_recovers_perturbed_poses(room, grid):
+    v, f, c, renderer, index, views, target = room
+    if not grid:
+        target = IcpTarget.from_arrays(target.points, target.normals)
+    intr = Intrinsics(300.0, 300.0, 160.0, 120.0, 320, 240)
+    pose = look_at(np.array([-1.2, -0.8, 0.3]), np.array([1.5, 0.7, -0.6]), UP)
+    r = renderer.render(pose, intr)
+    src = icp_source_points(r.depth, intr, rng=np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    src = src[rng.choice(len(src), 300, replace=False)]
+    starts = []
+    for _ in range(6):
+        p = pose.copy()
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        angle = np.radians(rng.uniform(3, 8))
+        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        p[:3, :3] = (np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k) @ p[:3, :3]
+        p[:3, 3] += rng.uniform(-0.12, 0.12, 3)
+        starts.append(p)
+    out = batch_icp(np.asarray(starts), src, target, (0.5, 0.35, 0.25, 0.18, 0.12, 0.08, 0.06, 0.04, 0.03, 0.02))
+    for p in out:
+        assert np.linalg.norm(p[:3, 3] - pose[:3, 3]) < 0.03
+        assert rotation_error_deg(p[:3, :3], pose[:3, :3]) < 1.5
+
+
+def test_photometric_score_tells_the_half_turned_twin(room):
+    v, f, c, renderer, index, views, target = room
+    intr = Intrinsics(300.0, 300.0, 160.0, 120.0, 320, 240)
+    pose = look_at(np.array([-1.5, -0.3, 0.4]), np.array([2.5, 0.5, -0.4]), UP)   # facing the red wall
+    half_turn = np.diag([-1.0, -1.0, 1.0, 1.0])
+    twin = half_turn @ pose
+    r = renderer.render(pose, intr)
+    src, rgb = icp_source_points(r.depth, intr, rng=np.random.default_rng(0), color=r.color)
+    luma = rgb @ np.array([0.299, 0.587, 0.114], np.float32)
+    geometric = batch_score(np.stack([pose, twin]), src, None, target, 0.03, 0.12, 0.0)
+    assert abs(geometric[0] - geometric[1]) < 0.05                  # depth alone cannot tell them apart
+    scored = batch_score(np.stack([pose, twin]), src, luma, target, 0.03, 0.12, 0.5)
+    assert scored[0] + 0.1 < scored[1]
+
+
+def test_localize_by_views_in_the_symmetric_room(room):
+    v, f, c, renderer, index, views, target = room
+    intr = Intrinsics(300.0, 300.0, 160.0, 120.0, 320, 240)
+    rng = np.random.default_rng(3)
+    hits = 0
+    poses = [look_at(np.array([x, y, 0.35]), np.array([tx, ty, -0.5]), UP)
+             for x, y, tx, ty in rng.uniform([-1.8, -1.4, -2.4, -1.9], [1.8, 1.4, 2.4, 1.9], (8, 4))]
+    for pose in poses:
+        r = renderer.render(pose, intr)
+        out = localize_by_views(views, target, r.color, r.depth, intr, np.random.default_rng(0))
+        assert out.world_from_camera is not None and len(out.views) > 0
+        hits += (np.linalg.norm(out.world_from_camera[:3, 3] - pose[:3, 3]) < 0.05
+                 and rotation_error_deg(out.world_from_camera[:3, :3], pose[:3, :3]) < 5)
+    assert hits >= 7
+
+
+def test_localize_by_views_without_depth_gives_no_pose(room):
+    _, _, _, _, _, views, target = room
+    intr = Intrinsics(300.0, 300.0, 160.0, 120.0, 320, 240)
+    out = localize_by_views(views, target, None, np.zeros((240, 320), np.float32), intr, np.random.default_rng(0))
+    assert out.world_from_camera is None
+
+
+def test_sample_scene_frames_localise():
+    """The committed sample: the reference mesh of a generated room, queried with frames of a
+    changed configuration (moved objects, new lighting), through registration's defaults."""
+    from scenes import open_dataset
+    from service.scene.registration import GRID_VOXEL
+
+    ds = open_dataset(str(SAMPLE))
+    mesh = ds.reference_mesh("sample")
+    static = ~np.asarray(mesh.movable, bool)
+    views = PreparedViews.from_index(build_view_index(mesh.vertices, mesh.faces, mesh.colors, mesh.up))
+    target = IcpTarget.from_mesh(mesh.vertices, mesh.faces, static, GRID_VOXEL, mesh.colors)
+    # with the whole mesh too (registration's default): the objects that moved must not drag the pose
+    full = IcpTarget.from_mesh(mesh.vertices, mesh.faces, None, GRID_VOXEL, mesh.colors)
+    good, n = {"static": 0, "whole mesh": 0}, 0
+    for fr in ds.frames(ds.sequences()[0]):
+        n += 1
+        for name, whole in (("static", None), ("whole mesh", full)):
+            out = localize_by_views(views, target, fr.color, fr.depth, fr.intrinsics, np.random.default_rng(0),
+                                    full_target=whole)
+            good[name] += out.world_from_camera is not None and \
+                np.linalg.norm(out.world_from_camera[:3, 3] - fr.world_from_camera[:3, 3]) < 0.05 and \
+                rotation_error_deg(out.world_from_camera[:3, :3], fr.world_from_camera[:3, :3]) < 5
+    assert n >= 10 and min(good.values()) >= n - 2, f"frames within 5 cm, 5 degrees of {n}: {good}"
+
+
+def test_nearest_grid_pack_unpack_is_the_same_table():
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(0, 2, (4000, 3))
+    grid = NearestGrid(pts, voxel=0.04)
+    blob, meta = grid.pack()
+    assert blob.dtype == np.uint8 and blob.nbytes < grid.table.nbytes / 4   # it compresses
+    back = NearestGrid.unpack(blob, meta, pts, voxel=0.04)
+    assert back is not None and back.shape == grid.shape
+    np.testing.assert_array_equal(back.table, grid.table)
+    q = rng.uniform(-0.5, 2.5, (3000, 3))
+    np.testing.assert_array_equal(back.lookup(q), grid.lookup(q))
+
+
+def test_nearest_grid_unpack_refuses_what_is_not_its_own():
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(0, 2, (3000, 3))
+    blob, meta = NearestGrid(pts, voxel=0.04).pack()
+    moved = pts + np.array([0.05, 0.0, 0.0])
+    assert NearestGrid.unpack(blob, meta, moved) is None                      # another point set
+    assert NearestGrid.unpack(blob, meta, pts[:-1]) is None                   # another count
+    assert NearestGrid.unpack(blob, meta, pts, voxel=0.03) is None            # another voxel size
+    assert NearestGrid.unpack(blob[:-10], meta, pts) is None                  # truncated blob
+    assert NearestGrid.unpack(np.zeros(50, np.uint8), meta, pts) is None      # not zlib at all
+    assert NearestGrid.unpack(blob, {**meta, "format": "other"}, pts) is None
+    assert NearestGrid.unpack(blob, None, pts) is None
+    import zlib
+    table = NearestGrid(pts, voxel=0.04).table
+    longer = np.frombuffer(zlib.compress(table.tobytes() + bytes(4096), 1), np.uint8)   # inflates past the table
+    assert NearestGrid.unpack(longer, meta, pts) is None
+    other = rng.uniform(0, 2, (6000, 3))                                      # indices past the end
+    big_blob, big_meta = NearestGrid(other, voxel=0.04).pack()
+    forged = {**big_meta, "points": 3000}
+    assert NearestGrid.unpack(big_blob, forged, pts) is None
+
+
+@pytest.mark.parametrize("factor,height,width", [(4, 6, 8), (1, 24, 32), (2, 3, 5)])
+def test_box_down_is_the_block_mean_of_valid_pixels(factor, height, width):
+    from methods.views.index import box_down
+
+    rng = np.random.default_rng(factor)
+    b, hh, ww = 7, height * factor, width * factor
+    depth = rng.uniform(0.5, 4.0, (b, hh, ww)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.4] = 0.0
+    color = rng.uniform(-3, 3, (b, hh, ww, 3)).astype(np.float32)
+    got_d, got_c = box_down(depth, color, factor, height, width)
+    for i in range(b):
+        for r in range(height):
+            for c in range(width):
+                blk = depth[i, r * factor:(r + 1) * factor, c * factor:(c + 1) * factor]
+                cb = color[i, r * factor:(r + 1) * factor, c * factor:(c + 1) * factor]
+                ok = blk > 0
+                want = blk[ok].mean() if ok.sum() >= 0.5 * factor * factor else 0.0
+                assert got_d[i, r * width + c] == pytest.approx(want, rel=1e-5, abs=1e-6)
+                want_c = cb[ok].mean(axis=0) if ok.any() else np.zeros(3)
+                np.testing.assert_allclose(got_c[i, r * width + c], want_c, rtol=1e-5, atol=1e-5)
+
+
+def test_constraint_tells_a_plane_from_a_corner(room):
+    """The normal-scatter eigenvalue ratio is ~0 for a view of one wall (it can slide along
+    it) and clearly positive for a view of a corner with the floor."""
+    from methods.views.retrieve import constraint
+
+    v, f, c, renderer, index, views, target = room
+    intr = Intrinsics(300.0, 300.0, 160.0, 120.0, 320, 240)
+    wall = look_at(np.array([0.0, 0.0, 0.3]), np.array([2.5, 0.0, 0.3]), UP)          # straight at the red wall
+    corner = look_at(np.array([-0.5, -0.5, 0.5]), np.array([2.5, 2.0, -1.3]), UP)      # two walls and the floor
+    got = {}
+    for name, pose in (("wall", wall), ("corner", corner)):
+        r = renderer.render(pose, intr)
+        src = icp_source_points(r.depth, intr, rng=np.random.default_rng(0))
+        got[name] = constraint(pose, src, target, 0.03)
+    assert got["wall"] < 0.02 < 0.15 < got["corner"]
+    assert constraint(wall, np.zeros((5, 3)), target, 0.03) == 0.0                     # too few points
+
