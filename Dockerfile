@@ -15,6 +15,9 @@ print("\n".join(tomllib.load(open("pyproject.toml", "rb"))["project"]["dependenc
 PY
 RUN pip install -r /tmp/requirements.txt
 
+# the runtime only: tools/ (evaluation, benchmarks) and the training code's dependencies stay out
+COPY core ./core
+COPY methods ./methods
 COPY service ./service
 COPY scenes ./scenes
 COPY models ./models
@@ -26,8 +29,7 @@ RUN pip install --no-deps . \
 USER 10001:10001
 ENV RELOC_HOST=0.0.0.0 \
     RELOC_PORT=8000 \
-    RELOC_MODELS_DIR=/app/models \
-    RELOC_SAMPLE_SCENE_DIR=/app/scenes/sample
+    RELOC_MODELS_DIR=/app/models
 EXPOSE 8000
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
   CMD python -c "import urllib.request,sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=3).status == 200 else 1)"

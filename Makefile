@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 DEBS    := libusb-1.0-0 libgomp1 redis-server
 
-.PHONY: setup run test test-fast openapi openapi-check train-tiny clean
+.PHONY: setup run test test-fast lint openapi openapi-check config results clean
 
 setup: $(STAMP)
 
@@ -17,18 +17,36 @@ $(STAMP): pyproject.toml
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
 	fi
 	@[ -x $(BIN)/python ] || $(PY) -m venv $(VENV)
-	@if $(BIN)/python .ci/deps_ok.py dev train >/dev/null 2>&1; then \
+	@if $(BIN)/python .ci/deps_ok.py dev train tools >/dev/null 2>&1; then \
 	  echo "python dependencies already installed"; \
 	else \
-	  $(BIN)/pip install -q --upgrade pip && $(BIN)/pip install -q -e '.[dev,train]'; \
+	  $(BIN)/pip install -q --upgrade pip && $(BIN)/pip install -q -e '.[dev,train,tools]'; \
 	fi
 	@touch $(STAMP)
 
 run: setup
 	$(BIN)/reloc serve
 
-test: setup
+# the whole suite, after the checks that take seconds
+test: setup lint
 	$(BIN)/python -m pytest tests
+
+# the tests not marked slow: a few minutes
+test-fast: setup lint
+	$(BIN)/python -m pytest tests -m "not slow"
+
+lint: setup
+	$(BIN)/ruff check .
+	$(BIN)/mypy
+	$(BIN)/lint-imports
+
+config: setup
+	$(BIN)/reloc config
+
+# runs every evaluation and benchmark of docs/results.md and rewrites it (an hour or more;
+# resumable: finished steps are kept under data/results/)
+results: setup
+	$(BIN)/reloc results
 
 openapi: setup
 	$(BIN)/reloc openapi --out openapi/openapi.json

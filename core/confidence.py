@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
+import numpy.typing as npt
 
 log = logging.getLogger(__name__)
 
@@ -29,9 +30,10 @@ class ConfidenceModel:
     meta: dict[str, Any] = field(default_factory=dict)
     features: tuple[str, ...] = ()
 
-    def predict(self, features: np.ndarray) -> np.ndarray:
+    def predict(self, features: np.ndarray) -> npt.NDArray[np.float64] | np.float64:
         """(N, F) or (F,) features -> (N,) or scalar probabilities."""
-        z = np.asarray(features, dtype=np.float64) @ np.asarray(self.weights) + self.bias
+        x = np.asarray(features, dtype=np.float64)
+        z: npt.NDArray[np.float64] | np.float64 = x @ np.asarray(self.weights) + self.bias
         return 1.0 / (1.0 + np.exp(-np.clip(z, -50, 50)))
 
     def to_json(self) -> dict[str, Any]:

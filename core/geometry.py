@@ -91,13 +91,14 @@ def transform_points(dst_from_src: np.ndarray, points: np.ndarray) -> np.ndarray
     """Apply a (4, 4) transform to (N, 3) points; keeps the dtype of `points`."""
     rot = dst_from_src[:3, :3].astype(points.dtype, copy=False)
     t = dst_from_src[:3, 3].astype(points.dtype, copy=False)
-    return points @ rot.T + t
+    out: np.ndarray = points @ rot.T + t
+    return out
 
 
 def orthonormalize(rotation: np.ndarray) -> np.ndarray:
     """Nearest rotation matrix (SVD) to a (3, 3) matrix."""
     u, _, vt = np.linalg.svd(rotation)
-    r = u @ vt
+    r: np.ndarray = u @ vt
     if np.linalg.det(r) < 0:
         u[:, -1] *= -1
         r = u @ vt
@@ -196,15 +197,15 @@ def parent_cell(cell: np.ndarray, level: int) -> np.ndarray:
     rows, cols = LEVEL_SHAPES[level]
     prows, pcols = LEVEL_SHAPES[level - 1]
     row, col = np.divmod(cell, cols)
-    return (row * prows // rows) * pcols + (col * pcols // cols)
+    parent: np.ndarray = (row * prows // rows) * pcols + (col * pcols // cols)
+    return parent
 
 
 @functools.lru_cache(maxsize=None)
 def children_table(level: int) -> np.ndarray:
     """(cells at level, k) int64: the flat indices at level+1 of each cell's children,
-    in a fixed order (k = 2 for level 0, else 4). Made once per level and read-only (routing
-    asks for it on every request: rebuilding it cost 1.7 ms a frame in the cProfile of
-    `reloc bench stages --method paper --profile`)."""
+    in a fixed order (k = 2 for level 0, else 4). Made once per level and read-only: routing
+    asks for it at every level of every request."""
     rows, cols = LEVEL_SHAPES[level]
     crows, ccols = LEVEL_SHAPES[level + 1]
     fr, fc = crows // rows, ccols // cols

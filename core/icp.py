@@ -1,10 +1,12 @@
-"""Point-to-plane ICP of a frame's back-projected depth against the static part of the mesh.
+"""Point-to-plane ICP of a frame's back-projected depth against the mesh (its static surfaces,
+or all of it).
 
-The target (static vertices, their normals and a k-d tree over them) is built once per scene
-and reused for every frame: open3d's `registration_icp` rebuilds its k-d tree on every call
-(about 23 ms for a 95k-vertex mesh here, the whole latency budget), so the iterations are
-written out below (Gauss-Newton on point-to-plane residuals with Huber weights) against a
-prebuilt scipy tree; open3d computes the target's vertex normals.
+The target (the vertices, their normals, a nearest-point grid and a k-d tree over them) is
+built once per scene and reused for every frame: open3d's `registration_icp` rebuilds its k-d
+tree on every call, which alone would take most of a frame's time, so the iterations are
+written out below (Gauss-Newton on point-to-plane residuals with Huber weights). Nearest
+vertices come from the grid's table (`NearestGrid`), or from scipy's cKDTree for exact
+queries (`IcpConfig.exact`) and targets without a grid.
 
 A refinement is kept only when it lowers the truncated point-to-plane cost of the same source
 points (an MSAC-style fit: more points near the surface and smaller residuals both lower it),
@@ -17,14 +19,13 @@ from __future__ import annotations
 import threading
 import zlib
 from dataclasses import dataclass
+from typing import Any, overload
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-try:  # Intel's ISA-L inflates the packed nearest-point tables in half zlib's time, same bytes
-    from isal.isal_zlib import decompressobj as _inflater, error as _inflate_error
-except ImportError:  # pragma: no cover - isal is a dependency; zlib reads the same blobs
-    from zlib import decompressobj as _inflater, error as _inflate_error
+# Intel's ISA-L inflates the zlib blobs of the packed nearest-point tables faster than zlib
+from isal.isal_zlib import IsalError, decompressobj
+from scipy.spatial import cKDTree
 
 from core.geometry import Intrinsics, backproject_depth, surface_samples, transform_points
 
@@ -46,12 +47,13 @@ class IcpConfig:
     converge_translation: float = 2e-4
     converge_rotation_deg: float = 0.02
     exact: bool = False               # nearest vertices from the k-d tree even when a grid exists
+    damping: float = 1e-9             # Gauss-Newton damping: refinement starts near the answer
 
 
 # Metres. The ICP target's points are the static vertices plus, on faces larger than this
 # squared, points inside them at about this spacing (`target_arrays`). A decimated mesh keeps
 # its walls as a few long triangles whose vertices are metres apart: without the points inside,
-# ICP found no surface within reach there. The synthetic rooms' and the 7-Scenes mesh's faces
+# ICP finds no surface within reach there. The synthetic rooms' and the 7-Scenes mesh's faces
 # are all smaller (their edges are at most 5.9 and 3.5 cm), so they get none.
 SURFACE_SPACING = 0.05
 
@@ -110,7 +112,9 @@ def photometric_agreement(world_from_camera: np.ndarray, camera_points: np.ndarr
     """Correlation in [-1, 1] between the luminance of the frame's points (M,) and of the mesh
     vertices they land on, over the points within `threshold` of the surface; 0 when the
     target has no colours or fewer than 20 points fit. A pose of a near-symmetric room can fit
-    the depth as well as the true one, but not the posters and textures."""
+    the depth as well as the true one, but not the posters and textures. The answer's own
+    agreement, in the luminance's precision over the points that fit; `luminance_correlation`
+    is the same quantity for many poses at once, masked rather than gathered."""
     if target.luminance is None or len(camera_points) == 0:
         return 0.0
     world = transform_points(world_from_camera, camera_points)
@@ -127,10 +131,10 @@ def photometric_agreement(world_from_camera: np.ndarray, camera_points: np.ndarr
 class NearestGrid:
     """Nearest target vertex by table look-up: a voxel grid over the target (plus a margin)
     whose every cell holds the index of the vertex nearest to it (exact to the voxel size, via
-    a Euclidean distance transform). A k-d tree query costs about 1 microsecond per point
-    here; the look-up costs a few tens of nanoseconds, which is what lets ICP run from many
-    candidate poses per frame. Point-to-plane residuals are computed against the vertex found,
-    so the voxel size mostly moves the match along the surface, where it matters least."""
+    a Euclidean distance transform). The look-up costs a small fraction of a k-d tree query,
+    which is what lets ICP run from many candidate poses per frame. Point-to-plane residuals
+    are computed against the vertex found, so the voxel size mostly moves the match along the
+    surface, where it matters least."""
 
     def __init__(self, points: np.ndarray, voxel: float = 0.03, margin: float = 0.6) -> None:
         from scipy import ndimage
@@ -162,16 +166,17 @@ class NearestGrid:
         shape = tuple(int(x) for x in np.ceil((points.max(axis=0) + margin - origin) / voxel) + 1)
         return origin, shape
 
-    def pack(self) -> tuple[np.ndarray, dict]:
-        """(blob, meta) for the store: the table zlib-compressed (level 1: the 26 MB table of a
-        60k-vertex room packs into 1.5 MB in 80 ms and unpacks in 50 ms, against 0.56 s for the
-        distance transform) and what `unpack` checks it against."""
+    def pack(self) -> tuple[np.ndarray, dict[str, Any]]:
+        """(blob, meta) for the store: the table zlib-compressed and what `unpack` checks it
+        against. Level 1: neighbouring cells mostly share their nearest vertex, so the fastest
+        level already packs the table small, and unpacking it costs far less than the distance
+        transform."""
         blob = np.frombuffer(zlib.compress(self.table.astype("<i4", copy=False).tobytes(), 1), np.uint8)
         return blob, {"voxel": self.voxel, "margin": self.margin, "shape": list(self.shape), "points": self.n_points,
                       "origin": [float(x) for x in self.origin], "format": "zlib-int32-le"}
 
     @classmethod
-    def unpack(cls, blob: np.ndarray, meta: dict | None, points: np.ndarray,
+    def unpack(cls, blob: np.ndarray, meta: dict[str, Any] | None, points: np.ndarray,
                voxel: float | None = None) -> "NearestGrid | None":
         """The grid `pack` wrote for these `points` (N, 3) float64 (and, when given, this voxel
         size), or None when the blob does not belong to them (another point set, another layout,
@@ -188,14 +193,15 @@ class NearestGrid:
             if tuple(int(x) for x in meta["shape"]) != shape or not np.allclose(origin, meta["origin"], rtol=0, atol=1e-9):
                 return None
             expected = 4 * int(np.prod(shape))
-            inflate = _inflater()   # bounded: a damaged blob cannot inflate past the table
+            inflate = decompressobj()   # bounded: a damaged blob cannot inflate past the table
             raw = inflate.decompress(np.ascontiguousarray(blob, np.uint8).tobytes(), expected + 1)
             if len(raw) != expected or inflate.unconsumed_tail or not inflate.eof:
                 return None
             table = np.frombuffer(raw, "<i4").astype(np.int32, copy=False)
             if table.view(np.uint32).max() >= len(points):  # one pass: a negative index reads as >= 2**31
                 return None
-        except (KeyError, TypeError, ValueError, zlib.error, _inflate_error):
+        # isal's stub declares IsalError an Exception instance, not the class it is
+        except (KeyError, TypeError, ValueError, IsalError):  # type: ignore[misc]
             return None
         grid = cls.__new__(cls)
         grid._set(voxel, margin, origin, shape, table, len(points))
@@ -228,7 +234,7 @@ class NearestGrid:
         rel = (world - self.origin) * (1.0 / self.voxel)
         keys = rel.astype(np.int64)                      # truncation: exact floor where rel >= 0
         ok = (rel >= 0) & (keys < self._shape)
-        inside = ok[:, 0] & ok[:, 1] & ok[:, 2]          # 10x faster than ok.all(axis=1) on (M, 3)
+        inside = ok[:, 0] & ok[:, 1] & ok[:, 2]          # cheaper than ok.all(axis=1) on (M, 3)
         flat = keys @ self._strides
         return np.where(inside, self.table[np.where(inside, flat, 0)], -1)
 
@@ -238,11 +244,11 @@ class NearestGrid:
         taking the border cell nearest to it. Such a point is at least `margin` from every
         vertex, so for any search radius below the margin it matches nothing, as with `lookup`.
         One coordinate at a time: numpy runs an (M, 3) op (3,) broadcast with an inner loop of
-        3, which made `lookup` 3x slower than its table reads."""
+        3, which costs more than the table reads."""
         flat = None
         for axis, coord in enumerate((x, y, z)):
             key = ((coord - self.origin[axis]) * (1.0 / self.voxel)).astype(np.int64)   # exact floor where >= 0
-            np.maximum(key, 0, out=key)    # the ufuncs: np.clip's wrapper cost more than the clipping
+            np.maximum(key, 0, out=key)    # the ufuncs: np.clip's wrapper costs more than the clipping
             np.minimum(key, self.shape[axis] - 1, out=key)
             if flat is None:
                 flat = key * self._strides[0]
@@ -254,10 +260,10 @@ class NearestGrid:
 
 
 class IcpTarget:
-    """Static mesh vertices with unit normals, a k-d tree and optionally a NearestGrid, built
-    once per scene. The k-d tree is built on first use: with a grid only exact queries read
-    it, and a target that never gets one (the whole mesh's, in the default method) saves its
-    30-40 ms on every scene-cache miss."""
+    """Mesh vertices (and surface samples) with unit normals, a k-d tree and optionally a
+    NearestGrid, built once per scene. The k-d tree is built on first use: with a grid only
+    exact queries read it, so a worker loading a scene does not build it for a target that
+    never gets one (the whole mesh's, in the views method)."""
 
     def __init__(self, points: np.ndarray, normals: np.ndarray, grid_voxel: float | None = None,
                  colors: np.ndarray | None = None, grid: NearestGrid | None = None) -> None:
@@ -298,9 +304,11 @@ class IcpTarget:
         distance, inf (index undefined, within range) where there is none. The grid answers
         unless `exact` (then the k-d tree)."""
         if self.grid is not None and not exact:
-            idx, _, _, found, dsq = self._grid_match(world, radius, normals=False)
+            idx, _, found, dsq = self._grid_match(self.grid, world, radius)
             return idx, np.where(found, np.sqrt(dsq), np.inf)
-        dist, idx = self.tree.query(world, k=1, distance_upper_bound=radius)
+        tree = self.tree
+        assert tree is not None, "an empty target has no nearest vertex"
+        dist, idx = tree.query(world, k=1, distance_upper_bound=radius)
         return np.where(np.isfinite(dist), idx, 0), dist
 
     def match(self, world: np.ndarray, radius: float, exact: bool = False,
@@ -311,8 +319,8 @@ class IcpTarget:
         (K, 3, M) with axis=-2 (the batched ICP's layout); the point and normal come back in
         the same layout, index and found without that axis."""
         if self.grid is not None and not exact:
-            idx, diff, nrm, found, _ = self._grid_match(world, radius, axis=axis)
-            return idx, diff, nrm, found
+            idx, diff, found, _ = self._grid_match(self.grid, world, radius, axis)
+            return idx, diff, _coordinates_at(np.take(self.normals, idx, axis=0), axis), found
         rows = np.moveaxis(world, axis, -1)
         flat = rows.reshape(-1, 3)
         idx, dist = self.nearest(flat, radius, exact)
@@ -323,16 +331,16 @@ class IcpTarget:
         return (idx.reshape(rows.shape[:-1]), back(flat - np.take(self.points, idx, axis=0)),
                 back(np.take(self.normals, idx, axis=0)), np.isfinite(dist).reshape(rows.shape[:-1]))
 
-    def _grid_match(self, world: np.ndarray, radius: float, normals: bool = True, axis: int = -1):
+    def _grid_match(self, grid: NearestGrid, world: np.ndarray, radius: float,
+                    axis: int = -1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The grid's answer for points with coordinates along `axis` (see `match`): index
-        (within range), world minus the target point, its normal (None unless `normals`),
-        found within radius, squared distance. np.take, not fancy indexing: 4x faster for a
-        (9600,) gather from (N, 3)."""
+        (within range), world minus the target point, found within radius, squared distance.
+        np.take, not fancy indexing: faster for these gathers of rows from (N, 3)."""
         x, y, z = _coordinates_first(world, axis)
-        if radius < self.grid.margin:
-            idx, outside = self.grid.cells(x, y, z), None
+        if radius < grid.margin:
+            idx, outside = grid.cells(x, y, z), None
         else:   # a point outside the grid could be within radius of a vertex: look it up as such
-            idx = self.grid.lookup(np.stack([x.reshape(-1), y.reshape(-1), z.reshape(-1)], axis=1)).reshape(x.shape)
+            idx = grid.lookup(np.stack([x.reshape(-1), y.reshape(-1), z.reshape(-1)], axis=1)).reshape(x.shape)
             outside = idx < 0
             idx = np.maximum(idx, 0)
         diff = world - _coordinates_at(np.take(self.points, idx, axis=0), axis)
@@ -340,8 +348,7 @@ class IcpTarget:
         found = dsq <= radius * radius
         if outside is not None:
             found &= ~outside
-        nrm = _coordinates_at(np.take(self.normals, idx, axis=0), axis) if normals else None
-        return idx, diff, nrm, found, dsq
+        return idx, diff, found, dsq
 
     @classmethod
     def from_mesh(cls, vertices: np.ndarray, faces: np.ndarray, static: np.ndarray | None = None,
@@ -363,8 +370,8 @@ class IcpTarget:
 
 
 def _coordinates_first(a: np.ndarray, axis: int) -> np.ndarray:
-    """View of `a` with its coordinate axis first. np.moveaxis costs ~14 us a call, more than
-    the arithmetic of a 1,200-point ICP step, so the two layouts in use are transposed directly."""
+    """View of `a` with its coordinate axis first. A call of np.moveaxis costs more than the
+    arithmetic of a small ICP step, so the two layouts in use are transposed directly."""
     if axis == -1 and a.ndim == 2:
         return a.T
     if axis == -2 and a.ndim == 3:
@@ -385,7 +392,7 @@ def coordinate_dot(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
     """a . b over the coordinate axis of two arrays of one layout (see `IcpTarget.match`), one
     coordinate at a time (an einsum or a sum over an axis of 3 runs an inner loop of 3)."""
     (ax, ay, az), (bx, by, bz) = _coordinates_first(a, axis), _coordinates_first(b, axis)
-    out = ax * bx
+    out: np.ndarray = ax * bx
     out += ay * by
     out += az * bz
     return out
@@ -393,7 +400,7 @@ def coordinate_dot(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
 
 def coordinate_cross(out: np.ndarray, a: np.ndarray, b: np.ndarray, axis: int = -1) -> None:
     """out = a x b over the coordinate axis, written in place (`out` may be a view into a
-    Jacobian), one coordinate at a time: np.cross's axis handling took 3x its arithmetic."""
+    Jacobian), one coordinate at a time: np.cross's axis handling costs more than its arithmetic."""
     (ox, oy, oz), (ax, ay, az), (bx, by, bz) = (_coordinates_first(v, axis) for v in (out, a, b))
     np.multiply(ay, bz, out=ox)
     ox -= az * by
@@ -403,8 +410,19 @@ def coordinate_cross(out: np.ndarray, a: np.ndarray, b: np.ndarray, axis: int = 
     oz -= ay * bx
 
 
+@overload
 def icp_source_points(depth: np.ndarray, intr: Intrinsics, config: IcpConfig | None = None,
-                      rng: np.random.Generator | None = None, color: np.ndarray | None = None):
+                      rng: np.random.Generator | None = None, color: None = None) -> np.ndarray: ...
+
+
+@overload
+def icp_source_points(depth: np.ndarray, intr: Intrinsics, config: IcpConfig | None, rng: np.random.Generator | None,
+                      color: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+def icp_source_points(depth: np.ndarray, intr: Intrinsics, config: IcpConfig | None = None,
+                      rng: np.random.Generator | None = None,
+                      color: np.ndarray | None = None) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Down-sampled camera-frame points of a (H, W) metric depth map (0 = invalid).
 
     Returns (M, 3) float64, M <= config.max_points, voxel-filtered at config.voxel; with
@@ -418,10 +436,10 @@ def icp_source_points(depth: np.ndarray, intr: Intrinsics, config: IcpConfig | N
     sub_intr = Intrinsics(intr.fx / step, intr.fy / step, intr.cx / step, intr.cy / step, sub.shape[1], sub.shape[0])
     pts, valid = backproject_depth(sub, sub_intr)
     keep = voxel_downsample(pts.astype(np.float64), cfg.voxel, cfg.max_points, rng)
+    points: np.ndarray = pts[keep].astype(np.float64)
     if color is None:
-        return pts[keep].astype(np.float64)
-    rgb = np.asarray(color)[::step, ::step][valid][keep].astype(np.float32)
-    return pts[keep].astype(np.float64), rgb
+        return points
+    return points, np.asarray(color)[::step, ::step][valid][keep].astype(np.float32)
 
 
 def voxel_downsample(points: np.ndarray, voxel: float, max_points: int, rng: np.random.Generator) -> np.ndarray:
@@ -440,6 +458,96 @@ def voxel_downsample(points: np.ndarray, voxel: float, max_points: int, rng: np.
     return keep
 
 
+def as_columns(points: np.ndarray) -> np.ndarray:
+    """(M, 3) -> (3, M) float64, contiguous: the layout of the batched ICP and scores, where
+    every elementwise step runs over M points at a time rather than over 3 coordinates."""
+    return np.ascontiguousarray(np.asarray(points, dtype=np.float64).T)
+
+
+def transform_columns(poses: np.ndarray, columns: np.ndarray) -> np.ndarray:
+    """(K, 4, 4) poses applied to one cloud given as columns (3, M) -> (K, 3, M)."""
+    moved: np.ndarray = poses[:, :3, :3] @ columns + poses[:, :3, 3:]
+    return moved
+
+
+def huber_weights(abs_residuals: np.ndarray, gate: float, huber: float) -> np.ndarray:
+    """Robust weights of point-to-plane residuals under a residual gate (metres): 1 near the
+    surface, falling as 1/|r| beyond max(huber, 0.2 gate), so that points on moved objects
+    pull linearly rather than quadratically."""
+    scale = max(huber, 0.2 * gate)
+    out: np.ndarray = np.minimum(1.0, scale / np.maximum(abs_residuals, 1e-12))
+    return out
+
+
+def gauss_newton_steps(world: np.ndarray, normals: np.ndarray, residuals: np.ndarray, weights: np.ndarray,
+                       damping: float) -> np.ndarray:
+    """One weighted point-to-plane Gauss-Newton step for each of K poses: world, normals
+    (K, 3, M) matched points and their surface normals as columns; residuals, weights (K, M)
+    (weight 0 leaves a point out). Returns (K, 6): the rotation vector and translation that
+    `apply_steps` composes onto the poses. damping is added to the normal equations' diagonal:
+    a pose seen against one plane has directions the points do not constrain."""
+    kk, m = residuals.shape
+    jac = np.empty((kk, 6, m))                 # d r / d (omega, delta) per point
+    coordinate_cross(jac[:, :3], world, normals, axis=-2)
+    jac[:, 3:] = normals
+    jw = jac * weights[:, None, :]
+    hess = np.matmul(jw, jac.transpose(0, 2, 1)) + damping * np.eye(6)[None]
+    grad = np.matmul(jw, residuals[..., None])
+    steps: np.ndarray = -np.linalg.solve(hess, grad)[..., 0]
+    return steps
+
+
+def apply_steps(poses: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """(K, 4, 4) poses updated by (K, 6) Gauss-Newton steps (rotation vector, translation)."""
+    update = np.tile(np.eye(4), (len(steps), 1, 1))
+    update[:, :3, :3] = rotations_from_vectors(steps[:, :3])
+    update[:, :3, 3] = steps[:, 3:]
+    out: np.ndarray = update @ poses
+    return out
+
+
+def truncated_cost(residuals: np.ndarray, threshold: float) -> np.ndarray:
+    """mean(min(r^2, threshold^2)) / threshold^2 over the last axis, in [0, 1]: how badly a
+    pose fits, with every point that misses the surface (r = inf) costing the same."""
+    cost: np.ndarray = np.minimum(residuals * residuals, threshold ** 2).mean(axis=-1) / threshold ** 2
+    return cost
+
+
+def luminance_correlation(point_luma: np.ndarray, mesh_luma: np.ndarray, ok: np.ndarray,
+                          min_points: int = 20) -> np.ndarray:
+    """(K,) correlation in [-1, 1] of the frame's point luminance (M,) or (K, M) with the mesh's
+    at the points they land on (K, M), over the points `ok` (K, M) bool; 0 where fewer than
+    min_points are ok or either side is flat. A pose of a near-symmetric room can fit the depth
+    as well as the true one, but not the posters and textures."""
+    kk, m = ok.shape
+    w = ok.astype(np.float64)
+    n = np.maximum(w.sum(axis=1), 1.0)
+    a = np.broadcast_to(np.asarray(point_luma, np.float64), (kk, m))
+    b = np.asarray(mesh_luma, np.float64)
+    ma, mb = (a * w).sum(axis=1) / n, (b * w).sum(axis=1) / n
+    da, db = (a - ma[:, None]) * w, (b - mb[:, None]) * w
+    denom = np.sqrt((da * da).sum(axis=1) * (db * db).sum(axis=1))
+    r: np.ndarray = np.where((denom > 1e-9) & (w.sum(axis=1) >= min_points),
+                             (da * db).sum(axis=1) / np.maximum(denom, 1e-12), 0.0)
+    return r
+
+
+def batch_score(poses: np.ndarray, source: np.ndarray, luma: np.ndarray | None, target: IcpTarget, threshold: float,
+                radius: float, photometric: float) -> np.ndarray:
+    """(K,) score of K poses (K, 4, 4) for one source cloud (M, 3), lower is better, with one
+    nearest-point query for all: the truncated point-to-plane cost plus photometric * (1 - r)
+    / 2, r the luminance correlation of the points (M,) that fit."""
+    safe, diff, nrm, found = target.match(transform_columns(np.asarray(poses, np.float64), as_columns(source)),
+                                          radius, axis=-2)
+    res = np.where(found, coordinate_dot(diff, nrm, axis=-2), np.inf)
+    score = truncated_cost(res, threshold)
+    if luma is None or target.luminance is None or photometric <= 0:
+        return score
+    r = luminance_correlation(luma, target.luminance[safe], np.abs(res) < threshold)
+    out: np.ndarray = score + photometric * (1.0 - r) / 2.0
+    return out
+
+
 def rotations_from_vectors(omega: np.ndarray) -> np.ndarray:
     """(K, 3) rotation vectors -> (K, 3, 3) rotation matrices (Rodrigues); the Gauss-Newton
     update of `refine_icp` (K = 1) and of the batched ICP in methods.views.retrieve."""
@@ -449,7 +557,8 @@ def rotations_from_vectors(omega: np.ndarray) -> np.ndarray:
     kx[:, 0, 1], kx[:, 0, 2], kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
     kx[:, 1, 0], kx[:, 2, 0], kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
     s, c = np.sin(angle)[:, None, None], (1.0 - np.cos(angle))[:, None, None]
-    return np.eye(3)[None] + s * kx + c * (kx @ kx)
+    rot: np.ndarray = np.eye(3)[None] + s * kx + c * (kx @ kx)
+    return rot
 
 
 def _match(target: IcpTarget, world: np.ndarray, radius: float,
@@ -478,7 +587,7 @@ def fit_cost(world_from_camera: np.ndarray, camera_points: np.ndarray, target: I
 
 def _fit_of_residuals(res: np.ndarray, threshold: float) -> tuple[float, float, float]:
     good = np.abs(res) < threshold
-    cost = float(np.mean(np.minimum(res ** 2, threshold ** 2)) / threshold ** 2)
+    cost = float(truncated_cost(res, threshold))
     rmse = float(np.sqrt(np.mean(res[good] ** 2))) if good.any() else float("nan")
     return cost, float(good.mean()), rmse
 
@@ -528,19 +637,10 @@ def refine_icp(world_from_camera: np.ndarray, camera_points: np.ndarray, target:
         if ok.sum() < cfg.min_points:
             break
         q, n, r = world[ok], nrm[ok], res[ok]
-        # Huber weights: quadratic near the surface, linear for points on moved objects.
-        huber = max(cfg.huber, 0.2 * max_d)
-        w = np.where(np.abs(r) <= huber, 1.0, huber / np.maximum(np.abs(r), 1e-12))
-        jac = np.empty((len(q), 6))                         # (K, 6): d r / d (omega, delta)
-        coordinate_cross(jac[:, :3], q, n)
-        jac[:, 3:] = n
-        jw = jac * w[:, None]
-        hess = jw.T @ jac + 1e-9 * np.eye(6)
-        step = -np.linalg.solve(hess, jw.T @ r)
-        update = np.eye(4)
-        update[:3, :3] = rotations_from_vectors(step[None, :3])[0]
-        update[:3, 3] = step[3:]
-        pose = update @ pose
+        w = huber_weights(np.abs(r), max_d, cfg.huber)
+        step = gauss_newton_steps(as_columns(q)[None], as_columns(n)[None], r[None], w[None], cfg.damping)
+        pose = apply_steps(pose[None], step)[0]
+        step = step[0]
         if (np.linalg.norm(step[3:]) < cfg.converge_translation
                 and np.degrees(np.linalg.norm(step[:3])) < cfg.converge_rotation_deg
                 and max_d <= min(cfg.max_distances)):
@@ -563,7 +663,7 @@ NO_GRID = np.zeros(0, np.uint8)  # no packed table stored
 
 
 def packed_grid(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray,
-                static: np.ndarray | None) -> tuple[np.ndarray, dict | None]:
+                static: np.ndarray | None) -> tuple[np.ndarray, dict[str, Any] | None]:
     """The packed nearest-point table of the ICP target over `static` (None = every vertex):
     its distance transform is most of what preparing a scene costs, so registration stores it."""
     points, _, _ = target_arrays(vertices, faces, normals, None, static)
@@ -572,7 +672,7 @@ def packed_grid(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray,
 
 
 def target_with_grid(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, colors: np.ndarray,
-                     static: np.ndarray | None, blob: np.ndarray, meta: dict | None) -> IcpTarget:
+                     static: np.ndarray | None, blob: np.ndarray, meta: dict[str, Any] | None) -> IcpTarget:
     """The ICP target over `static` (None = every vertex), with the stored table `blob` when it
     is the one this code would build (`NearestGrid.unpack` checks), else a new one."""
     points, point_normals, point_colors = target_arrays(vertices, faces, normals, colors, static)

@@ -45,4 +45,5 @@ def kabsch_batched(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None 
 def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """dst_from_src (4, 4) float64 for one set of paired points src, dst: (K, 3)."""
     w = None if weights is None else np.asarray(weights)[None]
-    return kabsch_batched(np.asarray(src)[None], np.asarray(dst)[None], w)[0]
+    out: np.ndarray = kabsch_batched(np.asarray(src)[None], np.asarray(dst)[None], w)[0]
+    return out

@@ -10,13 +10,11 @@
    Drawing stops early once an all-inlier triplet has been drawn with probability
    `confidence` (adaptive RANSAC bound); `confidence=1.0` always draws the full budget.
 4. Score every hypothesis on static correspondences only. The paper scores by inverse mean
-   squared error; `score='msac'` (the default) truncates each squared residual at the inlier
-   threshold so outliers cannot dominate. Measured with `reloc eval data/synth-small --split
-   test --methods oracle --oracle-noise 0.02 --no-icp --stride 2` (60 frames), Pose(5cm,5deg)
-   at 50 / 80 / 90 / 95 % outliers: paper (inverse MSE, 1024 draws, no refit) 0.02 / 0.10 /
-   0.13 / 0.00; the same plus the refit of step 5: 0.67 / 0.85 / 0.48 / 0.13; inlier count
-   1.00 / 1.00 / 0.98 / 0.60; MSAC 1.00 / 1.00 / 0.98 / 0.58 with 8192 draws, and
-   - / - / 1.00 / 0.67 with the 16384 of today's default.
+   squared error, which the outliers' large residuals dominate, so that under many outliers
+   it rarely picks a right hypothesis; `score='msac'` (the default) truncates each squared
+   residual at the inlier threshold so outliers cannot dominate, and `'inliers'` counts the
+   inliers. At the highest outlier ratios few triplets pass the checks of step 2, which is
+   why `max_draws` lets drawing go far past the paper's 1024.
    Hypotheses are first scored on a random subset of points, the best few on all of them.
 5. Refit the best hypothesis on its inliers (Kabsch on all inliers) until the inlier set stops
    growing.
@@ -32,7 +30,7 @@ import numpy as np
 from core.kabsch import kabsch, kabsch_batched
 
 SCORES = ("msac", "inliers", "inverse_mse")
-_MAX_BLOCK_CHUNKS = 16  # chunks drawn and checked in one go at most (more measured no faster)
+_MAX_BLOCK_CHUNKS = 16  # chunks drawn and checked in one go at most (more are no faster)
 
 
 @dataclass
@@ -98,7 +96,8 @@ class TripletSampler:
     def __init__(self, n: int, p: np.ndarray | None) -> None:
         """p: (n,) positive sampling weights (any scale), or None for uniform sampling."""
         self.n = n
-        self.cdf = self.guide = None
+        self.cdf: np.ndarray | None = None
+        self.guide: np.ndarray | None = None
         if p is None:
             return
         self.cdf = np.cumsum(p)
@@ -115,9 +114,10 @@ class TripletSampler:
         if self.cdf is None:
             return rng.integers(0, self.n, size=(count, 3))
         # Inverse-CDF sampling: much cheaper than rng.choice with p.
-        return np.minimum(self._search(rng.random((count, 3))), self.n - 1)
+        tri: np.ndarray = np.minimum(self._search(self.cdf, rng.random((count, 3))), self.n - 1)
+        return tri
 
-    def _search(self, u: np.ndarray) -> np.ndarray:
+    def _search(self, cdf: np.ndarray, u: np.ndarray) -> np.ndarray:
         """np.searchsorted(cdf, u, side='right') for u in [0, 1), through the guide table.
 
         b = floor(u * buckets) is exact, so the answer lies in [guide[b], guide[b + 1]]: one
@@ -125,15 +125,15 @@ class TripletSampler:
         buckets per point), and a binary search only where it holds more.
         """
         if self.guide is None:
-            return np.searchsorted(self.cdf, u, side="right")
+            return np.searchsorted(cdf, u, side="right")
         flat = u.ravel()
         bucket = (flat * self.buckets).astype(np.intp)
         idx, hi = self.guide[bucket], self.guide[bucket + 1]
         width = hi - idx
         one = np.flatnonzero(width == 1)
-        idx[one] += self.cdf[idx[one]] <= flat[one]
+        idx[one] += cdf[idx[one]] <= flat[one]
         many = np.flatnonzero(width > 1)
-        idx[many] = np.searchsorted(self.cdf, flat[many], side="right")
+        idx[many] = np.searchsorted(cdf, flat[many], side="right")
         return idx.reshape(u.shape)
 
 
@@ -160,7 +160,7 @@ def _valid_edges(e_cam: np.ndarray, e_world: np.ndarray, cfg: RansacConfig) -> n
     # Per pair, then over the three pairs (cheaper than reducing along an axis of length 3).
     pair_ok = (d_cam >= cfg.min_sample_distance) & (d_world >= cfg.min_sample_distance)
     pair_ok &= np.abs(d_cam - d_world) <= cfg.rigid_tolerance + cfg.rigid_relative * d_world
-    ok = pair_ok[:, 0] & pair_ok[:, 1] & pair_ok[:, 2]
+    ok: np.ndarray = pair_ok[:, 0] & pair_ok[:, 1] & pair_ok[:, 2]
     # Height of the triangle over its longest side: small means the points are nearly on a
     # line, and Kabsch cannot fix the rotation about that line. Only for the triplets that
     # passed so far (few under outliers).
@@ -221,7 +221,8 @@ class PointPairs:
         t = world_from_camera[:, :3, 3]
         if len(t) <= 4:  # direct is cheaper for a handful of poses
             diff = np.matmul(self.cam[None], np.transpose(rot, (0, 2, 1))) + t[:, None, :] - self.world[None]
-            return np.einsum("hmd,hmd->hm", diff, diff)
+            direct: np.ndarray = np.einsum("hmd,hmd->hm", diff, diff)
+            return direct
         b = np.empty((16, len(t)))
         b[:9] = -2.0 * rot.reshape(-1, 9).T
         b[9:12] = -2.0 * t.T
@@ -232,23 +233,21 @@ class PointPairs:
         return np.maximum(r2, 0.0).T
 
 
-def squared_residuals(world_from_camera: np.ndarray, cam: np.ndarray, world: np.ndarray) -> np.ndarray:
-    """world_from_camera: (H, 4, 4); cam, world: (M, 3). Returns (H, M) squared distances."""
-    return PointPairs(cam, world).squared_residuals(world_from_camera)
-
-
 def score_hypotheses(r2: np.ndarray, cfg: RansacConfig) -> np.ndarray:
     """(H, M) squared residuals -> (H,) scores, higher is better."""
     tau2 = cfg.inlier_threshold ** 2
+    scores: np.ndarray
     if cfg.score == "inverse_mse":
-        return 1.0 / np.maximum(r2.mean(axis=1), 1e-18)
-    if cfg.score == "inliers":
+        scores = 1.0 / np.maximum(r2.mean(axis=1), 1e-18)
+    elif cfg.score == "inliers":
         # Ties broken by the truncated error so that a tighter fit wins among equal counts.
-        return (r2 < tau2).sum(axis=1) - 1e-3 * np.minimum(r2, tau2).mean(axis=1) / tau2
-    if cfg.score == "msac":
+        scores = (r2 < tau2).sum(axis=1) - 1e-3 * np.minimum(r2, tau2).mean(axis=1) / tau2
+    elif cfg.score == "msac":
         # In units of inliers: an exact inlier counts 1, anything past the threshold 0.
-        return (1.0 - np.minimum(r2, tau2) / tau2).sum(axis=1)
-    raise ValueError(f"unknown RANSAC score {cfg.score!r}; expected one of {SCORES}")
+        scores = (1.0 - np.minimum(r2, tau2) / tau2).sum(axis=1)
+    else:
+        raise ValueError(f"unknown RANSAC score {cfg.score!r}; expected one of {SCORES}")
+    return scores
 
 
 def refine_on_inliers(world_from_camera: np.ndarray, pairs: PointPairs,

@@ -71,7 +71,9 @@ class MeshRenderer:
         # per-face corner colours: one contiguous gather per pixel instead of three
         self._face_colors = None if self.colors is None else np.take(self.colors, self.faces, axis=0)
         self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(faces.astype(np.uint32)))
+        # open3d's stubs require dtype and device; given a numpy array alone it keeps its dtype, on the CPU
+        self._scene.add_triangles(o3d.core.Tensor(vertices),  # type: ignore[call-overload]
+                                  o3d.core.Tensor(faces.astype(np.uint32)))  # type: ignore[call-overload]
         self._rays_cache: tuple[Intrinsics, np.ndarray] | None = None
 
     def cast(self, world_from_camera: np.ndarray, intr: Intrinsics) -> dict[str, np.ndarray]:
@@ -85,8 +87,8 @@ class MeshRenderer:
         origin = np.asarray(world_from_camera[:3, 3], dtype=np.float32)
         rays = np.empty((len(rays_camera), 6), dtype=np.float32)
         rays[:, :3] = origin
-        # matmul into the ray buffer (callers run with one BLAS thread: CLIs set
-        # OPENBLAS_NUM_THREADS=1, the service limits its threads): 2.7 ms where einsum took 7
+        # matmul written into the ray buffer, faster than einsum here even on the one BLAS thread
+        # callers run with (CLIs set OPENBLAS_NUM_THREADS=1, the service limits its threads)
         np.matmul(rays_camera, rot.T, out=rays[:, 3:])
         ans = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
         t_hit = ans["t_hit"].numpy()
@@ -123,13 +125,15 @@ class MeshRenderer:
         """(N,) float32 hit parameter t along origins (N, 3) + t * directions (N, 3), world
         frame, in units of each direction's length; inf where the ray hits nothing."""
         rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
-        return self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays))["t_hit"].numpy()
+        t_hit: np.ndarray = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays))["t_hit"].numpy()
+        return t_hit
 
     def ray_hits(self, origins: np.ndarray, dirs: np.ndarray, max_range: float = 15.0) -> np.ndarray:
         """(O, D) bool: does the ray from each of origins (O, 3) along each unit direction of
         dirs (D, 3) hit the mesh within max_range metres."""
         t = self.first_hit(np.repeat(origins, len(dirs), axis=0), np.tile(dirs, (len(origins), 1)))
-        return (np.isfinite(t) & (t < max_range)).reshape(len(origins), len(dirs))
+        hits: np.ndarray = (np.isfinite(t) & (t < max_range)).reshape(len(origins), len(dirs))
+        return hits
 
     def render(self, world_from_camera: np.ndarray, intr: Intrinsics, with_vertex: bool = True) -> Render:
         """Render the mesh seen by a camera at `world_from_camera` (4, 4), OpenCV axes.

@@ -131,10 +131,6 @@ class LoadedScene:
                 self._shared[key] = build()
             return self._shared[key]  # type: ignore[no-any-return]
 
-    def put_shared(self, key: str, value: Any) -> None:
-        with self._lock:
-            self._shared.setdefault(key, value)
-
     def state(self, method: str) -> Any:
         return self.states[method]
 
@@ -144,8 +140,7 @@ class Method(abc.ABC, Generic[C, S]):
     `prepare`, `load` and `answer`.
 
     requires: other methods whose artifacts and state this one reads (a composition);
-    needs_models: whether it reads the installed ONNX models (`Resources.models`);
-    learns: whether its artifacts need a learning job after registration.
+    needs_models: whether it reads the installed ONNX models (`Resources.models`).
     """
 
     name: ClassVar[str]
@@ -153,7 +148,6 @@ class Method(abc.ABC, Generic[C, S]):
     presets: ClassVar[dict[str, dict[str, Any]]] = {"default": {}}
     requires: ClassVar[tuple[str, ...]] = ()
     needs_models: ClassVar[bool] = False
-    learns: ClassVar[bool] = False
     format: ClassVar[int] = 1
 
     def __init__(self, config: C, resources: "Resources | None" = None) -> None:
@@ -221,7 +215,8 @@ def merge(conf: T, overrides: dict[str, Any]) -> T:
 
 def describe(conf: Any) -> dict[str, Any]:
     """A JSON-able dict of a config (evaluation signatures record it)."""
-    return _jsonable(dataclasses.asdict(conf))
+    out: dict[str, Any] = _jsonable(dataclasses.asdict(conf))
+    return out
 
 
 def _jsonable(value: Any) -> Any:

@@ -1,9 +1,11 @@
-"""'hybrid': the paper method's RANSAC pose joins the retrieved views as one more candidate of
-the views method's verification. A composition: it stores nothing of its own."""
+"""'hybrid': views' verification with the paper method's RANSAC pose as one more candidate.
+
+A composition: it reads the artifacts and state of 'views' and 'paper' and stores nothing of
+its own; the answer's confidence and status are the views method's.
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
 
 from core.timing import StageClock
 from methods.base import Artifacts, Frame, LoadedScene, Method, Outcome, Registration, Resources
@@ -38,7 +40,7 @@ class Hybrid(Method[HybridConfig, None]):
     def prepare(self, registration: Registration, clock: StageClock) -> Artifacts:
         return Artifacts(format=self.format)
 
-    def load(self, scene: LoadedScene) -> Any:
+    def load(self, scene: LoadedScene) -> None:
         return None
 
     def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:

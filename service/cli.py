@@ -1,4 +1,4 @@
-"""`reloc serve | openapi | synth | eval | train | export | bench | render-bench ...`
+"""`reloc serve | openapi | config | synth | eval | results | train | export | bench | render-bench`
 
 Each subcommand lives in its own module exposing `add_arguments(parser)` and `run(args)`;
 this file only wires them, importing a module when its command runs so that `reloc serve`
@@ -13,8 +13,10 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("service.serve", "run the HTTP service"),
     "openapi": ("service.openapi_cmd", "write the OpenAPI file generated from the app"),
+    "config": ("service.config_cmd", "write the README's configuration reference generated from the settings"),
     "synth": ("scenes.synth.cli", "generate a synthetic RGB-D dataset of changing rooms"),
     "render-bench": ("scenes.synth.bench", "time the RGB-D renderer"),
+    "results": ("tools.results", "run the evaluations and benchmarks and write docs/results.md"),
     "eval": ("tools.eval.run", "evaluate localisation on a dataset split (RIO10 metrics)"),
     "train": ("models.train.cli", "train the GATs-Loc networks (PyTorch)"),
     "export": ("models.train.export", "export trained networks to ONNX"),

@@ -149,7 +149,7 @@ def decode_frame(rgb: bytes, depth: bytes, fx: float, fy: float, cx: float, cy: 
     """Both images and the intrinsics of `rgb` -> a DecodedFrame with depth on rgb's pixel grid.
 
     executor: when given, rgb is decoded on it while this thread decodes depth (Pillow lets go
-    of the GIL while it decodes; a 640x480 frame: 2.6 ms JPEG beside 4.4 ms PNG). The errors are
+    of the GIL while it decodes, so the two decodes overlap). The errors are
     the same either way and come in the same order: rgb's, the intrinsics', depth's.
     """
     pending = executor.submit(decode_color, rgb, max_pixels) if executor is not None else None

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from core.icp import IcpConfig, IcpTarget, icp_source_points, packed_grid, refine_icp, target_with_grid
+from core.icp import NO_GRID, IcpConfig, IcpTarget, icp_source_points, refine_icp, target_with_grid
 from core.ransac import PoseEstimate, RansacConfig, solve_pose
 from core.timing import StageClock
 from methods.base import (DEFAULT_THRESHOLD, Artifacts, Frame, LoadedScene, Method, MethodUnavailable, Outcome,
@@ -68,20 +68,18 @@ class Paper(Method[PaperConfig, PaperState]):
         features = vertex_features(mesh.vertices, mesh.normals, mesh.colors, mesh.semantic_colors, center, scale)
         embeddings = np.ascontiguousarray(bundle.embed_mesh(features, neighbours), dtype=np.float16)
         clock.lap("mesh_encoder")
-        grid, grid_meta = packed_grid(mesh.vertices, mesh.faces, mesh.normals, mesh.static)
-        clock.lap("icp_grid")
         meta = {"model": bundle.name, "model_version": str(bundle.meta.get("version", "")),
-                "neighbours": int(bundle.neighbours), "center": [float(x) for x in center], "scale": float(scale),
-                "icp_grid": grid_meta}
-        return Artifacts({"embeddings": embeddings, "icp_grid": grid}, meta, self.format)
+                "neighbours": int(bundle.neighbours), "center": [float(x) for x in center], "scale": float(scale)}
+        return Artifacts({"embeddings": embeddings}, meta, self.format)
 
     def load(self, scene: LoadedScene) -> PaperState:
         art, mesh = scene.artifacts[self.name], scene.mesh
         bundle = self.bundle(art.meta.get("model") or scene.model)
         levels = split_levels(art.arrays["embeddings"], bundle.level_dims)
+        # the views method's target when it runs here (it stores the packed table); built from
+        # the mesh otherwise
         target = scene.shared("icp:static", lambda: target_with_grid(
-            mesh.vertices, mesh.faces, mesh.normals, mesh.colors, mesh.static, art.arrays["icp_grid"],
-            art.meta.get("icp_grid")))
+            mesh.vertices, mesh.faces, mesh.normals, mesh.colors, mesh.static, NO_GRID, None))
         return PaperState(bundle, levels, target)
 
     def hypothesis(self, frame: Frame, scene: LoadedScene,

@@ -7,8 +7,10 @@ ONNX image encoder on them, and
 - keep, per view, a coarse descriptor (the encoder's level 0-2 embeddings) and the vertices it
   sees: retrieving the nearest views of a query is a cheap level-0 gate.
 
-Both are plain arrays stored with the scene. `methods.paper.routing.route(..., views=...)`
-uses them.
+Both are plain arrays. `methods.paper.routing.route` reads them: the adapted embeddings as its
+`vertex_embeddings`, and the vertex ids `gate_vertices` picks for a frame as its `candidates`.
+Nothing at runtime calls this module; `models.train.figure` measures routing with it (the
+`adapt_gate` variant).
 """
 from __future__ import annotations
 
@@ -62,10 +64,11 @@ def image_descriptor(image: ImageEmbedding) -> np.ndarray:
         x = image.levels[level].reshape(-1).astype(np.float32)
         parts.append(x / (np.linalg.norm(x) + 1e-9))
     d = np.concatenate(parts)
-    return d / (np.linalg.norm(d) + 1e-9)
+    unit: np.ndarray = d / (np.linalg.norm(d) + 1e-9)
+    return unit
 
 
-def _view_poses(vertices: np.ndarray, up: np.ndarray, cfg: ViewConfig, renderer) -> np.ndarray:
+def _view_poses(vertices: np.ndarray, up: np.ndarray, cfg: ViewConfig, renderer: MeshRenderer) -> np.ndarray:
     from methods.views.index import virtual_poses
 
     positions = max(1, cfg.views // (cfg.yaws * len(cfg.pitches_deg)))

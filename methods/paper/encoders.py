@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import onnxruntime as ort
@@ -60,8 +61,8 @@ class Heads:
 
 def as_float32(x: np.ndarray) -> np.ndarray:
     """x as float32, without a copy when it is already. float16 goes through a 65,536-entry
-    table: numpy's own cast of float16 runs without SIMD here (2.5 ns a value, 1.6 ms for the
-    6,000 x 128 rows of routing's level 1) and the table gives the same bits in half the time."""
+    table: numpy's own cast of float16 runs without SIMD here, and the table gives the same
+    bits faster."""
     if x.dtype == np.float16:
         return np.take(_HALF_TO_FLOAT, x.view(np.uint16))
     return x.astype(np.float32, copy=False)
@@ -72,7 +73,8 @@ _HALF_TO_FLOAT.flags.writeable = False
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
-    return (1.0 / (1.0 + np.exp(-np.clip(x, -60.0, 60.0)))).astype(np.float32)
+    out: np.ndarray = (1.0 / (1.0 + np.exp(-np.clip(x, -60.0, 60.0)))).astype(np.float32)
+    return out
 
 
 def _session(path: str, threads: int, arena: bool = True) -> ort.InferenceSession:
@@ -81,7 +83,7 @@ def _session(path: str, threads: int, arena: bool = True) -> ort.InferenceSessio
     so.inter_op_num_threads = 1
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     # Idle pool threads that spin keep burning the cores the other workers, RANSAC and the
-    # decoder need: on 2 loaded cores the encoder took 64 ms spinning, 22-37 ms without.
+    # decoder need, and on loaded cores the spinning slows the encoder itself.
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     so.add_session_config_entry("session.inter_op.allow_spinning", "0")
     # arena=False: memory is given back after each run (for one-off, mesh-sized inputs).
@@ -92,7 +94,7 @@ def _session(path: str, threads: int, arena: bool = True) -> ort.InferenceSessio
 class ModelBundle:
     """The loaded networks of one model directory. Build with `ModelBundle.load(model_dir)`."""
 
-    def __init__(self, name: str, path: str, meta: dict, image: ort.InferenceSession,
+    def __init__(self, name: str, path: str, meta: dict[str, Any], image: ort.InferenceSession,
                  mesh: ort.InferenceSession, heads: Heads, in_image: ort.InferenceSession | None = None) -> None:
         self.name, self.path, self.meta = name, path, meta
         self._image, self._mesh, self.heads = image, mesh, heads
@@ -111,8 +113,8 @@ class ModelBundle:
             if not os.path.isfile(os.path.join(model_dir, f)):
                 raise FileNotFoundError(f"model directory {model_dir!r} lacks {f}")
         image = _session(os.path.join(model_dir, "image_encoder.onnx"), threads)
-        # a worker runs the mesh encoder once per registration; with the arena it kept ~0.7-1 GB
-        # after one 60k-vertex scene (and grew with the next), without it ~0.3 GB
+        # a worker runs the mesh encoder once per registration, on mesh-sized inputs: an arena
+        # would keep holding that memory after the run (and grow with the next scene)
         mesh = _session(os.path.join(model_dir, "mesh_encoder.onnx"), threads, arena=False)
         meta = _read_meta(image)
         if _read_meta(mesh) != meta:
@@ -133,8 +135,9 @@ class ModelBundle:
         if len(e0) == 0:
             return np.zeros(0, np.float32)
         if self._in_image is not None:
-            return self._in_image.run(["p0"], {"e0": np.ascontiguousarray(e0, dtype=np.float16),
-                                               "f0": f0.reshape(1, -1).astype(np.float32)})[0]
+            p0: np.ndarray = self._in_image.run(["p0"], {"e0": np.ascontiguousarray(e0, dtype=np.float16),
+                                                         "f0": f0.reshape(1, -1).astype(np.float32)})[0]
+            return p0
         return self.heads.confidence(0, f0[None], e0)
 
     @property
@@ -169,16 +172,17 @@ class ModelBundle:
             raise ValueError(f"neighbours must be ({len(features)}, {self.neighbours}), got {neighbours.shape}")
         if len(features) == 0:
             return np.zeros((0, sum(self.level_dims)), np.float16)
-        out = self._mesh.run(["embeddings"], {"features": features.astype(np.float32, copy=False),
-                                              "neighbours": neighbours.astype(np.int64)})[0]
+        out: np.ndarray = self._mesh.run(["embeddings"], {"features": features.astype(np.float32, copy=False),
+                                                          "neighbours": neighbours.astype(np.int64)})[0]
         return out.astype(np.float16)
 
 
-def _read_meta(session: ort.InferenceSession) -> dict:
+def _read_meta(session: ort.InferenceSession) -> dict[str, Any]:
     props = session.get_modelmeta().custom_metadata_map
     if "reloc" not in props:
         raise ValueError("ONNX file carries no `reloc` metadata; export it with `reloc export`")
-    return json.loads(props["reloc"])
+    meta: dict[str, Any] = json.loads(props["reloc"])
+    return meta
 
 
 def available_models(models_root: str = "models") -> dict[str, str]:

@@ -7,6 +7,7 @@ camera back into the camera the client gave us.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -28,12 +29,12 @@ class Normalisation:
     depth_std: float = 1.5
     max_depth: float = 10.0
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"rgb_mean": list(self.rgb_mean), "rgb_std": list(self.rgb_std),
                 "depth_mean": self.depth_mean, "depth_std": self.depth_std, "max_depth": self.max_depth}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Normalisation":
+    def from_dict(cls, d: dict[str, Any]) -> "Normalisation":
         return cls(tuple(d["rgb_mean"]), tuple(d["rgb_std"]), float(d["depth_mean"]),
                    float(d["depth_std"]), float(d.get("max_depth", 10.0)))
 
@@ -63,7 +64,7 @@ def resize_color(color: np.ndarray, width: int = NET_WIDTH, height: int = NET_HE
     """(H, W, 3) uint8 -> (height, width, 3) uint8, bilinear."""
     if color.shape[:2] == (height, width):
         return color
-    return np.asarray(Image.fromarray(color).resize((width, height), Image.BILINEAR))
+    return np.asarray(Image.fromarray(color).resize((width, height), Image.Resampling.BILINEAR))
 
 
 def resize_depth(depth: np.ndarray, width: int = NET_WIDTH, height: int = NET_HEIGHT) -> np.ndarray:
@@ -74,7 +75,8 @@ def resize_depth(depth: np.ndarray, width: int = NET_WIDTH, height: int = NET_HE
     h, w = depth.shape
     rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
     cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
-    return depth[rows[:, None], cols[None, :]].astype(np.float32)
+    out: np.ndarray = depth[rows[:, None], cols[None, :]].astype(np.float32)
+    return out
 
 
 def normalise_rgbd(color: np.ndarray, depth: np.ndarray,
@@ -116,7 +118,7 @@ def prepare_frame(color: np.ndarray, depth: np.ndarray, intr: Intrinsics,
         camera_from_net = invert_rigid(ROTATED_FROM_PORTRAIT)
     net_color = resize_color(color)
     net_depth = resize_depth(depth.astype(np.float32, copy=False))
-    # nearest-neighbour resizing picks pixels, so testing them after it is the same as before
+    # nearest-neighbour resizing only picks pixels: testing the resized map tests the pixels it kept
     net_depth = np.where(np.isfinite(net_depth) & (net_depth > 0) & (net_depth <= norm.max_depth), net_depth, 0.0)
     net_intr = intr.scaled(NET_WIDTH, NET_HEIGHT)
     rgbd = normalise_rgbd(net_color, net_depth, norm)[None]

@@ -32,7 +32,7 @@ class RoutingConfig:
     start_level: int = 1        # > 1: brute-force top-k over all cells of that level first
     max_hypotheses: int = 60000  # final (vertex, cell) pairs, best confidence first
     keep_trace: bool = False     # record the hypotheses of every level (figures, rates)
-    chunk: int = 4096  # vertices per level-0 call: fits in cache, 2.7x faster than 65536 on 100k (same result)
+    chunk: int = 4096  # vertices per level-0 call: small enough to stay in cache (the result does not depend on it)
 
 
 @dataclass
@@ -59,8 +59,8 @@ class Routed:
 def split_levels(vertex_embeddings: np.ndarray, level_dims: Sequence[int]) -> list[np.ndarray]:
     """(N, sum(level_dims)) -> one C-contiguous (N, dim_l) array per level. Routing reads one
     level at a time: a column slice of the whole matrix is strided, and feeding it to the
-    level-0 classifier copied 31 MB of a 60k-vertex scene on every request (7.5 ms). A worker
-    splits once per scene (`PreparedScene.embedding_levels`)."""
+    level-0 classifier would copy it on every request, so a worker splits once per scene
+    (`PaperState.levels`)."""
     out, start = [], 0
     for d in level_dims:
         out.append(np.ascontiguousarray(vertex_embeddings[:, start:start + d]))
@@ -213,7 +213,7 @@ def route(bundle: ModelBundle, vertex_embeddings: np.ndarray | Sequence[np.ndarr
         else:
             nv, nc, ev, rows = _descend(e, f, hv, hc, level, cfg.candidates[level - 1])
             ev = ev[rows]
-        conf = bundle.heads.confidence(level, f[nc], ev) if len(nv) else np.zeros(0, np.float32)
+        conf = bundle.heads.confidence(level, f[nc], ev) if ev is not None and len(nv) else np.zeros(0, np.float32)
         if brute:
             prior = p0[nv]
         else:
@@ -250,4 +250,5 @@ def _path_score(prev_v: np.ndarray, prev_c: np.ndarray, prev_score: np.ndarray,
     key = prev_v * prev_cells + prev_c
     order = np.argsort(key)
     pos = np.searchsorted(key[order], q_v * prev_cells + q_parent)
-    return prev_score[order][np.minimum(pos, len(order) - 1)]
+    score: np.ndarray = prev_score[order][np.minimum(pos, len(order) - 1)]
+    return score

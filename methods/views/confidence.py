@@ -38,7 +38,7 @@ def stored() -> ConfidenceModel:
 
 def view_confidence_features(fitness: float, rmse: float, photometric: float, margin: float, depth_coverage: float,
                              points: int, constraint: float = 0.0) -> np.ndarray:
-    """(F,) float64 in VIEW_FEATURES order: ICP fitness in [0, 1] and rmse (metres) of the
+    """(F,) float64 in FEATURES order: ICP fitness in [0, 1] and rmse (metres) of the
     answer, luminance correlation in [-1, 1], score margin over the best distant candidate
     (clipped to [0, 1]), fraction of pixels with depth, number of source points, normal-scatter
     eigenvalue ratio in [0, 1] (x 3: it rarely exceeds 1/3)."""

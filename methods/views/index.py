@@ -8,13 +8,14 @@ answer (`methods.views.retrieve`). All views use one canonical camera
 queries of any intrinsics: a query is resampled into the canonical camera, and the canonical
 pixels it does not cover are left out of the comparison.
 
-The renders are ray cast in batches of many views (one open3d call each), which is what makes
-a few thousand views cost a few seconds.
+The renders are ray cast in batches of many views (one open3d call each), which is what keeps
+a few thousand views cheap enough to render at registration.
 """
 from __future__ import annotations
 
 import functools
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
+from typing import overload
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -24,7 +25,6 @@ from core.render import MeshRenderer
 
 THUMB_WIDTH, THUMB_HEIGHT = 32, 24
 VIEW_INTRINSICS = Intrinsics(22.0, 22.0, 16.0, 12.0, THUMB_WIDTH, THUMB_HEIGHT)
-RENDER_SCALE = 1            # views are point-sampled at the thumbnail pixel centres
 COARSE_FACTOR = 4           # the first retrieval pass compares 8 x 6 thumbnails
 
 
@@ -86,9 +86,18 @@ def normalised_color(color: np.ndarray, valid: np.ndarray) -> np.ndarray:
     cw = c * w
     mean = cw.sum(axis=-2, keepdims=True) / n
     var = np.maximum((cw * c).sum(axis=-2, keepdims=True) / n - mean * mean, 0.0)
-    out = c - mean
+    out: np.ndarray = c - mean
     out *= w / (np.sqrt(var) + 1.0)
     return out
+
+
+@overload
+def box_down(depth: np.ndarray, color: np.ndarray, factor: int, height: int, width: int
+             ) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+@overload
+def box_down(depth: np.ndarray, color: None, factor: int, height: int, width: int) -> tuple[np.ndarray, None]: ...
 
 
 def box_down(depth: np.ndarray, color: np.ndarray | None, factor: int, height: int, width: int
@@ -97,12 +106,12 @@ def box_down(depth: np.ndarray, color: np.ndarray | None, factor: int, height: i
     (B, height*width) mean over each factor x factor block of its valid pixels; depth 0 where
     fewer than half are valid.
 
-    The block sums are products with a 0/1 pooling matrix: on the 7,680 views of a scene that
-    took 0.09 s instead of 0.73 s for sums over a 6-d reshape (same values up to float rounding)."""
+    The block sums are products with a 0/1 pooling matrix, which run far faster than sums over
+    a 6-d reshape (the same values up to float rounding)."""
     b = len(depth)
     d = np.asarray(depth, np.float32).reshape(b, -1)
     valid = (d > 0).astype(np.float32)
-    if factor == 1:   # every block is one pixel: the mean is the pixel (a 768 x 768 identity product cost 20 ms a batch)
+    if factor == 1:   # every block is one pixel: the mean is the pixel, without an identity product
         cmean = None if color is None else np.asarray(color, np.float32).reshape(b, -1, 3) * valid[..., None]
         return np.where(valid > 0, d, 0.0).astype(np.float32), cmean
     pool = _pool_matrix(factor, height, width)
@@ -132,16 +141,16 @@ def _pool_matrix(factor: int, height: int, width: int) -> np.ndarray:
 
 def render_views(renderer: MeshRenderer, poses: np.ndarray, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
     """(V, P) float32 z-depth (0 = miss) and (V, P, 3) float32 colour thumbnails of `poses`
-    (V, 4, 4) world_from_camera in the canonical view camera, cast `batch` views at a time."""
-    fine = VIEW_INTRINSICS.scaled(THUMB_WIDTH * RENDER_SCALE, THUMB_HEIGHT * RENDER_SCALE)
-    rays_cam = pixel_rays(fine).reshape(-1, 3)                       # z = 1
+    (V, 4, 4) world_from_camera in the canonical view camera, cast `batch` views at a time.
+    Each thumbnail pixel is one ray through its centre."""
+    rays_cam = pixel_rays(VIEW_INTRINSICS).reshape(-1, 3)            # z = 1
     depths, colors = [], []
     for start in range(0, len(poses), batch):
         chunk = np.asarray(poses[start:start + batch], np.float32)
         d, c = renderer.cast_many(chunk, rays_cam)
-        d = d.reshape(len(chunk), fine.height, fine.width)
-        c = c.reshape(len(chunk), fine.height, fine.width, 3)
-        dd, cc = box_down(d, c, RENDER_SCALE, THUMB_HEIGHT, THUMB_WIDTH)
+        d = d.reshape(len(chunk), THUMB_HEIGHT, THUMB_WIDTH)
+        c = c.reshape(len(chunk), THUMB_HEIGHT, THUMB_WIDTH, 3)
+        dd, cc = box_down(d, c, 1, THUMB_HEIGHT, THUMB_WIDTH)   # factor 1: 0 colour where no depth
         depths.append(dd)
         colors.append(cc)
     p = THUMB_WIDTH * THUMB_HEIGHT
@@ -207,7 +216,7 @@ def virtual_poses(vertices: np.ndarray, up: np.ndarray, renderer: MeshRenderer, 
     horiz = np.cos(yaw)[:, None] * e1 + np.sin(yaw)[:, None] * e2                      # (Y, 3)
     fwd = np.cos(pitch)[None, :, None] * horiz[:, None] + np.sin(pitch)[None, :, None] * u  # (Y, P, 3)
     n_dir = len(yaw) * len(pitch)
-    # eye-major, then yaw, then pitch: the order of the nested loops this replaced
+    # eye-major, then yaw, then pitch: pose index (eye * yaws + yaw) * pitches + pitch
     return look_along(np.repeat(eyes_arr, n_dir, axis=0), np.tile(fwd.reshape(-1, 3), (len(eyes_arr), 1)), u)
 
 
@@ -292,7 +301,3 @@ def concatenate(*indices: ViewIndex) -> ViewIndex:
     """One index holding the views of all."""
     return ViewIndex(np.concatenate([i.world_from_camera for i in indices]), np.concatenate([i.depth for i in indices]),
                      np.concatenate([i.color for i in indices]))
-
-
-def config_json(cfg: ViewIndexConfig) -> dict:
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()}

@@ -3,7 +3,7 @@
 1. The query's depth and colour are resampled into the canonical view camera
    (`methods.views.index.VIEW_INTRINSICS`): every query pixel falls into one thumbnail pixel
    (same camera centre and axes, only the intrinsics differ), thumbnail pixels the query's
-   field of view does not cover are `unknown` and left out of the comparison.
+   field of view does not cover are not `known` and are left out of the comparison.
 2. Distance to every view: clipped squared depth error where both see a surface, a penalty
    for pixels that only one of them sees, and the normalised colour error. A first pass on
    8 x 6 thumbnails over the whole index, the full 32 x 24 comparison on a shortlist.
@@ -25,18 +25,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.geometry import Intrinsics, rotation_error_deg, transform_points
-from core.icp import (IcpConfig, IcpResult, IcpTarget, coordinate_cross, coordinate_dot, fit_cost,
-                                 icp_source_points, luminance, photometric_agreement, refine_icp,
-                                 rotations_from_vectors)
+from core.icp import (IcpConfig, IcpResult, IcpTarget, apply_steps, as_columns, batch_score, coordinate_dot,
+                      fit_cost, gauss_newton_steps, huber_weights, icp_source_points, luminance,
+                      photometric_agreement, refine_icp, transform_columns)
 from core.timing import StageClock
 from methods.views.index import (COARSE_FACTOR, COLOR_SCALE, THUMB_HEIGHT, THUMB_WIDTH, QueryThumbnail, ViewIndex,
                                  box_down, query_thumbnail)
 
 # From a retrieved view (within ~0.3 m and ~15 degrees): a wide capture range for every
-# candidate, then a narrower one for the better half. Two steps at each of the wide gates:
-# with one each (0.5, 0.35, 0.25), candidates 0.25-0.45 m from the true pose stopped short of
-# it: 3 of 80 held-out frames and 4 of 300 kitchen frames were answered elsewhere, which these
-# five steps put right (`reloc eval`, README Results).
+# candidate, then a narrower one for the better half. Two steps at each of the wide gates: with
+# one each, a candidate a few decimetres from the true pose stops short of it, and the frame is
+# answered elsewhere.
 VERIFY_SCHEDULE = (0.5, 0.5, 0.35, 0.35, 0.25)
 NARROW_SCHEDULE = (0.18, 0.12, 0.08, 0.06)
 COARSE_PIXELS = (THUMB_HEIGHT // COARSE_FACTOR) * (THUMB_WIDTH // COARSE_FACTOR)
@@ -53,15 +52,15 @@ class RetrieveConfig:
     depth_sigma: float = 0.3
     color_weight: float = 1.0
     shortlist: int = 300
-    # 24 in sessions 2-5; 32 in session 6 (6 more of calib48's 1,440 frames right); 48 in session 7, once the
-    # batched ICP had got faster: 11 more right and 1 fewer, 5 fewer off by more than 0.5 m, for ~2.5 ms
+    # more candidates put one near the true pose more often; the batched verification ICP keeps
+    # each one cheap
     candidates: int = 48
     separation: tuple[float, float] = (0.3, 20.0)
     refine: int = 2
     photometric: float = 0.5   # weight of (1 - luminance correlation) / 2 beside the fit cost
     verify_points: int = 300
     verify_schedule: tuple[float, ...] = VERIFY_SCHEDULE
-    # metres, see slide_search; the 0.35 and 0.45 steps (session 6) catch answers that slid further
+    # metres, see slide_search; the long steps catch answers that slid far along a plane
     slide_steps: tuple[float, ...] = (0.04, 0.08, 0.12, 0.18, 0.25, 0.35, 0.45)
     slide_ratio: float = 0.25
     narrow_keep: int = 10
@@ -69,9 +68,9 @@ class RetrieveConfig:
     icp: IcpConfig = field(default_factory=lambda: REFINE_ICP)
     # whether ICP fits the whole mesh, movable objects too, and the weight of the whole mesh's
     # score against the static surfaces' when candidates are compared; no effect on a scene
-    # without movable vertices (module docstring, step 4). Session 8, calib48: static only
-    # 0.970; ICP on the whole mesh 0.981 with either weight 0 or 0.5 (they differ on 2 of 1,440
-    # frames), and 0.5 costs a second score of every candidate
+    # without movable vertices (module docstring, step 4). Fitting the whole mesh places more
+    # frames right than the static surfaces alone; a weight above 0 changes few answers and
+    # costs a second score of every candidate
     movable_icp: bool = True
     movable_weight: float = 0.0
 
@@ -111,7 +110,7 @@ class CoarseTerms:
     @classmethod
     def of(cls, depth: np.ndarray, color: np.ndarray) -> "CoarseTerms":
         mask = (depth > 0).astype(np.float32)
-        return cls(mask, depth, depth * depth, np.ascontiguousarray(color.reshape(len(color), -1)),
+        return cls(mask, depth, depth * depth, np.ascontiguousarray(color.reshape(len(color), 3 * color.shape[1])),
                    (color * color).sum(axis=2))
 
 
@@ -130,7 +129,7 @@ class PreparedViews:
     @classmethod
     def from_index(cls, index: ViewIndex, coarse: tuple[np.ndarray, np.ndarray] | None = None) -> "PreparedViews":
         """coarse: the index's `coarse_thumbnails`, when stored with it (a scene record keeps
-        them); computed here when absent or of another shape (a record stored before)."""
+        them); computed here when absent or not what `coarse_thumbnails` gives (`coarse_fits`)."""
         if coarse is None or not coarse_fits(index, *coarse):
             coarse = coarse_thumbnails(index)
         cd, cc = coarse
@@ -151,10 +150,9 @@ class PreparedViews:
 def coarse_thumbnails(index: ViewIndex, block: int = 512) -> tuple[np.ndarray, np.ndarray]:
     """(V, COARSE_PIXELS) float32 depth and (V, COARSE_PIXELS, 3) float32 colour: the 8 x 6
     thumbnails of the first retrieval pass. Registration stores them with the index, so that a
-    worker does not pool 7,680 views for a scene it has not cached (with that, and hiredis, the
-    scene lookup of a cache miss fell from 155-194 ms to 86-89 ms in `reloc bench scenes`).
-    In blocks of views, converted as they go: converting all of them at once to float32 (70 MB
-    of fresh memory) took longer than the pooling."""
+    worker does not pool every view of a scene it has not cached. In blocks of views, converted
+    as they go: converting the whole index to float32 at once, into that much fresh memory,
+    takes longer than the pooling."""
     parts = [_coarse(index.depth[s:s + block].astype(np.float32),
                      index.color[s:s + block].astype(np.float32) * (1.0 / COLOR_SCALE))
              for s in range(0, len(index.depth), block)]
@@ -183,7 +181,7 @@ def coarse_cost(terms: CoarseTerms, q_depth: np.ndarray, q_color: np.ndarray | N
     dsq = terms.depth2 @ w - 2.0 * (terms.depth @ (w * qd)) + terms.mask @ (w * qd * qd)
     mismatch = terms.mask @ kn + w.sum() - 2.0 * (terms.mask @ w)
     inv_s2 = 1.0 / cfg.depth_sigma ** 2
-    cost = np.maximum(dsq, 0.0) / n_both * inv_s2 + mismatch / kn.sum() * inv_s2
+    cost: np.ndarray = np.maximum(dsq, 0.0) / n_both * inv_s2 + mismatch / kn.sum() * inv_s2
     if q_color is not None and cfg.color_weight > 0:
         qc = q_color.astype(np.float32) / COLOR_SCALE
         csq = terms.color2 @ w - 2.0 * (terms.color @ (w[:, None] * qc).reshape(-1)) + \
@@ -202,7 +200,8 @@ def _coarse(depth: np.ndarray, color: np.ndarray | None) -> tuple[np.ndarray, np
 def _coarse_known(known: np.ndarray) -> np.ndarray:
     f = COARSE_FACTOR
     k = known.reshape(THUMB_HEIGHT // f, f, THUMB_WIDTH // f, f).astype(np.float32)
-    return k.mean(axis=(1, 3)).reshape(-1) >= 0.5
+    coarse: np.ndarray = k.mean(axis=(1, 3)).reshape(-1) >= 0.5
+    return coarse
 
 
 def view_cost(db_depth: np.ndarray, db_color: np.ndarray | None, q_depth: np.ndarray, q_color: np.ndarray | None,
@@ -226,11 +225,11 @@ def view_cost(db_depth: np.ndarray, db_color: np.ndarray | None, q_depth: np.nda
     diff *= diff
     diff *= mask
     inv_s2 = 1.0 / cfg.depth_sigma ** 2
-    cost = (diff @ w) / n_both * inv_s2
+    cost: np.ndarray = (diff @ w) / n_both * inv_s2
     cost += (mask @ kn + w.sum() - 2.0 * (mask @ w)) / n_known * inv_s2
     if db_color is not None and q_color is not None and cfg.color_weight > 0:
         a = db_color.astype(np.float32).reshape(len(db_color), -1)
-        sq = a * a   # squared norms per pixel from strided sums: 4x faster than einsum("vpc,vpc->vp"),
+        sq = a * a   # squared norms per pixel from strided sums: faster than einsum("vpc,vpc->vp"),
         a2 = sq[:, 0::3] + sq[:, 1::3] + sq[:, 2::3]   # and exact either way (sums of int8 squares)
         qc = q_color.astype(np.float32)
         csq = a2 @ w - 2.0 * (a @ (w[:, None] * qc).reshape(-1)) + mask @ (w * (qc * qc).sum(axis=1))
@@ -254,7 +253,7 @@ def nearest_views(views: PreparedViews, query: QueryThumbnail, cfg: RetrieveConf
 def distinct(views: PreparedViews, order: np.ndarray, k: int, separation: tuple[float, float]) -> np.ndarray:
     """The first k of `order` such that no two are within `separation` (metres, degrees) in
     both camera centre and viewing direction. Greedy in `order`: each view chosen marks the
-    later ones near it (measuring every view against all those chosen took 1.3 ms a query)."""
+    later ones near it (cheaper than measuring every view against all those chosen)."""
     max_d, max_deg = separation
     cos_max = np.cos(np.radians(max_deg))
     order = np.asarray(order, np.int64)
@@ -271,73 +270,29 @@ def distinct(views: PreparedViews, order: np.ndarray, k: int, separation: tuple[
     return order[np.asarray(chosen, np.int64)]
 
 
-def _columns_under(poses: np.ndarray, columns: np.ndarray) -> np.ndarray:
-    """(K, 4, 4) poses applied to one cloud given as columns (3, M) -> (K, 3, M)."""
-    return poses[:, :3, :3] @ columns + poses[:, :3, 3:]
-
-
-def _columns(points: np.ndarray) -> np.ndarray:
-    """(M, 3) -> (3, M) float64, contiguous: the layout of the batched ICP and scores, where
-    every elementwise step runs over M points at a time rather than over 3 coordinates."""
-    return np.ascontiguousarray(np.asarray(points, dtype=np.float64).T)
-
-
 def batch_icp(poses: np.ndarray, source: np.ndarray, target: IcpTarget, schedule: tuple[float, ...],
-              huber: float = 0.01, min_points: int = 30) -> np.ndarray:
+              huber: float = 0.01, min_points: int = 30, damping: float = 1e-6) -> np.ndarray:
     """Point-to-plane ICP of one source cloud (M, 3) from K initial poses (K, 4, 4) at once;
     one Gauss-Newton step per entry of `schedule` (the residual gate, metres). A pose whose
-    matches fall below min_points keeps its last value. Returns (K, 4, 4). The points are held
-    as columns (`_columns`), the Jacobian as (K, 6, M)."""
+    matches fall below min_points keeps its last value. Returns (K, 4, 4). The damping is
+    stronger than refinement's: candidates start up to half a metre off, where a step along a
+    direction the matched planes barely constrain would throw the pose away."""
     pose = np.array(poses, dtype=np.float64)
     kk, m = len(pose), len(source)
     if kk == 0 or m < min_points or target.empty:
         return pose
-    columns = _columns(source)
-    jac = np.empty((kk, 6, m))
+    columns = as_columns(source)
     for max_d in schedule:
-        world = _columns_under(pose, columns)
+        world = transform_columns(pose, columns)
         _, diff, nrm, ok = target.match(world, max_d, axis=-2)
         res = coordinate_dot(diff, nrm, axis=-2)
         ares = np.abs(res)
         ok &= ares < max_d
-        hub = max(huber, 0.2 * max_d)
-        w = np.where(ok, np.minimum(1.0, hub / np.maximum(ares, 1e-12)), 0.0)
-        coordinate_cross(jac[:, :3], world, nrm, axis=-2)
-        jac[:, 3:] = nrm
-        jw = jac * w[:, None, :]
-        hess = np.matmul(jw, jac.transpose(0, 2, 1)) + 1e-6 * np.eye(6)[None]
-        grad = np.matmul(jw, res[..., None])
-        step = -np.linalg.solve(hess, grad)[..., 0]
+        w = np.where(ok, huber_weights(ares, max_d, huber), 0.0)
+        step = gauss_newton_steps(world, nrm, res, w, damping)
         step[ok.sum(axis=1) < min_points] = 0.0
-        update = np.tile(np.eye(4), (kk, 1, 1))
-        update[:, :3, :3] = rotations_from_vectors(step[:, :3])
-        update[:, :3, 3] = step[:, 3:]
-        pose = update @ pose
+        pose = apply_steps(pose, step)
     return pose
-
-
-def batch_score(poses: np.ndarray, source: np.ndarray, luma: np.ndarray | None, target: IcpTarget, threshold: float,
-                radius: float, photometric: float) -> np.ndarray:
-    """(K,) score of K poses (K, 4, 4) for one source cloud (M, 3), lower is better, with one
-    nearest-vertex query for all: the truncated point-to-plane cost (as `icp.fit_cost`) plus
-    photometric * (1 - r) / 2, r the correlation of the points' luminance (M,) with the mesh's
-    at the points that fit (as `icp.photometric_agreement`)."""
-    kk, m = len(poses), len(source)
-    safe, diff, nrm, found = target.match(_columns_under(np.asarray(poses, np.float64), _columns(source)), radius,
-                                          axis=-2)
-    res = np.where(found, coordinate_dot(diff, nrm, axis=-2), np.inf)
-    score = np.minimum(res * res, threshold ** 2).mean(axis=1) / threshold ** 2
-    if luma is None or target.luminance is None or photometric <= 0:
-        return score
-    ok = (np.abs(res) < threshold).astype(np.float64)
-    n = np.maximum(ok.sum(axis=1), 1.0)
-    a = np.broadcast_to(luma.astype(np.float64), (kk, m))
-    b = target.luminance[safe].astype(np.float64)
-    ma, mb = (a * ok).sum(axis=1) / n, (b * ok).sum(axis=1) / n
-    da, db = (a - ma[:, None]) * ok, (b - mb[:, None]) * ok
-    denom = np.sqrt((da * da).sum(axis=1) * (db * db).sum(axis=1))
-    r = np.where((denom > 1e-9) & (ok.sum(axis=1) >= 20), (da * db).sum(axis=1) / np.maximum(denom, 1e-12), 0.0)
-    return score + photometric * (1.0 - r) / 2.0
 
 
 class Scorer:
@@ -453,7 +408,7 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
     else:
         source, source_luma = icp_source_points(depth, intr, cfg.icp, rng), None
     if len(init) == 0 or len(source) < cfg.icp.min_points:
-        return RetrieveOutcome(None, 0.0, float("nan"), 1.0, 0, chosen, len(source), times)
+        return RetrieveOutcome(None, 0.0, float("nan"), 1.0, 0, chosen, len(source), timing_ms=times)
     pick = np.arange(len(source)) if len(source) <= cfg.verify_points else \
         np.sort(rng.choice(len(source), cfg.verify_points, replace=False))
     small, small_luma = source[pick], None if source_luma is None else source_luma[pick]
@@ -464,12 +419,13 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
     costs = score(verified, small, small_luma, cfg.icp.fit_threshold)
     candidate_of = keep
     lap("verify")
-    best = None
+    best: tuple[int, IcpResult, float] | None = None
     for i in np.argsort(costs, kind="stable")[: cfg.refine]:
         res = refine_icp(verified[i], source, fit, cfg.icp)
         value = score.refined(res, source, source_luma)
         if best is None or value < best[2]:
             best = (int(i), res, value)
+    assert best is not None, "RetrieveConfig.refine must be at least 1"
     i, res, _ = best
     pose = res.world_from_camera
     if source_luma is not None and cfg.photometric > 0 and cfg.slide_steps:

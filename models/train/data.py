@@ -49,7 +49,8 @@ class CachedFrame:
 
 
 def mesh_inputs(mesh: SceneMesh, k: int = DEFAULT_NEIGHBOURS) -> dict:
-    """Everything the mesh encoder needs of a SceneMesh (the same as registration computes)."""
+    """Everything the mesh encoder needs of a SceneMesh (the same as the paper method's
+    registration computes)."""
     normals = vertex_normals(mesh.vertices, mesh.faces)
     center, scale = normalisation(mesh.vertices)
     feats = vertex_features(mesh.vertices, normals, mesh.colors, mesh.semantic_colors, center, scale)

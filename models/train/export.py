@@ -96,7 +96,7 @@ def export_model(model: GatsLoc, out_dir: str, name: str, version: str = "1",
 def export_random_model(out_dir: str, seed: int = 0) -> str:
     """The real networks at their tiny width, randomly initialised, exported to out_dir.
 
-    For tests of the service, so they do not depend on shipped weights. Returns out_dir.
+    For tests, so they do not depend on shipped weights. Returns out_dir.
     """
     torch.manual_seed(seed)
     model = GatsLoc(NetConfig.tiny())

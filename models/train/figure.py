@@ -47,7 +47,9 @@ def level_rates(routed: Routed, labels, n_vertices: int) -> dict[str, list[float
 
 
 def scene_state(bundle: ModelBundle, mesh, adapt: bool, gate_k: int = 4):
-    """(embeddings, views or None) of a scene, as registration would compute them."""
+    """(embeddings, views or None) of a scene: the mesh encoder's embeddings as the paper
+    method's registration computes them, or with `adapt` those of `methods.paper.adapt` and
+    its views."""
     inp = mesh_inputs(mesh, bundle.neighbours)
     emb = bundle.embed_mesh(inp["features"], inp["neighbours"])
     if not adapt:

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import os
 
-# OpenBLAS worker threads spin on a shared, busy CPU and make small products 100x slower;
+# OpenBLAS worker threads spin on a shared, busy CPU and make small products much slower;
 # open3d's ray casting already uses the cores. Must be set before numpy is imported.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 

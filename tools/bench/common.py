@@ -146,6 +146,42 @@ def add_common_arguments(p: argparse.ArgumentParser, vertices: int | None = 60_0
     p.add_argument("--out", help="also write the figures as JSON here")
 
 
+def add_method_arguments(p: argparse.ArgumentParser) -> None:
+    """The deployment's methods, as the service's RELOC_METHOD, RELOC_METHODS and RELOC_PRESET
+    choose them (a bench sets them from these flags only, never from the shell's variables)."""
+    from methods import REGISTRY
+
+    p.add_argument("--method", choices=tuple(REGISTRY), default="views",
+                   help="the method a localisation uses (RELOC_METHOD; default 'views', the service's default)")
+    p.add_argument("--methods", default="",
+                   help="comma list of the methods registration prepares and workers run (RELOC_METHODS; each with "
+                        "what it requires; default: --method's), e.g. 'views,paper'")
+    p.add_argument("--preset", default="",
+                   help="the methods' presets (RELOC_PRESET: a name for every method that has it, or "
+                        "method=preset,...; default each one's default)")
+
+
+def method_settings(args: argparse.Namespace, **fields):
+    """The service Settings of the deployment the method flags describe (other fields: `fields`)."""
+    from pydantic import ValidationError
+
+    from service.settings import Settings
+
+    try:
+        return Settings(method=args.method, methods=args.methods, preset=args.preset, **fields)
+    except ValidationError as exc:
+        raise SystemExit(f"--method/--methods/--preset: {exc.errors()[0]['msg']}") from None
+
+
+def method_env(args: argparse.Namespace) -> dict[str, str]:
+    """RELOC_METHOD, RELOC_METHODS and RELOC_PRESET of a server started for the method flags."""
+    return {"RELOC_METHOD": args.method, "RELOC_METHODS": args.methods, "RELOC_PRESET": args.preset}
+
+
+def presets_line(settings) -> str:
+    return ", ".join(f"{name}={preset}" for name, preset in settings.presets.items())
+
+
 def model_dir(args: argparse.Namespace) -> str:
     from methods.paper.encoders import DEFAULT_MODEL, available_models
 
@@ -398,14 +434,18 @@ class ServerProcess:
             time.sleep(0.25)
 
     def register(self, scene_id: str, mesh: SceneMesh, mesh_ply: bytes | None = None,
-                 semantic_ply: bytes | None = None, timeout_s: float = 300.0) -> tuple[int, float, dict]:
-        """PUT /admin/scenes/{scene_id}: (status code, seconds, JSON body)."""
+                 semantic_ply: bytes | None = None, timeout_s: float = 300.0,
+                 model: str | None = None) -> tuple[int, float, dict]:
+        """PUT /admin/scenes/{scene_id} (model: the installed model to register with, default the
+        server's): (status code, seconds, JSON body)."""
         import httpx
 
         files = {"mesh": ("mesh.ply", mesh_ply or mesh_ply_bytes(mesh), "application/octet-stream"),
                  "semantic_mesh": ("semantic.ply", semantic_ply or mesh_ply_bytes(mesh, semantic=True),
                                    "application/octet-stream")}
         data = {"dynamic_classes": json.dumps(dynamic_classes(mesh)), "up": json.dumps(np.asarray(mesh.up).tolist())}
+        if model:
+            data["model"] = model
         t = time.perf_counter()
         r = httpx.put(f"{self.url}/admin/scenes/{scene_id}", files=files, data=data,
                       headers={"Authorization": f"Bearer {self.admin_token}"}, timeout=timeout_s)

@@ -2,10 +2,12 @@
 
 Starts `reloc serve` on a free loopback port for each worker count (1 worker: the memory
 store; more: Redis, 127.0.0.1:6379 under a key prefix of this run or a redis-server of our
-own), registers the benchmark scene through PUT /admin/scenes, warms every worker up, then
-runs closed-loop clients (each sends its next frame when the last one answered) at each
-concurrency: p50/p95/p99 of the client-side latency, requests per second, errors. The load
-generator runs on the same machine and takes CPU from the server; on 2 cores that matters.
+own), running the methods `--method`, `--methods` and `--preset` name (its RELOC_METHOD,
+RELOC_METHODS and RELOC_PRESET); registers the benchmark scene through PUT /admin/scenes,
+warms every worker up, then runs closed-loop clients (each sends its next frame when the
+last one answered) at each concurrency: p50/p95/p99 of the client-side latency, requests per
+second, errors. The load generator runs on the same machine and takes CPU from the server; on
+2 cores that matters.
 Baseline measured in the same run, before any server starts: the image encoder alone.
 """
 from __future__ import annotations
@@ -37,6 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--locust-users", type=int, default=4, help="localising locust users (plus one re-registering)")
     p.add_argument("--locust-p95-ms", type=float, default=200.0, help="the locust run fails above this p95")
     p.add_argument("--locust-reregister-s", type=float, default=30.0, help="period of the re-registrations")
+    common.add_method_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -46,12 +49,15 @@ def run(args: argparse.Namespace) -> int:
     concurrency = [int(x) for x in args.concurrency.split(",") if x.strip()]
     workers = [int(x) for x in args.workers.split(",") if x.strip()]
     path = common.model_dir(args)
+    settings = common.method_settings(args)
     bench = common.load_bench_scene(args.data, args.scene, args.vertices, max_frames=args.frames)
     frames = bench.frames[: args.frames]
     uploads = [(*common.frame_bytes(f), common.localize_form(f)) for f in frames]
     print(f"scene: {bench.source} -> {len(bench.mesh.vertices)} vertices; {len(frames)} frames "
           f"{frames[0].color.shape[1]}x{frames[0].color.shape[0]} (JPEG + 16-bit PNG, "
           f"{np.mean([len(u[0]) + len(u[1]) for u in uploads]) / 1024:.0f} KiB per request)")
+    print(f"methods: {', '.join(settings.method_names)}, localising with {args.method} "
+          f"(presets: {common.presets_line(settings)})")
     # One worker's share of the cores, as the server's sessions get by default.
     base_threads = args.ort_threads or max(1, info["cores"] // max(workers))
     bundle = ModelBundle.load(path, threads=base_threads)
@@ -67,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
     figures = {"machine": info, "model": os.path.basename(path), "vertices": int(len(bench.mesh.vertices)),
                "scene": bench.source, "frames": len(frames), "requests_per_level": args.requests,
                "encoder_alone_ms": encoder, "encoder_threads": base_threads, "runs": runs,
-               "blas_threads": args.blas_threads or None,
+               "blas_threads": args.blas_threads or None, "method": args.method,
+               "methods": settings.method_names, "presets": settings.presets,
                "server_log": log}
     _report(figures)
     common.write_json(args.out, figures)
@@ -77,9 +84,7 @@ def run(args: argparse.Namespace) -> int:
 def _run_workers(args, w: int, concurrency: list[int], bench, uploads, mesh_ply: bytes, semantic_ply: bytes,
                  log: str) -> list[dict]:
     env = {"RELOC_WORKERS": str(w), "RELOC_MODELS_DIR": args.models_dir,
-           "RELOC_QUEUE_SIZE": str(max(8, max(concurrency)))}
-    if args.model:
-        env["RELOC_DEFAULT_MODEL"] = args.model
+           "RELOC_QUEUE_SIZE": str(max(8, max(concurrency))), **common.method_env(args)}
     if args.ort_threads:
         env["RELOC_ORT_THREADS"] = str(args.ort_threads)
     if args.blas_threads:
@@ -93,11 +98,11 @@ def _run_workers(args, w: int, concurrency: list[int], bench, uploads, mesh_ply:
         else:
             env["RELOC_STORE"] = "memory"
         with common.ServerProcess(env, log) as server:
-            code, seconds, body = server.register("bench", bench.mesh, mesh_ply, semantic_ply)
+            code, seconds, body = server.register("bench", bench.mesh, mesh_ply, semantic_ply, model=args.model)
             if code not in (200, 201):
                 raise SystemExit(f"registration failed: {code} {body}")
             print(f"{w} worker(s) on {server.url}: scene registered over HTTP in {seconds:.1f} s")
-            # every worker builds its prepared scene (cache miss) before the timed runs
+            # every worker loads the scene (cache miss) before the timed runs
             common.closed_loop(server.url, ["bench"], uploads, max(2, 2 * w), 4 * w)
             for c in concurrency:
                 if args.requests <= 0:
@@ -121,7 +126,7 @@ def _locust(args, server, bench, mesh_ply: bytes, semantic_ply: bytes, workers: 
     import subprocess
     import sys
 
-    code, _, body = server.register("bench-b", bench.mesh, mesh_ply, semantic_ply)
+    code, _, body = server.register("bench-b", bench.mesh, mesh_ply, semantic_ply, model=args.model)
     if code not in (200, 201):
         raise SystemExit(f"registration of bench-b failed: {code} {body}")
     with tempfile.TemporaryDirectory(prefix="reloc-bench-locust-") as tmp:

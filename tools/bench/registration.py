@@ -2,11 +2,13 @@
 
 For each size the benchmark scene is resampled (scenes/resample.py) and registered in a
 fresh process, as a worker of the service does it: parse the uploaded PLY files
-(`load_scene_mesh`), `prepare_scene` (normals, neighbour lists, features, the mesh encoder when
-`--embeddings` and the default method ask for it, the view index, the ICP grid), then
-the per-worker `PreparedScene` (ICP target). Memory is the resident-set growth of that process
-while it holds the prepared scene (everything else freed), and its peak during registration.
-Baseline measured in the same run on the same mesh: the FPFH baseline's per-scene preparation.
+(`load_scene_mesh`), `prepare_record` (normals, then each method's artifacts: for 'views' the
+view index and the ICP grids, for 'paper' neighbour lists, features, the mesh encoder and the
+ICP grid), then the per-worker `load_record` (ICP targets). The methods are the deployment's
+(`--method`, `--methods`, `--preset`, as RELOC_METHOD, RELOC_METHODS and RELOC_PRESET choose
+them for the service). Memory is the resident-set growth of that process while it holds the
+loaded scene (everything else freed), and its peak during registration. Baseline measured in
+the same run on the same mesh: the FPFH baseline's per-scene preparation.
 """
 from __future__ import annotations
 
@@ -30,9 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sizes", default="25000,50000,100000,200000", help="comma list of vertex counts")
     p.add_argument("--repeats", type=int, default=1, help="registrations per size (median reported)")
     p.add_argument("--no-fpfh", action="store_true", help="skip the FPFH preparation baseline")
-    p.add_argument("--embeddings", choices=("auto", "always"), default="auto",
-                   help="the service's RELOC_EMBEDDINGS: auto (the default) runs the mesh encoder only for a method "
-                        "that reads its output; always runs it for every scene")
+    common.add_method_arguments(p)
 
 
 def _proc_status() -> dict[str, int]:
@@ -55,21 +55,40 @@ def _reset_peak() -> None:
         pass
 
 
+def _deployment(method: str, methods: str, preset: str, model_path: str, threads: int) -> list:
+    """The methods a worker of this deployment runs, each after what it requires, built with
+    the model at model_path."""
+    import methods as registry
+    from methods.base import Resources
+    from methods.paper.encoders import ModelBundle
+    from service.settings import Settings
+
+    settings = Settings(method=method, methods=methods, preset=preset)
+    bundle = ModelBundle.load(model_path, threads=threads)
+    resources = Resources({bundle.name: bundle}, bundle.name)
+    return [registry.build(name, settings.presets, resources) for name in settings.method_names]
+
+
+def _static_target(scene):
+    """The static surfaces' ICP target the methods built for the scene (built here when none did)."""
+    from core.icp import IcpTarget
+
+    mesh = scene.mesh
+    return scene.shared("icp:static", lambda: IcpTarget.from_mesh(mesh.vertices, mesh.faces, mesh.static))
+
+
 def register_once(model_path: str, threads: int, mesh_path: str, semantic_path: str, dynamic: str, up: str,
-                  fpfh: bool, record_path: str, embeddings: str = "auto") -> dict:
+                  fpfh: bool, record_path: str, method: str = "views", methods: str = "", preset: str = "") -> dict:
     """Runs in a fresh process: one registration as the worker that answers the PUT does it,
     its step times, the memory it leaves in that process (including what onnxruntime keeps
     from the mesh encoder run) and its peak. Writes the record to record_path (.npz)."""
-    from tools.bench.solver import single_threaded_blas
-    from methods.paper.encoders import ModelBundle
     from service.scene.load import load_scene_mesh
-    from service.scene.registration import PreparedScene, prepare_scene
-    from service.runtime import registers_embeddings
-    from service.settings import Settings
-    from service.store.base import COARSE_VIEW, PER_VIEW
+    from service.scene.registration import load_record, prepare_record
+    from tools.bench.solver import single_threaded_blas
 
     single_threaded_blas()
-    bundle = ModelBundle.load(model_path, threads=threads)
+    deployment = _deployment(method, methods, preset, model_path, threads)
+    model = deployment[0].resources.default_model
     with open(mesh_path, "rb") as fh:
         mesh_bytes = fh.read()
     with open(semantic_path, "rb") as fh:
@@ -81,47 +100,52 @@ def register_once(model_path: str, threads: int, mesh_path: str, semantic_path: 
     mesh = load_scene_mesh(mesh_bytes, "mesh.ply", semantic_bytes, "semantic.ply", dynamic, up, 10_000_000)
     t1 = time.perf_counter()
     steps: dict[str, float] = {}
-    record = prepare_scene(mesh.vertices, mesh.faces, mesh.colors, mesh.semantic_colors, mesh.movable, mesh.up,
-                           bundle, scene_id="bench", model_name=bundle.name, timing_ms=steps,
-                           embed=registers_embeddings(Settings(embeddings=embeddings)))
+    record = prepare_record(mesh, deployment, "bench", model, timing_ms=steps)
     record.version = 1
     t2 = time.perf_counter()
-    prepared = PreparedScene.from_record(record)
+    scene = load_record(record, deployment)
     t3, c3 = time.perf_counter(), time.process_time()
-    n_vertices, n_faces = len(record.vertices), len(record.faces)
+    n_vertices, n_faces = len(record.mesh.vertices), len(record.mesh.faces)
     np.savez(record_path, meta=np.array(json.dumps(record.meta())), **record.arrays())
+    arrays = sum(a.nbytes for a in record.arrays().values())
+    per_method = {name: art.nbytes / MiB for name, art in record.artifacts.items()}
+    packed = sum(a.nbytes for art in record.artifacts.values() for k, a in art.arrays.items()
+                 if k.startswith("icp_grid"))
+    views = record.artifacts.get("views")
+    view_bytes = 0 if views is None else sum(a.nbytes for k, a in views.arrays.items() if not k.startswith("icp_grid"))
+    n_views = 0 if views is None else int(views.meta.get("views", 0))
     del mesh, mesh_bytes, semantic_bytes, record
     gc.collect()
     after = _proc_status()
-    arrays = sum(a.nbytes for a in prepared.record.arrays().values())
-    views = sum(getattr(prepared.record, k).nbytes for k in PER_VIEW + COARSE_VIEW)
+    # the nearest-point tables the worker holds (static surfaces, whole mesh), unpacked
+    held = [getattr(state, key, None) for state in scene.states.values() for key in ("target", "full_target")]
+    targets = {id(t): t for t in held if t is not None}   # methods share the static target
     out = {"vertices": n_vertices, "faces": n_faces, "parse_ms": (t1 - t0) * 1000.0, "prepare_ms": (t2 - t1) * 1000.0,
            "steps_ms": steps, "worker_prepare_ms": (t3 - t2) * 1000.0, "total_ms": (t3 - t0) * 1000.0,
            "cpu_ms": (c3 - c0) * 1000.0,
            "registering_rss_held_mb": (after["VmRSS"] - before["VmRSS"]) / MiB,
            "rss_peak_mb": (after["VmHWM"] - before["VmRSS"]) / MiB, "record_arrays_mb": arrays / MiB,
-           "view_index_mb": views / MiB, "views": int(len(prepared.record.view_poses)),
-           # the nearest-point tables a worker holds (static surfaces, whole mesh) and their packed size in the record
-           "icp_grid_mb": sum(t.grid.nbytes for t in (prepared.icp_target, prepared.full_target)
-                              if t is not None and t.grid is not None) / MiB,
-           "icp_grids_packed_mb": (prepared.record.icp_grid.nbytes + prepared.record.icp_grid_all.nbytes) / MiB}
+           "artifacts_mb": per_method, "view_index_mb": view_bytes / MiB, "views": n_views,
+           "icp_grid_mb": sum(t.grid.nbytes for t in targets.values() if t.grid is not None) / MiB,
+           "icp_grids_packed_mb": packed / MiB}
     if fpfh:
         from tools.eval.fpfh import FpfhBaseline
 
+        target = _static_target(scene)
         t = time.perf_counter()
-        FpfhBaseline().prepare(prepared.icp_target)
+        FpfhBaseline().prepare(target)
         out["fpfh_prepare_ms"] = (time.perf_counter() - t) * 1000.0
     return out
 
 
-def hold_once(model_path: str, threads: int, record_path: str) -> dict:
-    """Runs in a fresh process: a serving worker (models loaded) receives the stored record
-    and builds its PreparedScene; the resident growth while it holds it."""
-    from methods.paper.encoders import ModelBundle
-    from service.scene.registration import PreparedScene
+def hold_once(model_path: str, threads: int, record_path: str, method: str = "views", methods: str = "",
+              preset: str = "") -> dict:
+    """Runs in a fresh process: a serving worker of the deployment (models loaded) receives
+    the stored record and loads it; the resident growth while it holds it."""
+    from service.scene.registration import load_record
     from service.store.base import SceneRecord
 
-    bundle = ModelBundle.load(model_path, threads=threads)
+    deployment = _deployment(method, methods, preset, model_path, threads)
     gc.collect()
     _reset_peak()
     before = _proc_status()
@@ -129,17 +153,12 @@ def hold_once(model_path: str, threads: int, record_path: str) -> dict:
     with np.load(record_path) as z:
         meta = json.loads(str(z["meta"]))
         arrays = {k: z[k] for k in z.files if k != "meta"}
-    from service.pipeline.localize import reads_embeddings
-    from service.settings import Settings
-
-    # as a serving worker with the default settings holds it
-    keep = reads_embeddings(Settings().localize_method)
-    prepared = PreparedScene.from_record(SceneRecord.from_parts(meta, arrays), keep_embeddings=keep)
+    scene = load_record(SceneRecord.from_parts(meta, arrays), deployment)
     ms = (time.perf_counter() - t) * 1000.0
     del arrays
     gc.collect()
     after = _proc_status()
-    assert prepared.static_count >= 0 and bundle is not None
+    assert set(scene.states) == {m.name for m in deployment}, f"the worker loaded only {sorted(scene.states)}"
     return {"worker_load_ms": ms, "rss_held_mb": (after["VmRSS"] - before["VmRSS"]) / MiB,
             "worker_rss_peak_mb": (after["VmHWM"] - before["VmRSS"]) / MiB}
 
@@ -152,6 +171,9 @@ def run(args: argparse.Namespace) -> int:
     info = common.announce_machine()
     sizes = [int(x) for x in args.sizes.split(",") if x.strip()]
     path, n_threads = common.model_dir(args), common.threads(args)
+    settings = common.method_settings(args)
+    deployment = (args.method, args.methods, args.preset)
+    print(f"methods: {', '.join(settings.method_names)} (presets: {common.presets_line(settings)})")
     base = common.load_bench_scene(args.data, args.scene, 0, max_frames=1)
     ctx = mp.get_context("spawn")
     results = []
@@ -171,9 +193,9 @@ def run(args: argparse.Namespace) -> int:
                     one = pool.apply(register_once, (path, n_threads, mesh_path, sem_path,
                                                      json.dumps(common.dynamic_classes(mesh)),
                                                      json.dumps(np.asarray(mesh.up).tolist()),
-                                                     not args.no_fpfh and r == 0, record_path, args.embeddings))
+                                                     not args.no_fpfh and r == 0, record_path, *deployment))
                 with ctx.Pool(1, maxtasksperchild=1) as pool:
-                    one.update(pool.apply(hold_once, (path, n_threads, record_path)))
+                    one.update(pool.apply(hold_once, (path, n_threads, record_path, *deployment)))
                 runs.append(one)
                 prog.update(extra=f"{n} vertices: {runs[-1]['total_ms'] / 1000:.1f} s")
             best = sorted(runs, key=lambda x: x["total_ms"])[len(runs) // 2]
@@ -182,7 +204,7 @@ def run(args: argparse.Namespace) -> int:
             best["repeats_total_ms"] = [x["total_ms"] for x in runs]
             results.append(best)
     figures = {"machine": info, "model": os.path.basename(path), "onnx_threads": n_threads, "source": base.source,
-               "embeddings": args.embeddings, "sizes": results}
+               "methods": settings.method_names, "presets": settings.presets, "sizes": results}
     _report(figures)
     common.write_json(args.out, figures)
     return 0
@@ -192,20 +214,25 @@ def _report(figures: dict) -> None:
     rows = []
     for r in figures["sizes"]:
         s = r["steps_ms"]
-        rows.append([r["vertices"], r["parse_ms"] / 1000, s.get("normals", 0) / 1000, s.get("neighbours", 0) / 1000,
-                     s.get("mesh_encoder", 0) / 1000, r["worker_prepare_ms"] / 1000, r["total_ms"] / 1000,
-                     r["rss_held_mb"], r["registering_rss_held_mb"], r["rss_peak_mb"], r["record_arrays_mb"],
+        rows.append([r["vertices"], r["parse_ms"] / 1000, s.get("normals", 0) / 1000, s.get("views", 0) / 1000,
+                     s.get("neighbours", 0) / 1000, s.get("mesh_encoder", 0) / 1000, r["worker_prepare_ms"] / 1000,
+                     r["total_ms"] / 1000, r["rss_held_mb"], r["registering_rss_held_mb"], r["rss_peak_mb"],
+                     r["record_arrays_mb"],
                      common.ratio(r["total_ms"], r.get("fpfh_prepare_ms") or float("nan"))])
     m = figures["machine"]
-    print(common.table(["vertices", "parse s", "normals s", "neighbours s", "encoder s", "ICP target s", "total s",
-                        "worker MB", "registrar MB", "peak MB", "arrays MB", "x FPFH prep"], rows,
+    print(common.table(["vertices", "parse s", "normals s", "view index s", "neighbours s", "encoder s",
+                        "worker load s", "total s", "worker MB", "registrar MB", "peak MB", "arrays MB",
+                        "x FPFH prep"], rows,
                        title=f"registration per scene ({m['cores']} cores, {m['cpu_model']}, "
                              f"{figures['onnx_threads']} onnxruntime threads)"))
     cores = figures["machine"]["cores"]
     print("CPU seconds of the whole registration (all threads): " + ", ".join(
         f"{r['vertices']}: {r['cpu_ms'] / 1000:.1f} s (>= {r['cpu_ms'] / 1000 / cores:.1f} s wall on {cores} idle cores)"
         for r in figures["sizes"] if "cpu_ms" in r))
-    print("worker MB: resident growth of a serving worker holding the prepared scene; registrar MB: what the "
+    print("MB of arrays in the record, per method: " + "; ".join(
+        f"{r['vertices']} vertices: " + ", ".join(f"{k} {v:.1f}" for k, v in r["artifacts_mb"].items())
+        for r in figures["sizes"]))
+    print("worker MB: resident growth of a serving worker holding the loaded scene; registrar MB: what the "
           "registering process still holds after it (memory the allocators keep); peak MB: during registration; "
           "x FPFH prep: our registration time / the FPFH baseline's per-scene preparation")
     for r in figures["sizes"]:

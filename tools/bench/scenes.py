@@ -1,9 +1,11 @@
 """`reloc bench scenes`: many scenes in Redis, workers with a bounded scene cache.
 
-One scene is prepared once in this process (`prepare_scene`: the same record a PUT would
-store) and written to Redis under `--scenes` ids (a key prefix of this run on 127.0.0.1:6379,
-or a redis-server of our own); then `reloc serve` runs with `--workers` workers sharing that
-Redis, each keeping at most `--cache` prepared scenes. Phases:
+One scene is prepared once in this process (`prepare_record` for the deployment's methods:
+the same record a PUT to the served workers would store) and written to Redis under
+`--scenes` ids (a key prefix of this run on 127.0.0.1:6379, or a redis-server of our own);
+then `reloc serve` runs with `--workers` workers sharing that Redis, each keeping at most
+`--cache` loaded scenes, and running the methods `--method`, `--methods` and `--preset` name
+(RELOC_METHOD, RELOC_METHODS, RELOC_PRESET). Phases:
 - hit: requests spread over as many scenes as the cache holds, after every worker has them
   (`_warm`);
 - miss: requests cycle over all scenes in order, from the first one not cached, so the LRU
@@ -26,32 +28,30 @@ from tools.bench import common
 def add_arguments(p: argparse.ArgumentParser) -> None:
     common.add_common_arguments(p, vertices=60_000)
     p.add_argument("--scenes", type=int, default=50, help="registered scenes")
-    p.add_argument("--cache", type=int, default=4, help="RELOC_CACHE_SCENES: prepared scenes per worker")
+    p.add_argument("--cache", type=int, default=4, help="RELOC_CACHE_SCENES: loaded scenes per worker")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--requests", type=int, default=50, help="timed requests per phase")
     p.add_argument("--concurrency", type=int, default=2, help="clients of the spread phase")
     p.add_argument("--frames", type=int, default=10)
     p.add_argument("--redis-url", help="Redis to use (default: 127.0.0.1:6379 under a prefix, or our own)")
     p.add_argument("--log", help="server log file (default: a temporary file)")
-    p.add_argument("--embeddings", choices=("auto", "always"), default="auto",
-                   help="the service's RELOC_EMBEDDINGS, for the stored records and the workers: auto (the "
-                        "default) stores the mesh encoder's output only for a method that reads it; always for every "
-                        "scene (768 float16 a vertex, which a 'views' worker skips when it reads the record)")
+    common.add_method_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
     from tools.bench.solver import single_threaded_blas
     from methods.paper.encoders import ModelBundle
     from core.progress import Progress
-    from service.runtime import registers_embeddings
-    from service.scene.registration import prepare_scene
-    from service.settings import Settings
+    import methods as registry
+    from methods.base import Resources
+    from service.scene.registration import prepare_record
 
     single_threaded_blas()
     info = common.announce_machine()
     if args.cache >= args.scenes:
         raise SystemExit("--cache must be smaller than --scenes, or nothing ever misses")
     path = common.model_dir(args)
+    settings = common.method_settings(args)
     bench = common.load_bench_scene(args.data, args.scene, args.vertices, max_frames=args.frames)
     frames = bench.frames[: args.frames]
     uploads = [(*common.frame_bytes(f), common.localize_form(f)) for f in frames]
@@ -60,28 +60,30 @@ def run(args: argparse.Namespace) -> int:
     netframes = [bundle.prepare(f.color, f.depth, f.intrinsics) for f in frames[:10]]
     encoder = common.encoder_baseline(bundle, netframes, 30)
     mesh = bench.mesh
-    # the record a PUT to the served workers would store (until session 10 it always carried the
-    # embeddings: 129 MB a record of the 60k-vertex room instead of 41 MB, 6.3 GB in Redis for 50)
-    record = prepare_scene(mesh.vertices, mesh.faces, mesh.colors, mesh.semantic_colors, mesh.movable, mesh.up,
-                           bundle, scene_id="bench-00", model_name=bundle.name,
-                           embed=registers_embeddings(Settings(embeddings=args.embeddings)))
-    del bundle, netframes
+    # the record a PUT to the served workers would store: the artifacts of the methods they run
+    resources = Resources({bundle.name: bundle}, bundle.name)
+    deployment = [registry.build(name, settings.presets, resources) for name in settings.method_names]
+    record = prepare_record(mesh, deployment, "bench-00", bundle.name)
+    del bundle, netframes, deployment, resources
     ids = [f"bench-{i:02d}" for i in range(args.scenes)]
     record_mb = sum(a.nbytes for a in record.arrays().values()) / 2**20
-    print(f"scene: {bench.source} -> {len(mesh.vertices)} vertices, {record_mb:.0f} MB of arrays per record; "
-          f"{args.scenes} scenes, {args.workers} workers x cache {args.cache}")
+    artifacts_mb = {name: art.nbytes / 2**20 for name, art in record.artifacts.items()}
+    print(f"scene: {bench.source} -> {len(mesh.vertices)} vertices, {record_mb:.0f} MB of arrays per record ("
+          + ", ".join(f"{name} {mb:.0f} MB" for name, mb in artifacts_mb.items())
+          + f"); {args.scenes} scenes, {args.workers} workers x cache {args.cache}; methods "
+          f"{', '.join(settings.method_names)} (presets: {common.presets_line(settings)})")
     log = args.log or os.path.join(tempfile.gettempdir(), f"reloc-bench-scenes-{os.getpid()}.log")
     with common.BenchRedis(args.redis_url) as redis:
         store = redis.store()
         prog = Progress(len(ids), "writing scenes to Redis")
         for scene_id in ids:
-            store.put(dataclasses.replace(record, scene_id=scene_id, version=0, extra=dict(record.extra)))
+            store.put(dataclasses.replace(record, scene_id=scene_id, version=0))
             prog.update()
         store.close()
         env = {"RELOC_WORKERS": str(args.workers), "RELOC_STORE": "redis", "RELOC_REDIS_URL": redis.url,
                "RELOC_REDIS_PREFIX": redis.prefix, "RELOC_CACHE_SCENES": str(args.cache),
                "RELOC_MODELS_DIR": args.models_dir, "RELOC_QUEUE_SIZE": str(max(8, args.concurrency)),
-               "RELOC_EMBEDDINGS": args.embeddings}
+               **common.method_env(args)}
         with common.ServerProcess(env, log) as server:
             hot = ids[: args.cache]
             warm_passes = _warm(server.url, hot, uploads, args.workers)
@@ -96,8 +98,8 @@ def run(args: argparse.Namespace) -> int:
     figures = {"machine": info, "model": os.path.basename(path), "vertices": int(len(mesh.vertices)),
                "warm_passes": warm_passes,
                "scenes": args.scenes, "workers": args.workers, "cache_per_worker": args.cache,
-               "record_arrays_mb": record_mb, "embeddings": args.embeddings,
-               "record_embedding_columns": int(record.embeddings.shape[1]), "encoder_alone_ms": encoder,
+               "record_arrays_mb": record_mb, "methods": settings.method_names, "presets": settings.presets,
+               "record_artifacts_mb": artifacts_mb, "encoder_alone_ms": encoder,
                "server_log": log, "phases": {}}
     for name, res in phases.items():
         scene_ms = [float(t.get("scene", np.nan)) for t in res.server_timing]
@@ -113,8 +115,8 @@ def run(args: argparse.Namespace) -> int:
     return 0 if all(not p["errors"] for p in figures["phases"].values()) else 1
 
 
-# A scene lookup that found the prepared scene in the worker's cache takes well under a
-# millisecond (0.3-0.4 ms here); one that read it from Redis and prepared it, 50 ms or more.
+# A scene lookup that finds the loaded scene in the worker's cache takes well under a
+# millisecond; one that reads it from Redis and loads it takes tens of milliseconds or more.
 HIT_MS = 10.0
 
 
@@ -127,9 +129,9 @@ def _warm(url: str, hot: list[str], uploads: list, workers: int, most: int = 30)
     """Localise in the hot scenes until every worker holds them all; returns the passes run.
 
     A client keeps its connection, and the kernel hands each new connection to a worker as it
-    likes, so one pass may leave a worker that never saw some scene, and the hit phase then
-    measured its misses (a p95 of 416 ms against 57 ms in one run). A pass is 2 new clients
-    cycling over the hot scenes; warm means 3 passes per worker in a row without a miss."""
+    likes, so one pass may leave a worker that never saw some scene, and the hit phase would
+    then measure its misses. A pass is 2 new clients cycling over the hot scenes; warm means 3
+    passes per worker in a row without a miss."""
     clean, passes = 0, 0
     while clean < 3 * workers and passes < most:
         res = common.closed_loop(url, hot, uploads, 2, 2 * len(hot), pick="cycle")

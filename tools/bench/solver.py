@@ -40,8 +40,8 @@ def bench_room(subdivisions: int = 7):
 
 def single_threaded_blas() -> None:
     """The solver's matrix products are tiny: OpenBLAS threads only contend for the cores (on
-    a loaded 2-core machine a 512 x 16 x 256 product took 17 ms threaded, 1 ms single); a
-    server runs one such solve per worker, so this is also how it should be deployed."""
+    a loaded machine a threaded product of that size is many times slower than a single-threaded
+    one); a server runs one such solve per worker, so this is also how it should be deployed."""
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:

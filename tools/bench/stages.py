@@ -1,13 +1,15 @@
 """`reloc bench stages`: where the time of one localisation goes, stage by stage.
 
-Each frame goes through the worker's own path without HTTP (`Runtime.localize_sync`: scene
-cache, decode of the uploaded JPEG + 16-bit PNG, then the method's stages: for 'views' (the
-default) query thumbnail, view retrieval, batched ICP from the candidate views, full ICP and
-confidence; for 'paper' preprocess, image encoder, routing, back-projection, RANSAC, ICP,
-confidence) and the response model's JSON serialisation. Routing is
-split per level by timing the routing module's own level functions (level 0 = in-image
-classifier over all vertices, levels 1..6 = descent + confidence head, offset head). Baselines
-measured in the same run: the image encoder alone, and the FPFH baseline of service/eval.
+The scene is registered in process for the methods the flags name (`--method`, `--methods`,
+`--preset`, as RELOC_METHOD, RELOC_METHODS and RELOC_PRESET choose them for the service), then
+each frame goes through the worker's own path without HTTP (`Runtime.localize_sync`: scene cache, decode of the uploaded
+JPEG + 16-bit PNG, then the method's stages: for 'views' (the default) query thumbnail, view
+retrieval, batched ICP from the candidate views, full ICP and confidence; for 'paper'
+preprocess, image encoder, routing, back-projection, RANSAC, ICP, confidence) and the response
+model's JSON serialisation. Routing is split per level by timing the routing module's own
+level functions (level 0 = in-image classifier over all vertices, levels 1..6 = descent +
+confidence head, offset head). Baselines measured in the same run: the image encoder alone,
+and the FPFH baseline of tools/eval.
 """
 from __future__ import annotations
 
@@ -30,8 +32,8 @@ STAGE_LABELS = {"scene": "scene lookup (cache)", "decode": "decode (JPEG + PNG)"
                 "solve_pose": "RANSAC + Kabsch", "refine_icp": "ICP", "confidence": "confidence",
                 "serialise": "serialisation (JSON)"}
 # Stages that are neither the method's network nor its search for the pose (routing, retrieval,
-# RANSAC, ICP): what a request costs around the work it exists for. The pipeline times the
-# first five; this bench times the serialisation itself (`_time_stages`).
+# RANSAC, ICP): what a request costs around the work it exists for. The runtime and the
+# methods time the first five; this bench times the serialisation itself (`_time_stages`).
 OVERHEAD_STAGES = ("scene", "decode", "preprocess", "thumbnail", "confidence")
 
 
@@ -41,9 +43,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--fpfh-runs", type=int, default=5, help="frames for the FPFH baseline (0 = skip it)")
     p.add_argument("--profile", help="also write a cProfile of the timed localisations here (.pstats)")
-    p.add_argument("--route-chunk", type=int, help="RoutingConfig.chunk for this run (default: the routing default)")
-    p.add_argument("--method", choices=("views", "paper", "hybrid"), default="views",
-                   help="localisation method (service.pipeline.localize); default the service's default")
+    p.add_argument("--route-chunk", type=int,
+                   help="RoutingConfig.chunk of the methods that route (paper, hybrid) for this run "
+                        "(default: the routing default)")
+    common.add_method_arguments(p)
 
 
 class RoutingTimer:
@@ -89,21 +92,35 @@ class RoutingTimer:
             del heads.confidence, heads.offset  # back to the class methods
 
 
-def _runtime(bundle, models_dir: str, method: str = "views"):
+def route_overrides(names: list[str], chunk: int | None) -> dict[str, dict]:
+    """Runtime overrides that set RoutingConfig.chunk in every method of `names` that routes."""
+    if not chunk:
+        return {}
+    routing = {"routing": {"chunk": int(chunk)}}
+    out: dict[str, dict] = {}
+    if "paper" in names:
+        out["paper"] = routing
+    if "hybrid" in names:
+        out["hybrid"] = {"paper": routing}
+    return out
+
+
+def _runtime(bundle, args: argparse.Namespace):
     from service.runtime import Runtime
-    from service.settings import Settings
     from service.store.memory import MemoryStore
 
-    settings = Settings(store="memory", sample_scene=False, models_dir=models_dir, workers=1, localize_method=method)
-    return Runtime(settings, MemoryStore(), {bundle.name: bundle})
+    settings = common.method_settings(args, store="memory", sample_scene=False, models_dir=args.models_dir, workers=1)
+    overrides = route_overrides(settings.method_names, args.route_chunk)
+    return Runtime(settings, MemoryStore(), {bundle.name: bundle}, overrides=overrides)
 
 
 def run(args: argparse.Namespace) -> int:
-    from tools.bench.solver import single_threaded_blas
-    from methods.paper.encoders import ModelBundle
+    from core.icp import IcpTarget
     from core.progress import Progress
-    from service.scene.registration import prepare_scene
+    from methods.paper.encoders import ModelBundle
+    from service.scene.registration import prepare_record
     from service.schemas import LocalizeResult
+    from tools.bench.solver import single_threaded_blas
 
     single_threaded_blas()
     info = common.announce_machine()
@@ -115,21 +132,22 @@ def run(args: argparse.Namespace) -> int:
           f"{len(bench.frames)} query frames {bench.frames[0].color.shape[1]}x{bench.frames[0].color.shape[0]}; "
           f"model {bundle.name} ({n_threads} onnxruntime threads, level-0 classifier in "
           f"{'ONNX (in_image.onnx)' if bundle._in_image is not None else 'numpy (no in_image.onnx)'})")
-    runtime = _runtime(bundle, args.models_dir, args.method)
-    if args.route_chunk:
-        from methods.paper.routing import RoutingConfig
-
-        runtime.localize_config.routing = RoutingConfig(chunk=args.route_chunk)
+    runtime = _runtime(bundle, args)
+    presets = runtime.settings.presets
+    print(f"method {args.method}; methods {', '.join(runtime.methods)} "
+          f"(presets: {common.presets_line(runtime.settings)})")
     try:
-        record = prepare_scene(mesh.vertices, mesh.faces, mesh.colors, mesh.semantic_colors, mesh.movable, mesh.up,
-                               bundle, scene_id="bench", model_name=bundle.name)
+        record = prepare_record(mesh, list(runtime.methods.values()), "bench", bundle.name)
         runtime.store.put(record)
         uploads = [common.frame_bytes(f) for f in bench.frames]
         figures = _time_stages(args, runtime, bench, uploads, LocalizeResult, Progress)
         netframes = [bundle.prepare(f.color, f.depth, f.intrinsics) for f in bench.frames[:10]]
         encoder = common.encoder_baseline(bundle, netframes, max(args.frames, 10))
         scene = runtime.cache.get("bench")[0]
-        fpfh = common.fpfh_baseline(scene.icp_target, bench.frames, args.fpfh_runs) if args.fpfh_runs > 0 else None
+        # the static surfaces' ICP target the method built (every method here builds it)
+        target = scene.shared("icp:static", lambda: IcpTarget.from_mesh(scene.mesh.vertices, scene.mesh.faces,
+                                                                        scene.mesh.static))
+        fpfh = common.fpfh_baseline(target, bench.frames, args.fpfh_runs) if args.fpfh_runs > 0 else None
     finally:
         runtime.close()
     figures.update(machine=info, scene={"source": bench.source, "vertices": int(len(mesh.vertices)),
@@ -137,7 +155,8 @@ def run(args: argparse.Namespace) -> int:
                                         "frame_size": [int(bench.frames[0].color.shape[1]),
                                                        int(bench.frames[0].color.shape[0])]},
                    model=bundle.name, onnx_threads=n_threads, encoder_alone_ms=encoder, fpfh_ms=fpfh,
-                   in_image_onnx=bundle._in_image is not None, route_chunk=args.route_chunk, method=args.method)
+                   in_image_onnx=bundle._in_image is not None, route_chunk=args.route_chunk, method=args.method,
+                   presets=presets)
     _report(figures)
     common.write_json(args.out, figures)
     return 0

@@ -11,7 +11,8 @@
 
 Each method is prepared once per scene (`prepare`) and then localises frames; `localize`
 returns a plain dict: world_from_camera (4, 4) | None, confidence, reason, inliers, timing_ms,
-and for the solver-based methods the confidence `features` used by `--calibrate`.
+and, from the methods that compute them, the confidence `features` (with their
+`feature_names`) that `--calibrate` fits.
 """
 from __future__ import annotations
 
@@ -57,7 +58,7 @@ def _no_pose(reason: str, times: dict | None = None, inliers: int = 0) -> dict:
 
 
 class OracleMethod:
-    """Ground-truth correspondences through the same solver and ICP as the pipeline."""
+    """Ground-truth correspondences through the same solver, ICP and confidence as the paper method."""
 
     name = "oracle"
 

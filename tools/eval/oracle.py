@@ -2,8 +2,8 @@
 
 Mesh vertices are projected with the frame's true pose and kept where the frame's depth sees
 them (depth test), as a perfect router would find them: the camera point is back-projected
-from the measured depth at the vertex's pixel, exactly what `pipeline/correspond` does with a
-routed pixel. Noise (metres, Gaussian per axis, on the camera points) and a ratio of outliers
+from the measured depth at the vertex's pixel, exactly what `methods/paper/correspond` does
+with a routed pixel. Noise (metres, Gaussian per axis, on the camera points) and a ratio of outliers
 (world point replaced by a random mesh vertex) make it as hard as wanted.
 """
 from __future__ import annotations

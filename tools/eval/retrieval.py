@@ -7,7 +7,7 @@ the best few with coarse-to-fine point-to-plane ICP and keep the one that fits t
 The database is cached per scene, intrinsics and configuration under data/cache.
 
 The up direction matters: with a wrong one the virtual cameras look at walls sideways and
-nothing is retrieved (the issue measured 0 in that case).
+nothing is retrieved.
 """
 from __future__ import annotations
 

@@ -3,11 +3,13 @@
     reloc eval data/synth-small --split test --held-out --oracle --baseline fpfh --baseline retrieval \
         --stride 4 --out data/eval/synth-small.json --plots data/eval/plots --submission data/eval/ours.txt
 
-Methods: 'ours' (the pipeline; skipped with a warning when no model is installed, unless named
-in --methods), 'oracle' (--oracle), baselines 'fpfh' and 'retrieval' (--baseline). Per-frame
-results go to `<out>.frames.jsonl` as they come, so an interrupted run continues where it
-stopped (same method settings, same frames). `--calibrate` fits the confidence model on the
-primary method's frames (use a validation split) and stores it beside the code.
+Methods: 'ours' (the service's default method, 'views', which reads no network), 'paper' and
+'hybrid' (--methods; they read the installed model, and fail when it is missing), 'oracle'
+(--oracle), baselines 'fpfh' and 'retrieval' (--baseline). `--preset` picks the service
+methods' presets. Per-frame results go to `<out>.frames.jsonl` as they come, so an interrupted
+run continues where it stopped (same method settings, same frames). `--calibrate` fits the
+confidence model of the primary method's feature set on its frames (use a validation split)
+and stores it beside that method's code.
 """
 from __future__ import annotations
 
@@ -42,7 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--baseline", action="append", choices=["fpfh", "retrieval"], default=[],
                    help="classical baseline to run beside ours (repeatable)")
     p.add_argument("--methods", nargs="+", choices=METHOD_NAMES, help="exactly these methods")
-    p.add_argument("--model", help="installed model name for 'ours' (default: the default model)")
+    p.add_argument("--model", help="installed model name for 'paper' and 'hybrid' (default: the default model)")
     p.add_argument("--models-root", default="models")
     p.add_argument("--preset", default="", help="the service methods' presets (RELOC_PRESET syntax: a name, or "
                                                "method=preset,...); the frames' signature records it")
@@ -87,7 +89,7 @@ def _make_methods(args: argparse.Namespace) -> list:
             except RuntimeError as exc:
                 if explicit or args.model:
                     raise
-                print(f"warning: skipping 'ours': {exc}", file=sys.stderr)
+                print(f"warning: skipping {name!r}: {exc}", file=sys.stderr)
         elif name == "ours+keyframes":
             methods.append(OursMethod(args.model, args.models_root, args.seed, "views", args.keyframes, args.preset))
         elif name == "oracle":
@@ -106,7 +108,7 @@ def _make_methods(args: argparse.Namespace) -> list:
         elif name == "retrieval":
             methods.append(RetrievalMethod(args.cache_dir, args.seed))
     if not methods:
-        raise SystemExit("no method to evaluate (no model installed for 'ours'; add --oracle or --baseline)")
+        raise SystemExit("no method to evaluate (add --oracle or --baseline, or install a model for 'paper')")
     return methods
 
 
@@ -289,7 +291,7 @@ def evaluate(args: argparse.Namespace) -> dict:
     print(timing_table(summaries))
     flags = [line for line in (flags_line(n, s) for n, s in summaries.items()) if line]
     if flags:
-        print("status (threshold of the run's localize config):\n" + "\n".join(flags))
+        print("status (threshold of the run's method config):\n" + "\n".join(flags))
     if not any(r.get("has_ground_truth", True) for recs in records.values() for r in recs):
         print("note: these frames have no ground-truth poses (e.g. RIO10's hidden test split): the metrics above "
               "are not measurements; use --submission for the benchmark's server")

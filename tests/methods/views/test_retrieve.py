@@ -9,13 +9,14 @@ from scipy.spatial import cKDTree
 
 from core.geometry import Intrinsics, look_at, rotation_error_deg
 from core.icp import IcpTarget, NearestGrid, icp_source_points
-from methods.views.retrieve import (PreparedViews, RetrieveConfig, batch_icp, batch_score, localize_by_views,
+from core.icp import batch_score
+from methods.views.retrieve import (PreparedViews, RetrieveConfig, batch_icp, localize_by_views,
                                        nearest_views, query_thumbnail, view_cost)
 from core.render import MeshRenderer
 from methods.views.index import THUMB_HEIGHT, THUMB_WIDTH, VIEW_INTRINSICS, ViewIndexConfig, build_view_index
 
 UP = np.array([0.0, 0.0, 1.0])
-SAMPLE = Path(__file__).resolve().parents[2] / "scenes" / "sample"
+SAMPLE = Path(__file__).resolve().parents[3] / "scenes" / "sample"
 
 
 def painted_room():
@@ -204,7 +205,7 @@ def test_sample_scene_frames_localise():
     """The committed sample: the reference mesh of a generated room, queried with frames of a
     changed configuration (moved objects, new lighting), through registration's defaults."""
     from scenes import open_dataset
-    from service.scene.registration import GRID_VOXEL
+    from core.icp import GRID_VOXEL
 
     ds = open_dataset(str(SAMPLE))
     mesh = ds.reference_mesh("sample")

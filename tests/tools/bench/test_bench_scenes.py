@@ -3,19 +3,24 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from service.cli import main
 
 
-def test_bench_scenes_hit_and_miss(model_root, redis_url, tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("RELOC_MESH_CACHE", str(tmp_path / "cache"))
+@pytest.mark.slow
+@pytest.mark.usefixtures("mesh_cache")
+@pytest.mark.redis
+def test_bench_scenes_hit_and_miss(model_root, redis_url, tmp_path, capsys):
     out = tmp_path / "scenes.json"
     assert main(["bench", "scenes", "--data", "scenes/sample", "--vertices", "3000", "--models-dir", str(model_root),
                  "--scenes", "4", "--cache", "1", "--workers", "2", "--requests", "4", "--frames", "2",
-                 "--redis-url", redis_url, "--out", str(out)]) == 0
+                 "--redis-url", redis_url, "--preset", "sparse", "--out", str(out)]) == 0
     f = json.loads(out.read_text())
     assert set(f["phases"]) == {"hit", "miss", "spread"}
-    # the records are what a PUT to these workers stores: the default method reads no embeddings
-    assert f["embeddings"] == "auto" and f["record_embedding_columns"] == 0
+    # the records are what a PUT to these workers stores: the default method's artifacts only
+    assert f["methods"] == ["views"] and f["presets"] == {"views": "sparse"}
+    assert set(f["record_artifacts_mb"]) == {"views"}
     for p in f["phases"].values():
         assert p["errors"] == {} and p["latency_ms"]["n"] == 4
     # warmed until no worker misses a hot scene; then the hit phase hits and the miss phase misses

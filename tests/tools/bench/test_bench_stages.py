@@ -8,24 +8,24 @@ import pytest
 from service.cli import main
 
 
-@pytest.fixture
-def bench_cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("RELOC_MESH_CACHE", str(tmp_path / "cache"))
-
-
 PAPER_STAGES = ("scene", "decode", "preprocess", "encode", "route", "correspond", "solve_pose", "serialise",
                 "route.level0", "route.level6")
 VIEW_STAGES = ("scene", "decode", "thumbnail", "retrieve", "verify", "refine", "confidence", "serialise")
 
 
-@pytest.mark.parametrize("method,expected", [("paper", PAPER_STAGES), ("views", VIEW_STAGES)])
-def test_bench_stages_reports_every_stage(model_root, bench_cache, tmp_path, capsys, method, expected):
+# the views method with its sparse view index: registration in a fraction of the default's time
+@pytest.mark.slow
+@pytest.mark.usefixtures("mesh_cache")
+@pytest.mark.parametrize("method,preset,expected", [("paper", "", PAPER_STAGES), ("views", "sparse", VIEW_STAGES)])
+def test_bench_stages_reports_every_stage(model_root, tmp_path, capsys, method, preset, expected):
     out = tmp_path / "stages.json"
     assert main(["bench", "stages", "--data", "scenes/sample", "--vertices", "3000", "--models-dir", str(model_root),
                  "--frames", "3", "--warmup", "1", "--fpfh-runs", "1", "--threads", "1", "--method", method,
+                 "--preset", preset,
                  "--out", str(out)]) == 0
     f = json.loads(out.read_text())
     assert f["machine"]["cores"] >= 1 and f["machine"]["cpu_model"] and f["method"] == method
+    assert f["presets"][method] == (preset or "default")
     assert abs(f["scene"]["vertices"] - 3000) <= 0.05 * 3000 and f["scene"]["frame_size"] == [640, 480]
     stages = f["stages_ms"]
     for name in expected:
@@ -58,3 +58,23 @@ def test_routing_timer_restores_the_routing_functions(model_root):
         assert routing._descend is not before[0]
     assert routing._descend is before[0] and routing.in_image_probability is before[1]
     assert bundle.heads.confidence == before[2]
+
+
+def test_route_chunk_reaches_every_method_that_routes(model_root):
+    """--route-chunk sets RoutingConfig.chunk of 'paper' and of the paper part of 'hybrid'."""
+    import argparse
+
+    from methods.paper.encoders import DEFAULT_MODEL, ModelBundle
+    from tools.bench import stages
+
+    parser = argparse.ArgumentParser()
+    stages.add_arguments(parser)
+    args = parser.parse_args(["--models-dir", str(model_root), "--method", "hybrid", "--route-chunk", "512"])
+    bundle = ModelBundle.load(str(model_root / DEFAULT_MODEL), threads=1)
+    runtime = stages._runtime(bundle, args)
+    try:
+        assert list(runtime.methods) == ["views", "paper", "hybrid"]
+        assert runtime.methods["paper"].config.routing.chunk == 512
+        assert runtime.methods["hybrid"].paper.config.routing.chunk == 512
+    finally:
+        runtime.close()

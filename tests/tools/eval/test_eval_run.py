@@ -3,7 +3,6 @@ from __future__ import annotations
 import argparse
 import json
 
-import numpy as np
 import pytest
 
 import scenes
@@ -24,6 +23,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+@pytest.mark.slow
 def test_eval_oracle_and_fpfh_report_plots_submission_resume(dataset, tmp_path, monkeypatch):
     monkeypatch.setattr(scenes, "open_dataset", lambda path: dataset, raising=False)
     out = tmp_path / "report.json"
@@ -55,14 +55,16 @@ def test_eval_oracle_and_fpfh_report_plots_submission_resume(dataset, tmp_path, 
     assert again["methods"]["fpfh"]["pose_5cm_5deg"] == report["methods"]["fpfh"]["pose_5cm_5deg"]
 
 
-def test_eval_without_model_skips_ours_unless_asked(dataset, tmp_path, monkeypatch):
+def test_eval_without_model_runs_ours_and_skips_paper_unless_asked(dataset, tmp_path, monkeypatch):
+    """'ours' (the views method) reads no network and runs without a model; 'paper' needs one."""
     monkeypatch.setattr(scenes, "open_dataset", lambda path: dataset, raising=False)
     args = parse(["tiny", "--oracle", "--max-frames", "2", "--models-root", str(tmp_path / "none"),
-                  "--out", str(tmp_path / "r.json")])
+                  "--preset", "sparse", "--out", str(tmp_path / "r.json")])
     report = eval_run.evaluate(args)
-    assert list(report["methods"]) == ["oracle"] and report["frames"] == 2
+    assert list(report["methods"]) == ["ours", "oracle"] and report["frames"] == 2
+    assert report["primary_method"] == "ours"
     with pytest.raises(RuntimeError, match="not installed"):
-        eval_run.evaluate(parse(["tiny", "--methods", "ours", "--models-root", str(tmp_path / "none"),
+        eval_run.evaluate(parse(["tiny", "--methods", "paper", "--models-root", str(tmp_path / "none"),
                                  "--out", str(tmp_path / "r2.json")]))
 
 
@@ -103,7 +105,9 @@ def test_mesh_vertices_registers_a_decimated_mesh_cached_apart(dataset, tmp_path
     """--mesh-vertices N: every method sees the scene's mesh decimated to about N vertices, and
     those frames are cached under other signatures than the stored mesh's."""
     monkeypatch.setattr(scenes, "open_dataset", lambda path: dataset, raising=False)
-    monkeypatch.setenv("RELOC_MESH_CACHE", str(tmp_path / "meshes"))
+    from scenes import resample
+
+    monkeypatch.setattr(resample, "cache_dir", lambda: tmp_path / "meshes")
     seen: list[int] = []
     original = OracleMethod.prepare
 
@@ -125,8 +129,9 @@ def test_mesh_vertices_registers_a_decimated_mesh_cached_apart(dataset, tmp_path
     assert list((tmp_path / "meshes").glob("mesh-*.npz"))   # the decimation is cached for the next run
 
 
-def test_ours_signature_follows_the_weights_not_the_model_card(tmp_path):
-    """Cached frames are reused across edits of the model card, never across retrained weights."""
+def test_paper_signature_follows_the_weights_not_the_model_card(tmp_path):
+    """Cached frames of a method that reads the networks are reused across edits of the model
+    card, never across retrained weights; 'ours' (views) reads no weights at all."""
     import os
     import shutil
 
@@ -135,9 +140,11 @@ def test_ours_signature_follows_the_weights_not_the_model_card(tmp_path):
     root = tmp_path / "models"
     shutil.copytree("models/gatsloc-cpu", root / "gatsloc-cpu")
     model = root / "gatsloc-cpu"
-    before = OursMethod(models_root=str(root)).signature()
+    before = OursMethod(models_root=str(root), pipeline="paper").signature()
+    views = OursMethod(models_root=str(root)).signature()
     (model / "MODEL_CARD.md").write_text("edited\n")
-    assert OursMethod(models_root=str(root)).signature() == before
+    assert OursMethod(models_root=str(root), pipeline="paper").signature() == before
     heads = model / "heads.npz"
     os.utime(heads, (heads.stat().st_atime, heads.stat().st_mtime + 10))
-    assert OursMethod(models_root=str(root)).signature() != before
+    assert OursMethod(models_root=str(root), pipeline="paper").signature() != before
+    assert OursMethod(models_root=str(root)).signature() == views

@@ -1,0 +1,249 @@
+"""`reloc results`: run the evaluations and benchmarks behind docs/results.md and write it.
+
+Each step is one repo command (`reloc synth`, `reloc eval` or `reloc bench`); its JSON output
+lands under `--work` (default data/results/), and a step whose output is there is not run again,
+so an interrupted run resumes where it stopped (`--fresh` runs everything again). The page is
+then written from those outputs alone: every table carries the commands that made its rows.
+`--quick` runs a small plan on a tiny synthetic set (the test of this script uses it).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from core.progress import Progress
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+KITCHEN = REPO_ROOT.parent / "shared" / "data" / "7scenes-redkitchen"
+
+
+@dataclass
+class Step:
+    """One command; `out` is the JSON it writes (None for data recipes, which write folders)."""
+
+    key: str
+    argv: list[str]
+    out: str | None = None
+    done_when: str | None = None   # a path whose existence means the step ran (data recipes)
+    needs: Callable[[], str | None] = field(default=lambda: None)   # a reason to skip, or None
+
+    def command(self) -> str:
+        return "reloc " + " ".join(shlex.quote(a) for a in self.argv)
+
+
+def _kitchen_missing() -> str | None:
+    return None if KITCHEN.exists() else f"{KITCHEN} is not here"
+
+
+def full_plan(work: str, data: str) -> list[Step]:
+    d, w = data, work
+    ev = ["eval"]
+    bench_scene = ["--data", f"{d}/heldout", "--scene", "seq02"]
+    return [
+        Step("synth-heldout", ["synth", "--out", f"{d}/heldout", "--scenes", "4", "--configs", "4", "--frames", "30",
+                               "--seed", "11", "--held-out", "3"], done_when=f"{d}/heldout/.complete"),
+        Step("synth-calib48", ["synth", "--out", f"{d}/calib48", "--scenes", "48", "--configs", "2", "--frames", "30",
+                               "--seed", "12", "--held-out", "47"], done_when=f"{d}/calib48/.complete"),
+        Step("eval-calib48", [*ev, f"{d}/calib48", "--split", "val", "--methods", "ours", "--fresh",
+                              "--out", f"{w}/eval-calib48.json"], f"{w}/eval-calib48.json"),
+        Step("eval-heldout", [*ev, f"{d}/heldout", "--split", "test", "--methods", "ours", "paper", "hybrid",
+                              "retrieval", "--stride", "3", "--fresh", "--out", f"{w}/eval-heldout.json"],
+             f"{w}/eval-heldout.json"),
+        Step("eval-heldout-30k", [*ev, f"{d}/heldout", "--split", "test", "--methods", "ours", "--stride", "3",
+                                  "--fresh", "--mesh-vertices", "30000", "--out", f"{w}/eval-heldout-30k.json"],
+             f"{w}/eval-heldout-30k.json"),
+        Step("eval-kitchen", [*ev, str(KITCHEN), "--split", "test", "--methods", "ours", "--stride", "1", "--fresh",
+                              "--out", f"{w}/eval-kitchen.json"], f"{w}/eval-kitchen.json", needs=_kitchen_missing),
+        Step("bench-stages", ["bench", "stages", *bench_scene, "--out", f"{w}/bench-stages.json"],
+             f"{w}/bench-stages.json"),
+        Step("bench-stages-paper", ["bench", "stages", *bench_scene, "--fpfh-runs", "0", "--method", "paper",
+                                    "--out", f"{w}/bench-stages-paper.json"], f"{w}/bench-stages-paper.json"),
+        Step("bench-http", ["bench", "http", *bench_scene, "--concurrency", "1,2,4,8", "--workers", "1,2",
+                            "--requests", "60", "--out", f"{w}/bench-http.json"], f"{w}/bench-http.json"),
+        Step("bench-registration", ["bench", "registration", *bench_scene, "--sizes", "25000,50000,100000,200000",
+                                    "--no-fpfh", "--out", f"{w}/bench-registration.json"],
+             f"{w}/bench-registration.json"),
+        Step("bench-scenes", ["bench", "scenes", *bench_scene, "--out", f"{w}/bench-scenes.json"],
+             f"{w}/bench-scenes.json"),
+    ]
+
+
+def quick_plan(work: str, data: str) -> list[Step]:
+    d, w = data, work
+    return [
+        Step("synth-tiny", ["synth", "--out", f"{d}/tiny", "--scenes", "1", "--configs", "2", "--frames", "4",
+                            "--seed", "5", "--held-out", "0", "--width", "160", "--height", "120"],
+             done_when=f"{d}/tiny/.complete"),
+        Step("eval-tiny", ["eval", f"{d}/tiny", "--split", "val", "--methods", "ours", "--fresh",
+                           "--preset", "sparse", "--out", f"{w}/eval-tiny.json"], f"{w}/eval-tiny.json"),
+    ]
+
+
+# ---------------------------------------------------------------------- tables
+
+
+def _load(path: str | None) -> dict[str, Any] | None:
+    if path is None or not os.path.exists(path):
+        return None
+    with open(path) as f:
+        return json.load(f)  # type: ignore[no-any-return]
+
+
+def _f(x: Any, digits: int = 3) -> str:
+    return "" if x is None else f"{x:.{digits}f}"
+
+
+def _flags(s: dict[str, Any]) -> str:
+    f = s.get("flags") or {}
+    if not f:
+        return ""
+    wrong = f.get("wrong_ok", 0) + f.get("wrong_limited", 0)
+    right = f.get("right_ok", 0) + f.get("right_limited", 0)
+    return (f"{f.get('wrong_limited', 0)} of {wrong} wrong, {f.get('right_limited', 0)} of {right} right; "
+            f"wrong but `ok`: {f.get('wrong_ok', 0)}")
+
+
+def accuracy_table(rows: list[tuple[str, Step]]) -> list[str]:
+    out = ["| data | method | Pose(5 cm, 5 deg) | median error | flagged `limited` | s a frame | frames |",
+           "| --- | --- | --- | --- | --- | --- | --- |"]
+    commands = []
+    for label, step in rows:
+        report = _load(step.out)
+        if report is None:
+            continue
+        for name, s in report["methods"].items():
+            out.append(f"| {label} | {name} | **{_f(s.get('pose_5cm_5deg'))}** | "
+                       f"{_f(100 * s['median_translation_m'], 1)} cm, {_f(s['median_rotation_deg'], 2)} deg | "
+                       f"{_flags(s)} | {_f(s.get('median_seconds_per_frame'))} | {s.get('frames')} |")
+        commands.append(step.command())
+    return [*out, "", "```sh", *commands, "```"] if commands else []
+
+
+def _ms(s: dict[str, Any] | None) -> str:
+    return "" if not s else f"median {s['median']:.1f} ms, p95 {s['p95']:.1f} ms"
+
+
+def speed_rows(steps: dict[str, Step]) -> list[str]:
+    out = ["| what | figure | command |", "| --- | --- | --- |"]
+    for key, label in (("bench-stages", "one localisation in process, default method"),
+                       ("bench-stages-paper", "one localisation in process, `paper`")):
+        fig = _load(steps[key].out) if key in steps else None
+        if fig:
+            stages = ", ".join(f"{k} {v['median']:.1f}" for k, v in fig.get("stages_ms", {}).items())
+            out.append(f"| {label} ({fig.get('frames')} frames) | {_ms(fig.get('total_ms'))}; stages (median ms): "
+                       f"{stages} | `{steps[key].command()}` |")
+    fig = _load(steps["bench-http"].out) if "bench-http" in steps else None
+    for r in (fig or {}).get("runs", []):
+        if "latency_ms" in r:
+            out.append(f"| HTTP, {r['workers']} worker(s), concurrency {r['concurrency']} | {_ms(r['latency_ms'])}; "
+                       f"{r['requests_per_s']:.1f} localisations/s, errors {sum((r.get('errors') or {}).values())} | "
+                       f"`{steps['bench-http'].command()}` |")
+    fig = _load(steps["bench-registration"].out) if "bench-registration" in steps else None
+    for r in (fig or {}).get("sizes", []):
+        held = r.get("rss_held_mb")
+        out.append(f"| registration, {r['vertices']} vertices | {r['total_ms'] / 1000:.1f} s; a worker holds "
+                   f"{_f(held, 0)} MB; {_f(r.get('record_arrays_mb'), 0)} MB in the store | "
+                   f"`{steps['bench-registration'].command()}` |")
+    fig = _load(steps["bench-scenes"].out) if "bench-scenes" in steps else None
+    for name, p in (fig or {}).get("phases", {}).items():
+        out.append(f"| {fig['scenes']} scenes in Redis, {fig['workers']} workers, phase {name} | "
+                   f"{_ms(p['latency_ms'])}; scene lookup {_ms(p.get('server_scene_ms'))}; cache misses "
+                   f"{p.get('cache_misses')} | `{steps['bench-scenes'].command()}` |")
+    return out if len(out) > 2 else []
+
+
+def page(steps: list[Step], machine: str) -> str:
+    by_key = {s.key: s for s in steps}
+    labels = [("48 unseen rooms, `calib48` val, changed configuration", "eval-calib48"),
+              ("unseen rooms, `heldout` test, every 3rd frame", "eval-heldout"),
+              ("the same rooms decimated to 30k vertices", "eval-heldout-30k"),
+              ("7-Scenes redkitchen, real Kinect frames, test half", "eval-kitchen"),
+              ("tiny synthetic set", "eval-tiny")]
+    rows = [(label, by_key[key]) for label, key in labels if key in by_key]
+    recipes = [s for s in steps if s.argv[0] == "synth"]
+    lines = ["# Results", "",
+             "Written by `reloc results` (`make results`) from the outputs of the commands beside each table; "
+             "do not edit by hand. "
+             f"Machine: {machine}. Written {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M')} UTC.", "",
+             "## Data", "", "```sh", *[s.command() for s in recipes], "```", "",
+             "`heldout` and `calib48` are rooms no network was trained on; their test and validation "
+             "configurations move, remove and add objects and change the light. `calib48` validation frames fit the "
+             "views method's confidence model (`reloc eval ... --calibrate`); the held-out rooms and the kitchen are "
+             "used for neither training nor fitting. Pose(5 cm, 5 deg) is the share of frames within both; "
+             "`flagged` counts the answers that are `limited`.", "",
+             "## Accuracy", "", *accuracy_table(rows), ""]
+    speed = speed_rows(by_key)
+    if speed:
+        lines += ["## Speed and scale", "", "640x480 RGB-D frames (JPEG + 16-bit PNG), the held-out room seq02 "
+                  "resampled to 60k vertices.", "", *speed, ""]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- running
+
+
+def _machine() -> str:
+    cpu = "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return f"{os.cpu_count()} cores, {cpu}"
+
+
+def _done(step: Step) -> bool:
+    marker = step.done_when or step.out
+    return marker is not None and os.path.exists(marker)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default=str(REPO_ROOT / "docs" / "results.md"), help="the page to write")
+    p.add_argument("--work", default="data/results", help="where the steps' JSON outputs are kept")
+    p.add_argument("--data", default="data", help="where the data recipes write their sets")
+    p.add_argument("--only", help="comma list of step keys to run (the page is written from all outputs)")
+    p.add_argument("--fresh", action="store_true", help="run every step again")
+    p.add_argument("--quick", action="store_true", help="a small plan on a tiny synthetic set")
+    p.add_argument("--list", action="store_true", help="print the plan and exit")
+
+
+def run(args: argparse.Namespace) -> int:
+    steps = (quick_plan if args.quick else full_plan)(args.work, args.data)
+    if args.list:
+        for s in steps:
+            print(f"{s.key:20s} {'done' if _done(s) else 'todo'}  {s.command()}")
+        return 0
+    only = set(args.only.split(",")) if args.only else None
+    todo = [s for s in steps if (only is None or s.key in only) and (args.fresh or not _done(s))]
+    os.makedirs(args.work, exist_ok=True)
+    progress = Progress(len(todo), "results")
+    failed = []
+    for step in todo:
+        reason = step.needs()
+        if reason:
+            print(f"skipping {step.key}: {reason}", file=sys.stderr)
+            progress.update()
+            continue
+        print(f"$ {step.command()}", file=sys.stderr, flush=True)
+        t0 = time.perf_counter()
+        rc = subprocess.call([sys.executable, "-m", "service.cli", *step.argv], cwd=os.getcwd())
+        if rc != 0:
+            failed.append(step.key)
+            print(f"{step.key} failed (exit {rc}) after {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+        elif step.done_when:
+            Path(step.done_when).touch()
+        progress.update()
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(page(steps, _machine()))
+    print(f"wrote {args.out}" + (f"; failed: {', '.join(failed)}" if failed else ""))
+    return 1 if failed else 0
