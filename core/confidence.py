@@ -8,11 +8,12 @@ prior (monotone in the obvious directions, not fitted) is used, and `calibrated`
 from __future__ import annotations
 
 import json
-import math
 import logging
+import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt

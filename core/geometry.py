@@ -41,12 +41,12 @@ class Intrinsics:
         """(3, 3) float64 K."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
-    def scaled(self, width: int, height: int) -> "Intrinsics":
+    def scaled(self, width: int, height: int) -> Intrinsics:
         """The same camera seen through an image resized to `width` x `height`."""
         sx, sy = width / self.width, height / self.height
         return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, width, height)
 
-    def rotated_to_landscape(self) -> "Intrinsics":
+    def rotated_to_landscape(self) -> Intrinsics:
         """Intrinsics of the image rotated 90 degrees clockwise (np.rot90(img, k=-1)).
 
         A portrait pixel (u, v) goes to (u', v') = (H - v, u) in the rotated image, so the
@@ -201,7 +201,7 @@ def parent_cell(cell: np.ndarray, level: int) -> np.ndarray:
     return parent
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def children_table(level: int) -> np.ndarray:
     """(cells at level, k) int64: the flat indices at level+1 of each cell's children,
     in a fixed order (k = 2 for level 0, else 4). Made once per level and read-only: routing

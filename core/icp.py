@@ -177,7 +177,7 @@ class NearestGrid:
 
     @classmethod
     def unpack(cls, blob: np.ndarray, meta: dict[str, Any] | None, points: np.ndarray,
-               voxel: float | None = None) -> "NearestGrid | None":
+               voxel: float | None = None) -> NearestGrid | None:
         """The grid `pack` wrote for these `points` (N, 3) float64 (and, when given, this voxel
         size), or None when the blob does not belong to them (another point set, another layout,
         a damaged record): the caller then builds it again, so a bad blob costs time, never a
@@ -190,7 +190,8 @@ class NearestGrid:
                 return None
             voxel, margin = float(meta["voxel"]), float(meta["margin"])
             origin, shape = cls._frame(points, voxel, margin)
-            if tuple(int(x) for x in meta["shape"]) != shape or not np.allclose(origin, meta["origin"], rtol=0, atol=1e-9):
+            if (tuple(int(x) for x in meta["shape"]) != shape
+                    or not np.allclose(origin, meta["origin"], rtol=0, atol=1e-9)):
                 return None
             expected = 4 * int(np.prod(shape))
             inflate = decompressobj()   # bounded: a damaged blob cannot inflate past the table
@@ -212,7 +213,7 @@ class NearestGrid:
         return int(self.table.nbytes)
 
     @classmethod
-    def for_points(cls, points: np.ndarray, voxel: float | None) -> "NearestGrid | None":
+    def for_points(cls, points: np.ndarray, voxel: float | None) -> NearestGrid | None:
         """The grid of `points` (N, 3) float64 at `voxel` (coarsened by `voxel_for`); None when
         there is none to build (no voxel asked for, no points, a room too large)."""
         v = cls.voxel_for(points, voxel) if voxel else None
@@ -292,7 +293,7 @@ class IcpTarget:
 
     @classmethod
     def from_arrays(cls, points: np.ndarray, normals: np.ndarray, grid_voxel: float | None = None,
-                    colors: np.ndarray | None = None, grid: NearestGrid | None = None) -> "IcpTarget":
+                    colors: np.ndarray | None = None, grid: NearestGrid | None = None) -> IcpTarget:
         """points, normals: (N, 3) world frame (normals need not be unit length); grid_voxel:
         metres, build a NearestGrid of that voxel size for fast matching, unless `grid` (built
         for these points, e.g. unpacked from the store) is given; colors: (N, 3) vertex
@@ -353,7 +354,7 @@ class IcpTarget:
     @classmethod
     def from_mesh(cls, vertices: np.ndarray, faces: np.ndarray, static: np.ndarray | None = None,
                   grid_voxel: float | None = None, colors: np.ndarray | None = None,
-                  spacing: float | None = SURFACE_SPACING) -> "IcpTarget":
+                  spacing: float | None = SURFACE_SPACING) -> IcpTarget:
         """Target from a triangle mesh: vertex normals from the faces, only `static` vertices
         ((N,) bool, default all) kept, and the static faces' surface samples (`target_arrays`)."""
         import open3d as o3d

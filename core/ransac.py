@@ -54,7 +54,7 @@ class RansacConfig:
     min_inliers: int = 6                # fewer: no pose ('low_inliers')
 
     @classmethod
-    def paper(cls) -> "RansacConfig":
+    def paper(cls) -> RansacConfig:
         """Algorithm 1 as published: 1024 draws, uniform sampling, inverse-MSE score, no refit."""
         return cls(max_draws=1024, score="inverse_mse", weighted_sampling=False, confidence=1.0, refine_iterations=0)
 

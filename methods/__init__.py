@@ -7,16 +7,35 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import logging
+import os
 from typing import Any
 
 from methods.base import Method, Resources, merge
 
 # name -> "module:class"; imported when first used, so a deployment imports only what it runs
+log = logging.getLogger("reloc.methods")
+
 REGISTRY: dict[str, str] = {
     "views": "methods.views:Views",
     "paper": "methods.paper:Paper",
     "hybrid": "methods.hybrid:Hybrid",
 }
+
+
+def load_models(models_dir: str | os.PathLike[str], threads: int) -> dict[str, Any]:
+    """Every model installed under models_dir (one folder each), by folder name: the networks
+    that methods with `needs_models` read. A broken one is logged and skipped, so that it
+    cannot keep the others from serving."""
+    from methods.paper.encoders import ModelBundle, available_models
+
+    out: dict[str, Any] = {}
+    for name, path in available_models(str(models_dir)).items():
+        try:
+            out[name] = ModelBundle.load(path, threads=threads)
+        except Exception as exc:  # any failure to load is a broken model
+            log.error("model not loaded", extra={"model": name, "error": f"{type(exc).__name__}: {exc}"})
+    return out
 
 
 def method_class(name: str) -> type[Method[Any, Any]]:

@@ -14,8 +14,9 @@ from __future__ import annotations
 import abc
 import dataclasses
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar, Generic, TypeVar
+from typing import Any, ClassVar, Generic, TypeVar
 
 import numpy as np
 
@@ -26,6 +27,9 @@ from core.timing import StageClock
 C = TypeVar("C")
 S = TypeVar("S")
 T = TypeVar("T")
+
+# The model a registration uses when it names none (a folder under the models directory).
+DEFAULT_MODEL = "gatsloc-cpu"
 
 # Below it an answer is 'limited'; chosen on validation frames of unseen rooms
 # (`reloc eval --calibrate` prints what each threshold flags).
@@ -150,7 +154,7 @@ class Method(abc.ABC, Generic[C, S]):
     needs_models: ClassVar[bool] = False
     format: ClassVar[int] = 1
 
-    def __init__(self, config: C, resources: "Resources | None" = None) -> None:
+    def __init__(self, config: C, resources: Resources | None = None) -> None:
         self.config = config
         self.resources = resources or Resources()
 

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from typing_extensions import override
+
 from core.timing import StageClock
 from methods.base import Artifacts, Frame, LoadedScene, Method, Outcome, Registration, Resources
 from methods.paper import Paper, PaperConfig
@@ -37,9 +39,11 @@ class Hybrid(Method[HybridConfig, None]):
         self.views = Views(config.views, self.resources)
         self.paper = Paper(config.paper, self.resources)
 
+    @override
     def prepare(self, registration: Registration, clock: StageClock) -> Artifacts:
         return Artifacts(format=self.format)
 
+    @override
     def load(self, scene: LoadedScene) -> None:
         return None
 

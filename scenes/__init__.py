@@ -30,4 +30,5 @@ def open_dataset(path: str) -> Dataset:
         return SevenScenesDataset(path)
     if is_rio10(path):
         return RIO10Dataset(path)
-    raise ValueError(f"{path}: not a synthetic (manifest.json), RIO10 (seqXX/seqXX_YY), 7-Scenes (frames/) or sample-scene folder")
+    raise ValueError(f"{path}: not a synthetic (manifest.json), RIO10 (seqXX/seqXX_YY), 7-Scenes (frames/) "
+                     "or sample-scene folder")

@@ -5,8 +5,9 @@ implement it. Frames are decoded lazily, one at a time.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Iterator, Protocol
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 

@@ -30,7 +30,8 @@ def resample_mesh(mesh: SceneMesh, vertices: int, cache_key: str | None = None) 
     as its dataset path and scene) is given."""
     cache = None
     if cache_key:
-        digest = hashlib.sha1(f"{cache_key}:{len(mesh.vertices)}:{len(mesh.faces)}:{vertices}".encode()).hexdigest()[:16]
+        key = f"{cache_key}:{len(mesh.vertices)}:{len(mesh.faces)}:{vertices}"
+        digest = hashlib.sha1(key.encode()).hexdigest()[:16]
         cache = cache_dir() / f"mesh-{digest}.npz"
         if cache.exists():
             with np.load(cache) as z:

@@ -26,14 +26,14 @@ import glob
 import json
 import os
 import re
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 
+from core.geometry import Intrinsics
 from scenes.dataset import Frame, SceneMesh, SequenceRef
 from scenes.files import read_color, read_depth, read_pose, resize_depth_nearest
 from scenes.plyio import read_ply
-from core.geometry import Intrinsics
 
 _SEQ = re.compile(r"^seq(\d+)_(\d+)$")
 # NYU40 ids of classes that move between RIO10 scans (chair, pillow, clothes, books, paper,
@@ -49,7 +49,8 @@ def find_sequence_dirs(root: str) -> dict[str, str]:
     for pattern in ("seq*_*", "seq*/seq*_*", "scene*/seq*/seq*_*"):
         for d in sorted(glob.glob(os.path.join(root, pattern))):
             name = os.path.basename(d)
-            if _SEQ.match(name) and os.path.isdir(d) and name not in out and glob.glob(os.path.join(d, "frame-*.color.jpg")):
+            if (_SEQ.match(name) and os.path.isdir(d) and name not in out
+                    and glob.glob(os.path.join(d, "frame-*.color.jpg"))):
                 out[name] = d
     return out
 
@@ -98,6 +99,10 @@ class RIO10Dataset:
         self._dirs = find_sequence_dirs(root)
         if not self._dirs:
             raise ValueError(f"{root}: no RIO10 sequence folders (seqXX_YY with *.color.jpg)")
+        # per-instance caches (functools.lru_cache on the methods would keep every instance alive)
+        self._mesh = functools.lru_cache(maxsize=8)(self._read_mesh)
+        self._up = functools.lru_cache(maxsize=64)(self._find_up)
+        self.intrinsics = functools.lru_cache(maxsize=256)(self._read_intrinsics)
 
     def sequences(self, split: str | None = None, held_out: bool | None = None) -> list[SequenceRef]:
         out = []
@@ -125,8 +130,7 @@ class RIO10Dataset:
                 return c
         return None
 
-    @functools.lru_cache(maxsize=8)
-    def _mesh(self, scene: str, sequence: str) -> SceneMesh | None:
+    def _read_mesh(self, scene: str, sequence: str) -> SceneMesh | None:
         folder = self._models_dir(scene, sequence)
         if folder is None:
             return None
@@ -180,8 +184,7 @@ class RIO10Dataset:
             return np.zeros((0, 3), dtype=np.uint8)
         return np.unique(mesh.semantic_colors[mesh.movable], axis=0)
 
-    @functools.lru_cache(maxsize=64)
-    def _up(self, scene: str) -> np.ndarray:
+    def _find_up(self, scene: str) -> np.ndarray:
         """World up from the reference sequence's camera poses: the mean image-up (-y) axis,
         snapped to a world axis when within 15 degrees."""
         ref = next((s for s in self.sequences() if s.scene == scene and s.split == "train"), None)
@@ -203,8 +206,7 @@ class RIO10Dataset:
         return axis if float(up @ axis) > np.cos(np.radians(15)) else up
 
     # -------------------------------------------------------------- frames
-    @functools.lru_cache(maxsize=256)
-    def intrinsics(self, seq: SequenceRef) -> Intrinsics:
+    def _read_intrinsics(self, seq: SequenceRef) -> Intrinsics:
         d = self._dirs[seq.sequence]
         if os.path.exists(os.path.join(d, "camera.yaml")):
             return parse_camera_yaml(os.path.join(d, "camera.yaml"))

@@ -6,14 +6,14 @@ from __future__ import annotations
 import json
 import os
 import re
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 
+from core.geometry import Intrinsics
 from scenes.dataset import Frame, SceneMesh, SequenceRef
 from scenes.files import read_color, read_depth, read_pose
 from scenes.synthetic import mesh_from_files
-from core.geometry import Intrinsics
 
 SCENE = "sample"
 SEQUENCE = SequenceRef(SCENE, "sample_02", "test", True)
@@ -39,16 +39,16 @@ class SampleDataset:
         ok = (split is None or split == SEQUENCE.split) and (held_out is None or held_out == SEQUENCE.held_out)
         return [SEQUENCE] if ok else []
 
-    def reference_mesh(self, scene: str = SCENE) -> SceneMesh:
+    def reference_mesh(self, _scene: str = SCENE) -> SceneMesh:
         if self._mesh is None:
             self._mesh = mesh_from_files(os.path.join(self.root, "mesh.ply"), os.path.join(self.root, "semantic.ply"),
                                          self.dynamic_colors(), np.array(self.info["up"], dtype=np.float64))
         return self._mesh
 
-    def sequence_mesh(self, seq: SequenceRef) -> SceneMesh | None:
+    def sequence_mesh(self, _seq: SequenceRef) -> SceneMesh | None:
         return None
 
-    def dynamic_colors(self, scene: str = SCENE) -> np.ndarray:
+    def dynamic_colors(self, _scene: str = SCENE) -> np.ndarray:
         return np.array(self.info["dynamic_classes"], dtype=np.uint8).reshape(-1, 3)
 
     def frame_names(self, seq: SequenceRef = SEQUENCE) -> list[str]:

@@ -11,14 +11,14 @@ from __future__ import annotations
 
 import os
 import re
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 
+from core.geometry import Intrinsics
 from scenes.dataset import Frame, SceneMesh, SequenceRef
 from scenes.files import read_color, read_depth, read_pose
 from scenes.plyio import read_ply
-from core.geometry import Intrinsics
 
 SCENE = "redkitchen"
 UP = np.array([0.0, -1.0, 0.0])
@@ -60,7 +60,7 @@ class SevenScenesDataset:
             return train[:: self.val_stride]
         return [i for i in self._indices if i >= self.split_at]
 
-    def reference_mesh(self, scene: str = SCENE) -> SceneMesh:
+    def reference_mesh(self, _scene: str = SCENE) -> SceneMesh:
         if self._mesh is None:
             m = read_ply(os.path.join(self.root, "mesh.ply"))
             n = len(m.vertices)
@@ -69,10 +69,10 @@ class SevenScenesDataset:
                                    UP.copy())
         return self._mesh
 
-    def sequence_mesh(self, seq: SequenceRef) -> SceneMesh | None:
+    def sequence_mesh(self, _seq: SequenceRef) -> SceneMesh | None:
         return self.reference_mesh()  # static scene: every sequence sees the reference
 
-    def dynamic_colors(self, scene: str = SCENE) -> np.ndarray:
+    def dynamic_colors(self, _scene: str = SCENE) -> np.ndarray:
         return np.zeros((0, 3), dtype=np.uint8)
 
     def frame_names(self, seq: SequenceRef) -> list[str]:
@@ -82,7 +82,8 @@ class SevenScenesDataset:
         index = int(name.split("frame-")[-1])
         color = read_color(self._path(index, "color.jpg"))
         depth = read_depth(self._path(index, "depth.png"), 1000.0, (0, 65535))
-        return Frame(f"{seq.sequence}/frame-{index:06d}", color, depth, self._intr, read_pose(self._path(index, "pose.txt")))
+        return Frame(f"{seq.sequence}/frame-{index:06d}", color, depth, self._intr,
+                     read_pose(self._path(index, "pose.txt")))
 
     def frames(self, seq: SequenceRef, stride: int = 1) -> Iterator[Frame]:
         for name in self.frame_names(seq)[::max(1, stride)]:

@@ -4,14 +4,14 @@ from __future__ import annotations
 import functools
 import json
 import os
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 
+from core.geometry import Intrinsics
 from scenes.dataset import Frame, SceneMesh, SequenceRef
 from scenes.files import read_color, read_depth, read_pose
 from scenes.plyio import read_ply
-from core.geometry import Intrinsics
 
 FORMAT = "reloc-synth"
 
@@ -44,7 +44,10 @@ def movable_mask(semantic: np.ndarray, dynamic: np.ndarray) -> np.ndarray:
     """(N,) bool: rows of `semantic` (N, 3) uint8 equal to any colour of `dynamic` (K, 3)."""
     if len(dynamic) == 0:
         return np.zeros(len(semantic), dtype=bool)
-    key = lambda c: (c[:, 0].astype(np.int64) << 16) | (c[:, 1].astype(np.int64) << 8) | c[:, 2]  # noqa: E731
+
+    def key(c: np.ndarray) -> np.ndarray:
+        return (c[:, 0].astype(np.int64) << 16) | (c[:, 1].astype(np.int64) << 8) | c[:, 2]
+
     return np.isin(key(semantic), key(np.asarray(dynamic, dtype=np.uint8)))
 
 
@@ -57,6 +60,10 @@ class SyntheticDataset:
         self.root = root
         with open(os.path.join(root, "manifest.json")) as fh:
             self.manifest = json.load(fh)
+        # per-instance caches (functools.lru_cache on the methods would keep every instance alive)
+        self.scene_info = functools.lru_cache(maxsize=64)(self._read_scene_info)
+        self.intrinsics = functools.lru_cache(maxsize=256)(self._read_intrinsics)
+        self._changes = functools.lru_cache(maxsize=256)(self._read_changes)
 
     # -------------------------------------------------------------- sequences
     def sequences(self, split: str | None = None, held_out: bool | None = None) -> list[SequenceRef]:
@@ -80,8 +87,7 @@ class SyntheticDataset:
     def _models_dir(self, scene: str, sequence: str) -> str:
         return os.path.join(self.root, "models" + scene[3:], sequence)
 
-    @functools.lru_cache(maxsize=64)
-    def scene_info(self, scene: str) -> dict:
+    def _read_scene_info(self, scene: str) -> dict:
         with open(os.path.join(self.root, scene, "scene.json")) as fh:
             return json.load(fh)
 
@@ -106,19 +112,18 @@ class SyntheticDataset:
             return json.load(fh)
 
     # -------------------------------------------------------------- frames
-    @functools.lru_cache(maxsize=256)
-    def intrinsics(self, seq: SequenceRef) -> Intrinsics:
+    def _read_intrinsics(self, seq: SequenceRef) -> Intrinsics:
         with open(os.path.join(self._seq_dir(seq), "camera.json")) as fh:
             c = json.load(fh)
-        return Intrinsics(float(c["fx"]), float(c["fy"]), float(c["cx"]), float(c["cy"]), int(c["width"]), int(c["height"]))
+        return Intrinsics(float(c["fx"]), float(c["fy"]), float(c["cx"]), float(c["cy"]),
+                          int(c["width"]), int(c["height"]))
 
     def camera(self, seq: SequenceRef) -> dict:
         """Intrinsics and the sensor-noise parameters the sequence was rendered with."""
         with open(os.path.join(self._seq_dir(seq), "camera.json")) as fh:
             return json.load(fh)
 
-    @functools.lru_cache(maxsize=256)
-    def _changes(self, seq: SequenceRef) -> dict:
+    def _read_changes(self, seq: SequenceRef) -> dict:
         path = os.path.join(self._seq_dir(seq), "changes.json")
         if not os.path.exists(path):
             return {}

@@ -1,25 +1,26 @@
 """The FastAPI application: factory and lifespan.
 
 The lifespan opens the store, loads every installed model's ONNX sessions once (when a method
-it runs reads them), and registers the sample scene when configured (the default of `make run`), before the first request.
+it runs reads them), and registers the sample scene when configured (the default of `make run`),
+before the first request.
 """
 from __future__ import annotations
 
 import hmac
 import logging
 import re
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from typing import AsyncIterator
+from typing import Any
 
 from fastapi import FastAPI
 
+from methods import load_models, method_class
 from service.api import admin, health, scenes
 from service.api.errors import install_error_handlers
-from service.metrics import Metrics
 from service.api.middleware import BodyLimitMiddleware, RequestContextMiddleware
-from methods import method_class
-from methods.paper.encoders import ModelBundle
-from service.runtime import RETRY_AFTER_S, Runtime, load_bundles
+from service.metrics import Metrics
+from service.runtime import RETRY_AFTER_S, Runtime
 from service.settings import Settings, get_settings
 from service.store import SceneStore, open_store
 
@@ -42,7 +43,7 @@ def _has_admin_token(headers: dict[bytes, bytes], token: str | None) -> bool:
 
 
 def create_app(settings: Settings | None = None, *, store: SceneStore | None = None,
-               bundles: dict[str, ModelBundle] | None = None) -> FastAPI:
+               bundles: dict[str, Any] | None = None) -> FastAPI:
     """The app. Arguments left out come from the settings (environment) in the lifespan;
     tests pass their own store or models."""
     settings = settings or get_settings()
@@ -53,7 +54,7 @@ def create_app(settings: Settings | None = None, *, store: SceneStore | None = N
         if bundles is None:
             # models cost memory and start-up time: loaded only when a method run here reads them
             wanted = any(method_class(name).needs_models for name in settings.method_names)
-            loaded = load_bundles(settings.models_dir, settings.onnx_threads) if wanted else {}
+            loaded = load_models(settings.models_dir, settings.onnx_threads) if wanted else {}
         else:
             loaded = bundles
         runtime = Runtime(settings, store if store is not None else open_store(settings), loaded, metrics)

@@ -18,7 +18,7 @@ README = REPO_ROOT / "README.md"
 START, END = "<!-- config:start (reloc config writes this) -->", "<!-- config:end -->"
 
 
-def _default(name: str, value: Any) -> str:
+def _default(value: Any) -> str:
     if value is None or value == "":
         return "unset"
     if isinstance(value, Path):
@@ -34,7 +34,7 @@ def reference() -> str:
     """The markdown of both tables: the variables, then the methods and their presets."""
     lines = ["| variable | default | meaning |", "| --- | --- | --- |"]
     for name, field in Settings.model_fields.items():
-        lines.append(f"| `RELOC_{name.upper()}` | {_default(name, field.default)} | {field.description or ''} |")
+        lines.append(f"| `RELOC_{name.upper()}` | {_default(field.default)} | {field.description or ''} |")
     lines += ["", "| method | presets (`RELOC_PRESET`) | needs models | what it is |", "| --- | --- | --- | --- |"]
     for name in registry.REGISTRY:
         cls = registry.method_class(name)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import threading
 from collections import defaultdict
-from typing import Callable
+from collections.abc import Callable
 
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 2.5, 5.0, 10.0, 30.0)
 
@@ -17,7 +17,7 @@ def _labels(names: tuple[str, ...], values: tuple[str, ...]) -> str:
     if not names:
         return ""
     esc = (v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") for v in values)
-    return "{" + ",".join(f'{n}="{v}"' for n, v in zip(names, esc)) + "}"
+    return "{" + ",".join(f'{n}="{v}"' for n, v in zip(names, esc, strict=False)) + "}"
 
 
 class Counter:
@@ -63,7 +63,7 @@ class Histogram:
         out = [f"# HELP {self.name} {self.help}", f"# TYPE {self.name} histogram"]
         with self._lock:
             for key, counts in sorted(self._counts.items()):
-                for b, c in zip(self.buckets, counts):
+                for b, c in zip(self.buckets, counts, strict=False):  # counts[-1] is +Inf
                     out.append(f"{self.name}_bucket{_labels(self.labels + ('le',), key + (f'{b:g}',))} {c}")
                 out.append(f"{self.name}_bucket{_labels(self.labels + ('le',), key + ('+Inf',))} {counts[-1]}")
                 out.append(f"{self.name}_sum{_labels(self.labels, key)} {self._sums[key]:.6f}")

@@ -14,15 +14,15 @@ import logging
 import os
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, Callable, TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 
 import methods as registry
-from methods.base import Frame, LoadedScene, Method, MethodUnavailable, Resources
-from methods.paper.encoders import DEFAULT_MODEL, ModelBundle, available_models
+from methods.base import DEFAULT_MODEL, Frame, LoadedScene, Method, MethodUnavailable, Resources
 from service.admission import Admission
 from service.decode import decode_frame
 from service.errors import MethodNotAvailable, NotReady, Saturated, SceneNotFound, UnknownModel
@@ -35,17 +35,6 @@ from service.store.cache import SceneCache
 
 log = logging.getLogger("reloc.runtime")
 T = TypeVar("T")
-
-
-def load_bundles(models_dir: Path, threads: int) -> dict[str, ModelBundle]:
-    """Every installed model under models_dir, by directory name; broken ones are logged and skipped."""
-    bundles: dict[str, ModelBundle] = {}
-    for name, path in available_models(str(models_dir)).items():
-        try:
-            bundles[name] = ModelBundle.load(path, threads=threads)
-        except Exception as exc:  # a broken model must not keep the others from serving
-            log.error("model not loaded", extra={"model": name, "error": f"{type(exc).__name__}: {exc}"})
-    return bundles
 
 
 def lower_priority(nice: int) -> None:
@@ -73,7 +62,7 @@ class Runtime:
     """overrides: method name -> nested dict merged over its preset (tests and tools; an
     operator chooses presets with RELOC_PRESET)."""
 
-    def __init__(self, settings: Settings, store: SceneStore, bundles: dict[str, ModelBundle],
+    def __init__(self, settings: Settings, store: SceneStore, bundles: dict[str, Any],
                  metrics: Metrics | None = None, overrides: dict[str, dict[str, Any]] | None = None) -> None:
         self.settings, self.store, self.bundles = settings, store, bundles
         self.metrics = metrics or Metrics()
@@ -94,7 +83,8 @@ class Runtime:
         self.register_queue = Admission(2, "registrations", RETRY_AFTER_S)
         self.metrics.gauge("reloc_localize_queue_depth", "localisations pending or running in this worker",
                            lambda: self.localize_queue.inside)
-        self.metrics.gauge("reloc_scene_cache_entries", "prepared scenes cached by this worker", lambda: len(self.cache))
+        self.metrics.gauge("reloc_scene_cache_entries", "prepared scenes cached by this worker",
+                           lambda: len(self.cache))
         self.metrics.gauge("reloc_scene_cache_hits_total", "scene cache hits", lambda: self.cache.hits)
         self.metrics.gauge("reloc_scene_cache_misses_total", "scene cache misses", lambda: self.cache.misses)
 

@@ -68,8 +68,8 @@ class LocalizeResult(BaseModel):
         ..., description="ok: pose trusted; limited: pose with confidence below the threshold; failed: no pose")
     reason: str | None = Field(
         ..., description="machine-readable cause for limited and failed, e.g. too_few_correspondences, "
-                         "no_hypothesis, low_inliers, depth_mostly_missing, low_confidence, ambiguous (another place in "
-                         "the scene fits the frame about as well)")
+                         "no_hypothesis, low_inliers, depth_mostly_missing, low_confidence, ambiguous (another place "
+                         "in the scene fits the frame about as well)")
     confidence: float = Field(..., ge=0.0, le=1.0)
     inliers: int = Field(..., ge=0)
     timing_ms: dict[str, float] = Field(..., description="milliseconds per stage, and total")

@@ -16,7 +16,6 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from methods import parse_presets, with_requirements
 
-
 REPO_ROOT = Path(__file__).resolve().parent.parent
 MiB = 1024 * 1024
 
@@ -70,7 +69,7 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _methods_known(self) -> Settings:
-        self.presets  # raises ValueError for an unknown method or preset
+        _ = self.presets  # read for its check only: raises ValueError for an unknown method or preset
         return self
 
     @property

@@ -17,7 +17,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -174,7 +174,7 @@ def page(steps: list[Step], machine: str) -> str:
     lines = ["# Results", "",
              "Written by `reloc results` (`make results`) from the outputs of the commands beside each table; "
              "do not edit by hand. "
-             f"Machine: {machine}. Written {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M')} UTC.", "",
+             f"Machine: {machine}. Written {datetime.now(UTC).strftime('%Y-%m-%d %H:%M')} UTC.", "",
              "## Data", "", "```sh", *[s.command() for s in recipes], "```", "",
              "`heldout` and `calib48` are rooms no network was trained on; their test and validation "
              "configurations move, remove and add objects and change the light. `calib48` validation frames fit the "

@@ -13,8 +13,19 @@ import numpy as np
 from core.icp import NO_GRID, IcpConfig, IcpTarget, icp_source_points, refine_icp, target_with_grid
 from core.ransac import PoseEstimate, RansacConfig, solve_pose
 from core.timing import StageClock
-from methods.base import (DEFAULT_THRESHOLD, Artifacts, Frame, LoadedScene, Method, MethodUnavailable, Outcome,
-                          Registration, clipped, failed, status_of)
+from methods.base import (
+    DEFAULT_THRESHOLD,
+    Artifacts,
+    Frame,
+    LoadedScene,
+    Method,
+    MethodUnavailable,
+    Outcome,
+    Registration,
+    clipped,
+    failed,
+    status_of,
+)
 from methods.paper import confidence
 from methods.paper.correspond import Correspondences, correspondences
 from methods.paper.encoders import ModelBundle

@@ -19,9 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.geometry import NUM_LEVELS, Intrinsics, cell_of_pixel, in_image, invert_rigid, project, transform_points
-from methods.paper.encoders import ImageEmbedding, ModelBundle
 from core.progress import Progress
 from core.render import MeshRenderer
+from methods.paper.encoders import ImageEmbedding, ModelBundle
 
 # Renders mimic a 4:3 depth camera (~62 degrees horizontal field of view), squashed into the
 # 16:9 network input exactly as a query from such a camera is.

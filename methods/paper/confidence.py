@@ -4,7 +4,6 @@ from __future__ import annotations
 import math
 import os
 
-
 import numpy as np
 
 from core.confidence import ConfidenceModel, finite, load_model

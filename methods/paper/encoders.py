@@ -15,7 +15,6 @@ import onnxruntime as ort
 from core.geometry import Intrinsics
 from methods.paper.preprocess import NetFrame, Normalisation, prepare_frame
 
-DEFAULT_MODEL = "gatsloc-cpu"
 MODEL_FILES = ("image_encoder.onnx", "mesh_encoder.onnx", "heads.npz")  # + in_image.onnx (optional)
 
 
@@ -41,10 +40,10 @@ class Heads:
     offset_b: np.ndarray
 
     @classmethod
-    def load(cls, path: str, levels: int) -> "Heads":
+    def load(cls, path: str, levels: int) -> Heads:
         with np.load(path) as z:
-            conf_w = [z[f"conf{l}_w"].astype(np.float32) for l in range(levels)]
-            conf_b = [float(z[f"conf{l}_b"][0]) for l in range(levels)]
+            conf_w = [z[f"conf{level}_w"].astype(np.float32) for level in range(levels)]
+            conf_b = [float(z[f"conf{level}_b"][0]) for level in range(levels)]
             return cls(conf_w, conf_b, z["offset_w"].astype(np.float32), z["offset_b"].astype(np.float32))
 
     def confidence(self, level: int, f: np.ndarray, e: np.ndarray) -> np.ndarray:
@@ -107,7 +106,7 @@ class ModelBundle:
         self._image_outputs = [o.name for o in image.get_outputs()]
 
     @classmethod
-    def load(cls, model_dir: str, threads: int = 2) -> "ModelBundle":
+    def load(cls, model_dir: str, threads: int = 2) -> ModelBundle:
         """Open the ONNX sessions of `model_dir` (raises FileNotFoundError / ValueError)."""
         for f in MODEL_FILES:
             if not os.path.isfile(os.path.join(model_dir, f)):
@@ -120,7 +119,7 @@ class ModelBundle:
         if _read_meta(mesh) != meta:
             raise ValueError(f"{model_dir}: image and mesh encoders come from different models")
         shapes = [tuple(o.shape[1:]) for o in image.get_outputs()]
-        for (rows, cols), dim, shape in zip(meta["level_shapes"], meta["level_dims"], shapes):
+        for (rows, cols), dim, shape in zip(meta["level_shapes"], meta["level_dims"], shapes, strict=False):
             if shape != (rows * cols, dim):
                 raise ValueError(f"{model_dir}: image encoder output {shape} disagrees with its metadata")
         heads = Heads.load(os.path.join(model_dir, "heads.npz"), len(meta["level_dims"]))

@@ -34,7 +34,7 @@ class Normalisation:
                 "depth_mean": self.depth_mean, "depth_std": self.depth_std, "max_depth": self.max_depth}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "Normalisation":
+    def from_dict(cls, d: dict[str, Any]) -> Normalisation:
         return cls(tuple(d["rgb_mean"]), tuple(d["rgb_std"]), float(d["depth_mean"]),
                    float(d["depth_std"]), float(d.get("max_depth", 10.0)))
 

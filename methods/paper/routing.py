@@ -8,8 +8,8 @@ confidence head says no are dropped; the offset head places each final hypothesi
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 

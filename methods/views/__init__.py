@@ -14,8 +14,17 @@ import numpy as np
 
 from core.icp import NO_GRID, IcpTarget, packed_grid, target_with_grid
 from core.timing import StageClock
-from methods.base import (DEFAULT_THRESHOLD, Artifacts, Frame, LoadedScene, Method, Outcome, Registration, clipped,
-                          failed)
+from methods.base import (
+    DEFAULT_THRESHOLD,
+    Artifacts,
+    Frame,
+    LoadedScene,
+    Method,
+    Outcome,
+    Registration,
+    clipped,
+    failed,
+)
 from methods.views import confidence
 from methods.views.index import ViewIndex, ViewIndexConfig, build_view_index, concatenate, keyframe_index
 from methods.views.retrieve import PreparedViews, RetrieveConfig, coarse_thumbnails, localize_by_views
@@ -88,7 +97,9 @@ class Views(Method[ViewsConfig, ViewsState]):
         with ThreadPoolExecutor(1, thread_name_prefix="scene-target") as pool:
             pending = None if mesh.static.all() else pool.submit(target, None, "icp_grid_all")
             static = scene.shared("icp:static", lambda: target(mesh.static, "icp_grid"))
-            static.tree   # every localisation's final fit reads it; the whole mesh's builds on first use
+            # build the static target's k-d tree now (the property builds it on first access): every
+            # localisation's final fit reads it; the whole mesh's builds on first use
+            _ = static.tree
             full = None if pending is None else scene.shared("icp:all", pending.result)
         a = art.arrays
         index = ViewIndex(a["view_poses"], a["view_depth"], a["view_color"])

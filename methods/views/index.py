@@ -64,11 +64,11 @@ class ViewIndex:
         return {"view_poses": self.world_from_camera, "view_depth": self.depth, "view_color": self.color}
 
     @classmethod
-    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "ViewIndex":
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> ViewIndex:
         return cls(arrays["view_poses"], arrays["view_depth"], arrays["view_color"])
 
     @classmethod
-    def empty(cls) -> "ViewIndex":
+    def empty(cls) -> ViewIndex:
         p = THUMB_WIDTH * THUMB_HEIGHT
         return cls(np.zeros((0, 4, 4), np.float32), np.zeros((0, p), np.float16), np.zeros((0, p, 3), np.int8))
 

@@ -25,12 +25,34 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.geometry import Intrinsics, rotation_error_deg, transform_points
-from core.icp import (IcpConfig, IcpResult, IcpTarget, apply_steps, as_columns, batch_score, coordinate_dot,
-                      fit_cost, gauss_newton_steps, huber_weights, icp_source_points, luminance,
-                      photometric_agreement, refine_icp, transform_columns)
+from core.icp import (
+    IcpConfig,
+    IcpResult,
+    IcpTarget,
+    apply_steps,
+    as_columns,
+    batch_score,
+    coordinate_dot,
+    fit_cost,
+    gauss_newton_steps,
+    huber_weights,
+    icp_source_points,
+    luminance,
+    photometric_agreement,
+    refine_icp,
+    transform_columns,
+)
 from core.timing import StageClock
-from methods.views.index import (COARSE_FACTOR, COLOR_SCALE, THUMB_HEIGHT, THUMB_WIDTH, QueryThumbnail, ViewIndex,
-                                 box_down, query_thumbnail)
+from methods.views.index import (
+    COARSE_FACTOR,
+    COLOR_SCALE,
+    THUMB_HEIGHT,
+    THUMB_WIDTH,
+    QueryThumbnail,
+    ViewIndex,
+    box_down,
+    query_thumbnail,
+)
 
 # From a retrieved view (within ~0.3 m and ~15 degrees): a wide capture range for every
 # candidate, then a narrower one for the better half. Two steps at each of the wide gates: with
@@ -108,7 +130,7 @@ class CoarseTerms:
     color2: np.ndarray
 
     @classmethod
-    def of(cls, depth: np.ndarray, color: np.ndarray) -> "CoarseTerms":
+    def of(cls, depth: np.ndarray, color: np.ndarray) -> CoarseTerms:
         mask = (depth > 0).astype(np.float32)
         return cls(mask, depth, depth * depth, np.ascontiguousarray(color.reshape(len(color), 3 * color.shape[1])),
                    (color * color).sum(axis=2))
@@ -127,7 +149,7 @@ class PreparedViews:
     forward: np.ndarray        # (V, 3) viewing directions
 
     @classmethod
-    def from_index(cls, index: ViewIndex, coarse: tuple[np.ndarray, np.ndarray] | None = None) -> "PreparedViews":
+    def from_index(cls, index: ViewIndex, coarse: tuple[np.ndarray, np.ndarray] | None = None) -> PreparedViews:
         """coarse: the index's `coarse_thumbnails`, when stored with it (a scene record keeps
         them); computed here when absent or not what `coarse_thumbnails` gives (`coarse_fits`)."""
         if coarse is None or not coarse_fits(index, *coarse):

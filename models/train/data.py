@@ -9,12 +9,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.mesh import vertex_normals
+from core.progress import Progress
+from methods.paper.features import DEFAULT_NEIGHBOURS, neighbour_lists, normalisation, vertex_features
+from methods.paper.preprocess import prepare_frame
 from models.train.labels import DepthTest, FrameLabels, frame_labels
 from scenes.dataset import Dataset, SceneMesh, SequenceRef
-from methods.paper.preprocess import prepare_frame
-from core.progress import Progress
-from methods.paper.features import (DEFAULT_NEIGHBOURS, neighbour_lists, normalisation, vertex_features)
-from core.mesh import vertex_normals
 
 
 @dataclass
@@ -35,7 +35,7 @@ class SceneData:
     up: np.ndarray
     center: np.ndarray
     scale: float
-    frames: list["CachedFrame"]
+    frames: list[CachedFrame]
 
 
 @dataclass
@@ -63,8 +63,11 @@ def _cache_path(cache_dir: str, ds: Dataset, seq: SequenceRef, stride: int, n_ve
     return os.path.join(cache_dir, f"{seq.scene}__{seq.sequence}__{key}.npz")
 
 
+_DEFAULT_TEST = DepthTest()   # frozen: one shared default instance
+
+
 def cache_sequence(ds: Dataset, seq: SequenceRef, mesh: SceneMesh, stride: int, cache_dir: str,
-                   test: DepthTest = DepthTest(), max_frames: int | None = None) -> list[CachedFrame]:
+                   test: DepthTest = _DEFAULT_TEST, max_frames: int | None = None) -> list[CachedFrame]:
     """Net images and labels of one sequence against `mesh` (the scene's reference mesh),
     read from the cache when present."""
     path = _cache_path(cache_dir, ds, seq, stride, len(mesh.vertices))
@@ -91,7 +94,10 @@ def cache_sequence(ds: Dataset, seq: SequenceRef, mesh: SceneMesh, stride: int, 
 
 def _write_cache(path: str, frames: list[CachedFrame]) -> None:
     counts = np.array([len(f.labels) for f in frames], np.int64)
-    cat = (lambda xs, shape, dt: np.concatenate(xs) if xs else np.zeros(shape, dt))
+
+    def cat(xs: list[np.ndarray], shape: tuple[int, ...], dt: type) -> np.ndarray:
+        return np.concatenate(xs) if xs else np.zeros(shape, dt)
+
     tmp = path + ".tmp.npz"
     np.savez(tmp, names=np.array([f.name for f in frames]),
              color=np.stack([f.color for f in frames]) if frames else np.zeros((0, 288, 512, 3), np.uint8),
@@ -132,7 +138,8 @@ def load_scene(ds: Dataset, scene: str, sequences: list[SequenceRef], stride: in
                      inputs["center"], inputs["scale"], frames)
 
 
-def layer_plan(neighbours: np.ndarray, wanted: np.ndarray, layers: int) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+def layer_plan(neighbours: np.ndarray, wanted: np.ndarray,
+               layers: int) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
     """Vertex sets for evaluating a `layers`-deep message-passing network only where it is
     needed for the outputs at `wanted` (sorted unique ids).
 

@@ -15,10 +15,9 @@ import numpy as np
 import onnx
 import torch
 
-from models.train.networks import GatsLoc, NetConfig
-from core.geometry import NET_HEIGHT, NET_WIDTH
-from methods.paper.preprocess import DEFAULT_NORMALISATION, Normalisation
 from methods.paper.features import NUM_FEATURES
+from methods.paper.preprocess import DEFAULT_NORMALISATION, Normalisation
+from models.train.networks import GatsLoc, NetConfig
 
 FORMAT_VERSION = 1
 
@@ -76,7 +75,8 @@ def export_model(model: GatsLoc, out_dir: str, name: str, version: str = "1",
         warnings.simplefilter("ignore")
         torch.onnx.export(model.image, (rgbd,), img_path, dynamo=False, opset_version=17,
                           input_names=["rgbd"], output_names=[f"level{i}" for i in range(len(cfg.level_dims))],
-                          dynamic_axes={"rgbd": {0: "batch"}, **{f"level{i}": {0: "batch"} for i in range(len(cfg.level_dims))}})
+                          dynamic_axes={"rgbd": {0: "batch"},
+                                        **{f"level{i}": {0: "batch"} for i in range(len(cfg.level_dims))}})
         torch.onnx.export(model.mesh, (feats, nbr), mesh_path, dynamo=False, opset_version=17,
                           input_names=["features", "neighbours"], output_names=["embeddings"],
                           dynamic_axes={"features": {0: "vertices"}, "neighbours": {0: "vertices"},

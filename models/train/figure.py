@@ -18,12 +18,12 @@ import time
 
 import numpy as np
 
-from models.train.data import mesh_inputs
-from models.train.labels import frame_labels
-from scenes import open_dataset
 from core.geometry import NUM_LEVELS
 from methods.paper.encoders import ModelBundle
 from methods.paper.routing import Routed, RoutingConfig, route
+from models.train.data import mesh_inputs
+from models.train.labels import frame_labels
+from scenes import open_dataset
 
 
 def level_rates(routed: Routed, labels, n_vertices: int) -> dict[str, list[float]]:
@@ -46,7 +46,7 @@ def level_rates(routed: Routed, labels, n_vertices: int) -> dict[str, list[float
     return out
 
 
-def scene_state(bundle: ModelBundle, mesh, adapt: bool, gate_k: int = 4):
+def scene_state(bundle: ModelBundle, mesh, adapt: bool):
     """(embeddings, views or None) of a scene: the mesh encoder's embeddings as the paper
     method's registration computes them, or with `adapt` those of `methods.paper.adapt` and
     its views."""
@@ -113,7 +113,7 @@ def evaluate(bundle: ModelBundle, root: str, held_out: bool, split: str | None, 
     out = {}
     for vname, (config, adapt) in variants.items():
         a = acc[vname]
-        summary = {k: [float(np.nanmean([f[k][l] for f in a["frames"]])) for l in range(NUM_LEVELS)]
+        summary = {k: [float(np.nanmean([f[k][level] for f in a["frames"]])) for level in range(NUM_LEVELS)]
                    for k in ("kept", "in_image", "true_cell", "recall")}
         summary.update(frames=len(a["frames"]), final_px_median=float(np.median(a["px"])) if a["px"] else None,
                        final_within_16px=float(np.mean(a["inl"])) if a["inl"] else None,
@@ -164,7 +164,7 @@ def draw(bundle: ModelBundle, root: str, out_png: str, config: RoutingConfig, he
     row[lab.vertex] = np.arange(len(lab))
     fig, axes = plt.subplots(2, 3, figsize=(15, 6.5))
     jitter = np.random.default_rng(0)
-    for ax, level in zip(axes.flat, (1, 2, 4, 6)):
+    for ax, level in zip(axes.flat, (1, 2, 4, 6), strict=False):
         hv, hc = r.trace[level]
         ax.imshow(nf.color)
         seen = row[hv] >= 0

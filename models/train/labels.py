@@ -12,8 +12,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.geometry import (NET_HEIGHT, NET_WIDTH, NUM_LEVELS, cell_of_pixel, cell_offset, in_image,
-                              invert_rigid, project, sample_depth, transform_points)
+from core.geometry import (
+    NET_HEIGHT,
+    NET_WIDTH,
+    NUM_LEVELS,
+    cell_of_pixel,
+    cell_offset,
+    in_image,
+    invert_rigid,
+    project,
+    sample_depth,
+    transform_points,
+)
 from methods.paper.preprocess import NetFrame
 
 
@@ -40,9 +50,10 @@ class DepthTest:
     min_z: float = 0.05
 
 
-def cells_and_offsets(uv: np.ndarray, width: int = NET_WIDTH, height: int = NET_HEIGHT) -> tuple[np.ndarray, np.ndarray]:
+def cells_and_offsets(uv: np.ndarray, width: int = NET_WIDTH,
+                      height: int = NET_HEIGHT) -> tuple[np.ndarray, np.ndarray]:
     """(P, 2) in-image pixels -> (P, 7) cells per level, (P, 2) offsets in the finest cell."""
-    cells = np.stack([cell_of_pixel(uv, l, width, height) for l in range(NUM_LEVELS)], axis=1)
+    cells = np.stack([cell_of_pixel(uv, level, width, height) for level in range(NUM_LEVELS)], axis=1)
     return cells, cell_offset(uv, width, height).astype(np.float32)
 
 

@@ -10,8 +10,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from models.train.networks import MatchHeads
 from core.geometry import NUM_LEVELS, children_table, parent_cell
+from models.train.networks import MatchHeads
 
 # margin^l for levels 1..6
 MARGINS: tuple[float, ...] = (0.35, 0.3, 0.25, 0.2, 0.15, 0.1)
@@ -33,7 +33,8 @@ class FrameBatch:
     offset: torch.Tensor
 
 
-_SIBLINGS = [None] + [torch.from_numpy(children_table(l - 1).copy()) for l in range(1, NUM_LEVELS)]  # the table is read-only
+# .copy(): the table is read-only
+_SIBLINGS = [None] + [torch.from_numpy(children_table(level - 1).copy()) for level in range(1, NUM_LEVELS)]
 
 
 def siblings(cells: torch.Tensor, level: int) -> torch.Tensor:

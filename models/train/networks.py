@@ -38,7 +38,7 @@ class NetConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "NetConfig":
+    def from_dict(cls, d: dict) -> NetConfig:
         d = dict(d)
         for k in ("set_blocks", "gat_dims", "gat_heads", "level_dims"):
             if k in d:
@@ -48,7 +48,7 @@ class NetConfig:
         return cls(**d)
 
     @classmethod
-    def tiny(cls) -> "NetConfig":
+    def tiny(cls) -> NetConfig:
         """The smallest real configuration, for tests and the random fixture model."""
         return cls(width=0.125, channel_cap=256, set_blocks=(1, 1, 1, 1, 1, 1, 1, 1),
                    mesh_width=0.25, gat_dims=(32, 32, 32, 32, 32, 64, 64))
@@ -156,7 +156,7 @@ class ImageEncoder(nn.Module):
         # For each level, the deepest set whose map is at least as large as the grid.
         self.source: list[int] = []
         heads = []
-        for grid, dim in zip(cfg.level_shapes, cfg.level_dims):
+        for grid, dim in zip(cfg.level_shapes, cfg.level_dims, strict=False):
             ok = [i for i, s in enumerate(sizes) if s[0] >= grid[0] and s[1] >= grid[1]]
             src = ok[-1]
             self.source.append(src)
@@ -169,7 +169,7 @@ class ImageEncoder(nn.Module):
         for s in self.sets:
             x = s(x)
             feats.append(x)
-        return [head(feats[src]) for head, src in zip(self.heads, self.source)]
+        return [head(feats[src]) for head, src in zip(self.heads, self.source, strict=True)]
 
 
 # ---------------------------------------------------------------- mesh encoder
@@ -239,7 +239,7 @@ class MeshEncoder(nn.Module):
                 for i, d in enumerate(cfg.gat_dims)]
         self.inp = nn.Linear(NUM_FEATURES, 16)
         blocks, din = [], 16
-        for d, h in zip(dims, cfg.gat_heads):
+        for d, h in zip(dims, cfg.gat_heads, strict=False):
             blocks.append(GATNorm(din, d, h))
             din = d
         self.blocks = nn.ModuleList(blocks)
@@ -262,7 +262,7 @@ class MeshEncoder(nn.Module):
         Returns (M_7, 768) for the wanted vertices, equal to forward() on the whole mesh.
         """
         h = self.inp(features)
-        for b, (rows, nbr) in zip(self.blocks, plan):
+        for b, (rows, nbr) in zip(self.blocks, plan, strict=False):
             h = b(h, nbr.clamp(min=0), nbr >= 0, rows)
         return self.out(h)
 
@@ -318,12 +318,12 @@ class GatsLoc:
         for m in self.modules():
             yield from m.parameters()
 
-    def train(self, mode: bool = True) -> "GatsLoc":
+    def train(self, mode: bool = True) -> GatsLoc:
         for m in self.modules():
             m.train(mode)
         return self
 
-    def eval(self) -> "GatsLoc":
+    def eval(self) -> GatsLoc:
         return self.train(False)
 
     def state_dict(self) -> dict:
@@ -331,7 +331,7 @@ class GatsLoc:
                 "mesh": self.mesh.state_dict(), "heads": self.heads.state_dict()}
 
     @classmethod
-    def from_state_dict(cls, state: dict) -> "GatsLoc":
+    def from_state_dict(cls, state: dict) -> GatsLoc:
         model = cls(NetConfig.from_dict(state["cfg"]))
         model.image.load_state_dict(state["image"])
         model.mesh.load_state_dict(state["mesh"])

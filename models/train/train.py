@@ -21,11 +21,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from core.progress import Progress
+from methods.paper.preprocess import DEFAULT_NORMALISATION, Normalisation
 from models.train.data import CachedFrame, SceneData, layer_plan
 from models.train.losses import as_batch, frame_losses, split_levels
 from models.train.networks import GatsLoc, NetConfig
-from methods.paper.preprocess import DEFAULT_NORMALISATION, Normalisation
-from core.progress import Progress
 
 
 @dataclass
@@ -195,7 +195,7 @@ class Trainer:
             return
         with open(self.log_path) as fh:
             lines = fh.read().splitlines()
-        keep = lines[:1] + [l for l in lines[1:] if int(l.split(",", 1)[0]) <= self.step]
+        keep = lines[:1] + [line for line in lines[1:] if int(line.split(",", 1)[0]) <= self.step]
         with open(self.log_path, "w") as fh:
             fh.write("\n".join(keep) + "\n")
 
@@ -211,7 +211,8 @@ class Trainer:
         plot_losses(self.log_path, os.path.join(self.cfg.out, "loss_curve.png"))
 
     # -- one step
-    def _mesh_embeddings(self, scene: SceneData, vertices: np.ndarray, augment: bool) -> tuple[torch.Tensor, np.ndarray]:
+    def _mesh_embeddings(self, scene: SceneData, vertices: np.ndarray,
+                         augment: bool) -> tuple[torch.Tensor, np.ndarray]:
         """Embeddings (R, 768) of the vertex ids returned (R,) (sorted, a superset of
         `vertices`): the whole mesh when small, else exactly the wanted vertices, evaluated
         layer by layer on their shrinking multi-hop balls."""
@@ -264,14 +265,14 @@ class Trainer:
         writer = csv.writer(log)
         if new_log:
             writer.writerow(["step", "stage", "wall_s", "total", "conf", "sim", "offset", "norm"]
-                            + [f"acc{l}" for l in range(7)])
+                            + [f"acc{level}" for level in range(7)])
         # the stage follows from the step, so a resume with longer stages carries on
         ends = np.cumsum([n for _, n in stages])
         self.stage_index = int(np.searchsorted(ends, self.step, side="right"))
         self.model.train()
         stop = {"now": False}
 
-        def _on_term(signum, frame):  # finish the step, checkpoint, exit: `kill PID` loses nothing
+        def _on_term(_signum, _frame):  # finish the step, checkpoint, exit: `kill PID` loses nothing
             stop["now"] = True
 
         previous = signal.signal(signal.SIGTERM, _on_term)
@@ -295,7 +296,7 @@ class Trainer:
             self.wall = wall0 + time.monotonic() - t_start
             row = [self.step, stage, round(self.wall, 1)] + [round(float(out[k].detach()), 5) for k in
                                                              ("total", "conf", "sim", "offset", "norm")]
-            row += [round(float(out.get(f"acc{l}", float("nan"))), 4) for l in range(7)]
+            row += [round(float(out.get(f"acc{level}", float("nan"))), 4) for level in range(7)]
             writer.writerow(row)
             prog.update(extra=f"stage {stage} loss {float(out['total'].detach()):.3f} acc0 {float(out['acc0']):.2f} "
                               f"acc6 {float(out.get('acc6', float('nan'))):.2f}")
@@ -364,7 +365,7 @@ def plot_losses(log_path: str, png_path: str) -> None:
         ys = np.convolve(y, np.ones(w) / w, mode="valid")
         ax[0].plot(step[w - 1:], ys, label=key)
     ax[0].set_xlabel("step"), ax[0].set_ylabel("loss"), ax[0].legend(), ax[0].set_yscale("log")
-    for key in [f"acc{l}" for l in range(7)]:
+    for key in [f"acc{level}" for level in range(7)]:
         y = np.array([float(r[key]) for r in rows])
         ys = np.convolve(np.nan_to_num(y), np.ones(w) / w, mode="valid")
         ax[1].plot(step[w - 1:], ys, label=key)

@@ -18,12 +18,12 @@ import time
 
 import numpy as np
 
+from core.progress import Progress
 from scenes.synth.configurations import assemble
 from scenes.synth.renderer import FrameRenderer, SensorModel
 from scenes.synth.rooms import occupancy
 from scenes.synth.trajectories import handheld_trajectory, interest_points
 from scenes.synth.writer import generate_scene, random_intrinsics
-from core.progress import Progress
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -42,7 +42,8 @@ def run(args: argparse.Namespace) -> int:
     intr = random_intrinsics(rng, args.width, args.height)
     frame_renderer = FrameRenderer(arrays, spec.configs[0].lighting)
     poses = handheld_trajectory(rng, (spec.layout.room.width, spec.layout.room.depth), occupancy(spec.layout),
-                                args.runs, frame_renderer.mesh, intr, targets=interest_points(spec.configs[0].placements))
+                                args.runs, frame_renderer.mesh, intr,
+                                targets=interest_points(spec.configs[0].placements))
     sensor = SensorModel.random(rng)
     frame_renderer.render(poses[0], intr, sensor, rng)  # warm-up: BVH build, caches
     mesh_ms, frame_ms = [], []

@@ -14,8 +14,16 @@ import numpy as np
 
 from scenes.synth.objects import CLASSES, build, class_color
 from scenes.synth.primitives import rotation_z, vertex_normals
-from scenes.synth.rooms import (SUPPORTS, Layout, Placement, footprint_mask, inside_room, occupancy, place_movable,
-                                random_movable_class)
+from scenes.synth.rooms import (
+    SUPPORTS,
+    Layout,
+    Placement,
+    footprint_mask,
+    inside_room,
+    occupancy,
+    place_movable,
+    random_movable_class,
+)
 
 
 @dataclass
@@ -39,7 +47,7 @@ class Lighting:
     lights: list[Light]
 
     def to_json(self) -> dict:
-        return {"ambient": self.ambient.round(4).tolist(), "lights": [l.to_json() for l in self.lights]}
+        return {"ambient": self.ambient.round(4).tolist(), "lights": [light.to_json() for light in self.lights]}
 
 
 @dataclass
@@ -128,7 +136,7 @@ def irradiance(lighting: Lighting, terms: list[np.ndarray], n: int) -> np.ndarra
     transpose of contiguous (3, n) planes."""
     out = np.empty((3, n), dtype=np.float32)
     out[:] = lighting.ambient.astype(np.float32)[:, None]
-    for light, term in zip(lighting.lights, terms):
+    for light, term in zip(lighting.lights, terms, strict=False):
         for c in range(3):
             out[c] += term * np.float32(light.intensity * light.color[c])
     return out.T

@@ -77,7 +77,7 @@ def _tex(parts: list[Part], texture: Texture) -> list[Part]:
     return [p.textured(texture) for p in parts]
 
 
-def _legs(rng: np.random.Generator, hx: float, hy: float, z_top: float, s: float, texture: Texture,
+def _legs(hx: float, hy: float, z_top: float, s: float, texture: Texture,
           inset: float, thick: float, round_legs: bool) -> list[Part]:
     out: list[Part] = []
     for sx in (-1, 1):
@@ -119,7 +119,7 @@ def _sideboard(rng, s):
     w, d, h = rng.uniform(1.2, 2.0), rng.uniform(0.4, 0.5), rng.uniform(0.7, 0.9)
     leg_h = rng.uniform(0.08, 0.2)
     body = random_texture(rng, "wood" if rng.random() < 0.5 else "paint")
-    legs = _legs(rng, w / 2, d / 2, leg_h, s, random_texture(rng, "metal"), 0.05, 0.03, rng.random() < 0.5)
+    legs = _legs(w / 2, d / 2, leg_h, s, random_texture(rng, "metal"), 0.05, 0.03, rng.random() < 0.5)
     parts = legs + _tex(box(np.array([-w / 2, -d / 2, leg_h]), np.array([w / 2, d / 2, h]), s), body)
     return ObjectModel("sideboard", merge(parts), np.array([w / 2, d / 2]), h, top=h)
 
@@ -131,7 +131,7 @@ def _table(rng, s, cls="table"):
     top_tex = random_texture(rng, "wood" if rng.random() < 0.7 else "paint")
     leg_tex = top_tex if rng.random() < 0.5 else random_texture(rng, "metal")
     parts = _tex(box(np.array([-w / 2, -d / 2, h - t]), np.array([w / 2, d / 2, h]), s), top_tex)
-    parts += _legs(rng, w / 2, d / 2, h - t, s, leg_tex, rng.uniform(0.03, 0.08), rng.uniform(0.035, 0.07),
+    parts += _legs(w / 2, d / 2, h - t, s, leg_tex, rng.uniform(0.03, 0.08), rng.uniform(0.035, 0.07),
                    rng.random() < 0.4)
     if cls == "desk" and rng.random() < 0.8:
         dw = rng.uniform(0.35, 0.5)
@@ -159,7 +159,7 @@ def _shelf(rng, s):
         parts += box(np.array([-w / 2 + t, -d / 2 + t, z]), np.array([w / 2 - t, d / 2, z + t]), s)
     parts = _tex(parts, tex)
     # books and small items fill some of the boards (part of the shelf: static)
-    for z0, z1 in zip(zs[:-1], zs[1:]):
+    for z0, z1 in zip(zs[:-1], zs[1:], strict=True):
         x = -w / 2 + t + 0.01
         while x < w / 2 - t - 0.05 and rng.random() < 0.93:
             bw = rng.uniform(0.02, 0.06)
@@ -169,28 +169,31 @@ def _shelf(rng, s):
                 continue
             bd = rng.uniform(0.6, 0.95) * (d - t)
             col = random_color(rng, (0.2, 0.9), (0.15, 0.9))
-            parts += [p.tinted(col) for p in box(np.array([x, d / 2 - bd, z0 + t]), np.array([min(x + bw, w / 2 - t), d / 2 - 0.005, z0 + t + bh]), s, skip=("-z",))]
+            parts += [p.tinted(col) for p in box(np.array([x, d / 2 - bd, z0 + t]),
+                                                 np.array([min(x + bw, w / 2 - t), d / 2 - 0.005, z0 + t + bh]), s,
+                                                 skip=("-z",))]
             x += bw + 0.002
     return ObjectModel("shelf", merge(parts), np.array([w / 2, d / 2]), h, top=h)
 
 
 def _bed(rng, s):
-    w, l = rng.uniform(0.9, 1.8), rng.uniform(1.9, 2.1)
+    w, length = rng.uniform(0.9, 1.8), rng.uniform(1.9, 2.1)
     fh, mh = rng.uniform(0.2, 0.35), rng.uniform(0.15, 0.25)
     frame = random_texture(rng, "wood")
     sheet = random_texture(rng, "fabric")
-    parts = _tex(box(np.array([-w / 2, -l / 2, 0]), np.array([w / 2, l / 2, fh]), s, skip=("-z",)), frame)
-    parts += _tex(box(np.array([-w / 2 + 0.02, -l / 2 + 0.02, fh]), np.array([w / 2 - 0.02, l / 2 - 0.02, fh + mh]), s,
-                      skip=("-z",)), sheet)
+    parts = _tex(box(np.array([-w / 2, -length / 2, 0]), np.array([w / 2, length / 2, fh]), s, skip=("-z",)), frame)
+    parts += _tex(box(np.array([-w / 2 + 0.02, -length / 2 + 0.02, fh]),
+                      np.array([w / 2 - 0.02, length / 2 - 0.02, fh + mh]), s, skip=("-z",)), sheet)
     hb = rng.uniform(0.8, 1.2)
-    parts += _tex(box(np.array([-w / 2, -l / 2 - 0.06, 0]), np.array([w / 2, -l / 2, hb]), s, skip=("-z",)), frame)
+    parts += _tex(box(np.array([-w / 2, -length / 2 - 0.06, 0]), np.array([w / 2, -length / 2, hb]), s,
+                      skip=("-z",)), frame)
     pillow = random_texture(rng, "fabric")
     n_p = 1 if w < 1.2 else 2
     for k in range(n_p):
         cx = -w / 2 + (k + 0.5) * w / n_p
-        parts.append(ellipsoid(np.array([cx, -l / 2 + 0.25, fh + mh + 0.05]), np.array([w / n_p * 0.38, 0.17, 0.07]), s,
-                               rng, 0.05).textured(pillow))
-    return ObjectModel("bed", merge(parts), np.array([w / 2, l / 2 + 0.06]), hb, top=fh + mh)
+        parts.append(ellipsoid(np.array([cx, -length / 2 + 0.25, fh + mh + 0.05]),
+                               np.array([w / n_p * 0.38, 0.17, 0.07]), s, rng, 0.05).textured(pillow))
+    return ObjectModel("bed", merge(parts), np.array([w / 2, length / 2 + 0.06]), hb, top=fh + mh)
 
 
 def _sofa(rng, s):
@@ -212,7 +215,7 @@ def _chair(rng, s):
     seat = random_texture(rng, "fabric") if rng.random() < 0.5 else tex
     t = rng.uniform(0.03, 0.06)
     parts = _tex(box(np.array([-w / 2, -w / 2, sh - t]), np.array([w / 2, w / 2, sh]), s), seat)
-    parts += _legs(rng, w / 2, w / 2, sh - t, s, tex, 0.03, rng.uniform(0.025, 0.045), rng.random() < 0.5)
+    parts += _legs(w / 2, w / 2, sh - t, s, tex, 0.03, rng.uniform(0.025, 0.045), rng.random() < 0.5)
     parts += _tex(box(np.array([-w / 2, -w / 2, sh]), np.array([w / 2, -w / 2 + 0.035, sh + bh]), s), tex)
     return ObjectModel("chair", merge(parts), np.array([w / 2, w / 2]), sh + bh)
 
@@ -221,7 +224,7 @@ def _stool(rng, s):
     r, h = rng.uniform(0.15, 0.22), rng.uniform(0.45, 0.75)
     tex = random_texture(rng, "wood" if rng.random() < 0.5 else "plastic")
     parts = _tex(frustum(np.zeros(2), r, r, h - 0.04, h, s), tex)
-    parts += _legs(rng, r * 0.7, r * 0.7, h - 0.04, s, random_texture(rng, "metal"), 0.0, 0.03, True)
+    parts += _legs(r * 0.7, r * 0.7, h - 0.04, s, random_texture(rng, "metal"), 0.0, 0.03, True)
     return ObjectModel("stool", merge(parts), np.array([r, r]), h, top=h)
 
 

@@ -22,11 +22,11 @@ class Part:
     uv: np.ndarray
     albedo: np.ndarray | None = None
 
-    def textured(self, texture: Texture) -> "Part":
+    def textured(self, texture: Texture) -> Part:
         self.albedo = texture(self.uv)
         return self
 
-    def tinted(self, color: np.ndarray) -> "Part":
+    def tinted(self, color: np.ndarray) -> Part:
         self.albedo = np.tile(np.asarray(color, dtype=np.float32), (len(self.vertices), 1))
         return self
 
@@ -138,7 +138,8 @@ def ellipsoid(center: np.ndarray, radii: np.ndarray, spacing: float,
     i = np.arange(n_lon)
     faces.append(np.stack([np.full(n_lon, south), (i + 1) * n_rows, i * n_rows], 1))
     faces.append(np.stack([np.full(n_lon, north), i * n_rows + n_rows - 1, (i + 1) * n_rows + n_rows - 1], 1))
-    uv = np.stack([np.arctan2(dirs[:, 1], dirs[:, 0]) * radii[:2].max(), np.arcsin(np.clip(dirs[:, 2], -1, 1)) * radii[2]], 1)
+    uv = np.stack([np.arctan2(dirs[:, 1], dirs[:, 0]) * radii[:2].max(),
+                   np.arcsin(np.clip(dirs[:, 2], -1, 1)) * radii[2]], 1)
     return Part(verts, np.concatenate(faces), uv)
 
 
@@ -147,7 +148,7 @@ def merge(parts: list[Part]) -> Part:
     offs = np.cumsum([0] + [len(p.vertices) for p in parts])[:-1]
     return Part(
         np.concatenate([p.vertices for p in parts]),
-        np.concatenate([p.faces + o for p, o in zip(parts, offs)]),
+        np.concatenate([p.faces + o for p, o in zip(parts, offs, strict=True)]),
         np.concatenate([p.uv for p in parts]),
         np.concatenate([p.albedo for p in parts]).astype(np.float32),
     )

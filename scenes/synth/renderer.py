@@ -15,9 +15,9 @@ import numpy as np
 from scipy import ndimage
 from scipy.special import ndtri
 
-from scenes.synth.configurations import Lighting, SceneArrays, irradiance, light_terms
 from core.geometry import Intrinsics, pixel_rays
 from core.render import MeshRenderer, Render
+from scenes.synth.configurations import Lighting, SceneArrays, irradiance, light_terms
 
 # standard normal quantiles of 65536 equally likely bins, for `_normal`
 _GAUSS = ndtri((np.arange(65536) + 0.5) / 65536).astype(np.float32)
@@ -48,7 +48,7 @@ class SensorModel:
     dark_dropout: float = 0.0  # chance that a pixel of a very dark surface returns nothing
 
     @classmethod
-    def random(cls, rng: np.random.Generator) -> "SensorModel":
+    def random(cls, rng: np.random.Generator) -> SensorModel:
         return cls(
             sigma0=float(rng.uniform(0.001, 0.002)), sigma2=float(rng.uniform(0.0012, 0.0025)),
             disparity_step=float(rng.uniform(0.0008, 0.0025)), min_range=float(rng.uniform(0.35, 0.5)),
@@ -79,7 +79,7 @@ class SensorModel:
         return d
 
     @classmethod
-    def from_json(cls, d: dict) -> "SensorModel":
+    def from_json(cls, d: dict) -> SensorModel:
         d = dict(d)
         d["white_balance"] = tuple(d.get("white_balance", (1.0, 1.0, 1.0)))
         return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
@@ -258,7 +258,7 @@ class FrameRenderer:
         sub_points = points[:, ::2, ::2].reshape(3, -1).T
         sub_normals = normals[:, ::2, ::2].reshape(3, -1).T
         sub_hit = hit[::2, ::2]
-        for light, term in zip(self.lighting.lights, terms):
+        for light, term in zip(self.lighting.lights, terms, strict=True):
             lit = np.flatnonzero(sub_hit & (term.reshape(gh, gw)[::2, ::2] > 0))
             start = sub_points[lit] + sub_normals[lit] * np.float32(0.02)
             if light.kind == "point":
@@ -281,7 +281,7 @@ class FrameRenderer:
         part = np.empty(depth.shape, dtype=np.int32)
         for size, axes, weight in ((0.011, (0, 1, 2), 0.035), (0.043, (1, 2, 0), 0.025)):
             index = np.zeros(depth.shape, dtype=np.int32)
-            for shift, k in zip((10, 5, 0), axes):
+            for shift, k in zip((10, 5, 0), axes, strict=True):
                 # floor(point / size): a shift of whole 32-cell periods keeps it positive, so truncation floors
                 np.multiply(offsets[k], np.float32(1 / size), out=cell)
                 np.add(cell, np.float32(origin[k] / size + 32 * 1024), out=part, casting="unsafe")

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from scenes.synth.objects import SMALL_MOVABLE, STATIC_FURNITURE, MOVABLE, ObjectModel, build
+from scenes.synth.objects import MOVABLE, SMALL_MOVABLE, STATIC_FURNITURE, ObjectModel, build
 from scenes.synth.primitives import Part, box, quad, rotation_z
 from scenes.synth.textures import Texture, random_texture
 
@@ -54,7 +54,7 @@ class Placement:
         out[:3, 3] = self.position
         return out
 
-    def copy(self) -> "Placement":
+    def copy(self) -> Placement:
         return Placement(self.uid, self.model, self.yaw, self.position.copy(), self.support)
 
 
@@ -123,23 +123,27 @@ def occupancy(layout: Layout, placements: list[Placement] | None = None, margin:
 def inside_room(room: Room, center: np.ndarray, yaw: float, half: np.ndarray, margin: float = 0.02) -> bool:
     c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
     ex, ey = c * half[0] + s * half[1], s * half[0] + c * half[1]
-    return (margin + ex <= center[0] <= room.width - margin - ex) and (margin + ey <= center[1] <= room.depth - margin - ey)
+    return ((margin + ex <= center[0] <= room.width - margin - ex)
+            and (margin + ey <= center[1] <= room.depth - margin - ey))
 
 
-def build_room(rng: np.random.Generator, spacing: float, width: float, depth: float, height: float) -> tuple[Room, np.ndarray]:
+def build_room(rng: np.random.Generator, spacing: float, width: float, depth: float,
+               height: float) -> tuple[Room, np.ndarray]:
     """Shell with wall decorations; returns the room and the floor cells kept free."""
     room = Room(width, depth, height, spacing, walls=make_walls(width, depth))
     s = spacing
     floor_tex, ceil_tex = random_texture(rng, "floor"), random_texture(rng, "ceiling")
     wall_tex = random_texture(rng, "wall")
-    room.shell.append(("floor", quad(np.zeros(3), np.array([width, 0, 0]), np.array([0, depth, 0]), s).textured(floor_tex)))
-    room.shell.append(("ceiling", quad(np.array([0, depth, height]), np.array([width, 0, 0]), np.array([0, -depth, 0]), s)
-                       .textured(ceil_tex)))
+    room.shell.append(("floor", quad(np.zeros(3), np.array([width, 0, 0]), np.array([0, depth, 0]), s)
+                       .textured(floor_tex)))
+    room.shell.append(("ceiling", quad(np.array([0, depth, height]), np.array([width, 0, 0]), np.array([0, -depth, 0]),
+                                       s).textured(ceil_tex)))
     accent = int(rng.integers(4)) if rng.random() < 0.4 else -1
     accent_tex = random_texture(rng, "wall")
     for k, wall in enumerate(room.walls):
         tex = accent_tex if k == accent else wall_tex
-        room.shell.append(("wall", quad(wall.origin, wall.along * wall.length, np.array([0, 0, height]), s).textured(tex)))
+        room.shell.append(("wall", quad(wall.origin, wall.along * wall.length, np.array([0, 0, height]), s)
+                           .textured(tex)))
     reserved = np.zeros(room.shape, dtype=bool)
     used: dict[int, list[tuple[float, float]]] = {k: [] for k in range(4)}
 
@@ -167,7 +171,8 @@ def build_room(rng: np.random.Generator, spacing: float, width: float, depth: fl
         room.shell += [("door", p) for p in _wall_box(room.walls[k], ha - 0.06, ha + 0.06, 1.0, 1.04, 0.07, s, handle)]
         center = room.walls[k].point(a + dw / 2, 0.5)
         reserved |= footprint_mask(room.shape, center[:2], room.walls[k].yaw_facing_in, np.array([dw / 2 + 0.1, 0.5]))
-    frame_tex = Texture("plain", np.array([[0.92, 0.92, 0.9], [0.8, 0.8, 0.8]]), {"grain": 0.2}, int(rng.integers(1 << 30)))
+    frame_tex = Texture("plain", np.array([[0.92, 0.92, 0.9], [0.8, 0.8, 0.8]]), {"grain": 0.2},
+                        int(rng.integers(1 << 30)))
     for _ in range(int(rng.integers(0, 3))):
         k = int(rng.integers(4))
         ww, wh = rng.uniform(0.7, 1.6), rng.uniform(0.9, 1.3)
@@ -192,13 +197,14 @@ def build_room(rng: np.random.Generator, spacing: float, width: float, depth: fl
             continue
         wall = room.walls[k]
         o = wall.point(a, 0.006, z0)
-        room.shell.append(("poster", quad(o, wall.along * pw, np.array([0, 0, ph]), s).textured(random_texture(rng, "poster"))))
+        room.shell.append(("poster", quad(o, wall.along * pw, np.array([0, 0, ph]), s)
+                           .textured(random_texture(rng, "poster"))))
     if rng.random() < 0.5:
         rw, rd = rng.uniform(1.2, min(3.0, width - 0.8)), rng.uniform(0.8, min(2.2, depth - 0.8))
         cx, cy = rng.uniform(rw / 2 + 0.3, width - rw / 2 - 0.3), rng.uniform(rd / 2 + 0.3, depth - rd / 2 - 0.3)
         room.shell += [("rug", p.textured(random_texture(rng, "fabric")))
-                       for p in box(np.array([cx - rw / 2, cy - rd / 2, 0.0]), np.array([cx + rw / 2, cy + rd / 2, 0.008]),
-                                    s, skip=("-z",))]
+                       for p in box(np.array([cx - rw / 2, cy - rd / 2, 0.0]),
+                                    np.array([cx + rw / 2, cy + rd / 2, 0.008]), s, skip=("-z",))]
     return room, reserved
 
 
@@ -300,7 +306,8 @@ def generate_layout(rng: np.random.Generator, max_vertices: int = 150_000, min_v
 
 
 def count_vertices(layout: Layout) -> int:
-    return sum(len(p.vertices) for _, p in layout.room.shell) + sum(len(p.model.part.vertices) for p in layout.placements)
+    return (sum(len(p.vertices) for _, p in layout.room.shell)
+            + sum(len(p.model.part.vertices) for p in layout.placements))
 
 
 def _layout_at(rng: np.random.Generator, width: float, depth: float, height: float, spacing: float) -> Layout:

@@ -15,6 +15,7 @@ import os
 import numpy as np
 from PIL import Image
 
+from core.geometry import Intrinsics
 from scenes.plyio import write_ply
 from scenes.synth.configurations import assemble, baked_colors, changed_configuration, reference_configuration
 from scenes.synth.objects import dynamic_colors
@@ -22,7 +23,6 @@ from scenes.synth.renderer import FrameRenderer, SensorModel
 from scenes.synth.rooms import generate_layout, occupancy
 from scenes.synth.trajectories import ViewCheck, handheld_trajectory, interest_points
 from scenes.synth.writer import UP, random_intrinsics
-from core.geometry import Intrinsics
 
 
 def write_sample(out: str, seed: int = 8, n_frames: int = 12, target_vertices: int = 26_000) -> dict:
@@ -32,9 +32,10 @@ def write_sample(out: str, seed: int = 8, n_frames: int = 12, target_vertices: i
     changed = changed_configuration(np.random.default_rng([seed, 1, 2]), layout, ref, 2, 2000)
     ref_arrays, arrays = assemble(layout, ref), assemble(layout, changed)
     os.makedirs(os.path.join(out, "frames"), exist_ok=True)
-    write_ply(os.path.join(out, "mesh.ply"), ref_arrays.vertices, ref_arrays.faces, baked_colors(ref_arrays, ref.lighting),
+    write_ply(os.path.join(out, "mesh.ply"), ref_arrays.vertices, ref_arrays.faces,
+              baked_colors(ref_arrays, ref.lighting), compact=True)
+    write_ply(os.path.join(out, "semantic.ply"), ref_arrays.vertices, ref_arrays.faces, ref_arrays.semantic,
               compact=True)
-    write_ply(os.path.join(out, "semantic.ply"), ref_arrays.vertices, ref_arrays.faces, ref_arrays.semantic, compact=True)
     rng = np.random.default_rng([seed, 1, 2, 7])
     intr: Intrinsics = random_intrinsics(rng, 640, 480)
     sensor = SensorModel.random(rng)

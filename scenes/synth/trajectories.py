@@ -14,9 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from scenes.synth.rooms import CELL
 from core.geometry import Intrinsics, look_at
 from core.render import MeshRenderer
+from scenes.synth.rooms import CELL
 
 
 @dataclass
@@ -137,7 +137,7 @@ def _walk(rng: np.random.Generator, region: np.ndarray, n_points: int) -> np.nda
         d = np.min(np.linalg.norm(cand[:, None, :] - np.array(way)[None], axis=2), axis=1)
         way.append(cand[int(np.argmax(d * rng.uniform(0.6, 1.0, len(d))))])
     pts = [np.array(way[0], dtype=np.float64)]
-    for a, b in zip(way[:-1], way[1:]):
+    for a, b in zip(way[:-1], way[1:], strict=True):
         pts += [np.array(c, dtype=np.float64) for c in _grid_path(region, tuple(a), tuple(b))[1:]]
     pts = np.array(pts)
     if len(pts) < 3:

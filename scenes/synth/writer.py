@@ -25,16 +25,22 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image
 
+from core.geometry import Intrinsics
+from core.progress import Progress
+from core.render import MeshRenderer
 from scenes.plyio import write_ply
-from scenes.synth.configurations import (Configuration, SceneArrays, assemble, baked_colors, changed_configuration,
-                                         reference_configuration)
+from scenes.synth.configurations import (
+    Configuration,
+    SceneArrays,
+    assemble,
+    baked_colors,
+    changed_configuration,
+    reference_configuration,
+)
 from scenes.synth.objects import CLASSES, dynamic_colors
 from scenes.synth.renderer import FrameRenderer, SensorModel
 from scenes.synth.rooms import Layout, generate_layout, occupancy
 from scenes.synth.trajectories import handheld_trajectory, interest_points
-from core.geometry import Intrinsics
-from core.progress import Progress
-from core.render import MeshRenderer
 
 FORMAT = "reloc-synth"
 UP = [0.0, 0.0, 1.0]
@@ -201,7 +207,8 @@ def write_dataset(root: str, n_scenes: int, n_configs: int, n_frames: int, seed:
     # held-out scenes interleaved with training ones, so a partly written set has both
     train_idx = [i for i in range(1, n_scenes + 1) if scene_name(i) not in held]
     held_idx = [i for i in range(1, n_scenes + 1) if scene_name(i) in held]
-    order = [i for pair in zip(train_idx, held_idx) for i in pair] + train_idx[len(held_idx):] + held_idx[len(train_idx):]
+    order = ([i for pair in zip(train_idx, held_idx, strict=False) for i in pair]
+             + train_idx[len(held_idx):] + held_idx[len(train_idx):])
     pending = {i for i, _ in todo}
     for i in [i for i in order if i in pending]:
         spec = generate_scene(seed, i, n_configs)

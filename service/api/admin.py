@@ -45,8 +45,8 @@ async def put_scene(
     return SceneInfo(**info)
 
 
-@router.delete("/scenes/{scene_id}", operation_id="delete_scene", status_code=204, response_class=Response, summary="remove a scene",
-               responses=error_responses(401, 404, 422, 503))
+@router.delete("/scenes/{scene_id}", operation_id="delete_scene", status_code=204, response_class=Response,
+               summary="remove a scene", responses=error_responses(401, 404, 422, 503))
 def delete_scene(scene_id: SceneId, runtime: RuntimeDep) -> Response:
     if not runtime.delete(scene_id):
         raise SceneNotFound(scene_id)

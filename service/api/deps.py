@@ -45,7 +45,8 @@ def require_admin(settings: SettingsDep,
 
 
 def require_api_key(settings: SettingsDep,
-                    x_api_key: Annotated[str | None, Header(description="client key; needed when RELOC_API_KEYS is set")] = None,
+                    x_api_key: Annotated[str | None,
+                                         Header(description="client key; needed when RELOC_API_KEYS is set")] = None,
                     ) -> None:
     keys = settings.api_key_list
     if not keys:

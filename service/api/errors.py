@@ -47,7 +47,7 @@ def _allowed_methods(request: Request) -> str:
 
 
 def _plain_handler(status: int):
-    async def handler(request: Request, exc: Exception) -> JSONResponse:
+    async def handler(_request: Request, exc: Exception) -> JSONResponse:
         return _detail(status, str(exc))
     return handler
 
@@ -61,7 +61,7 @@ def install_error_handlers(app: FastAPI) -> None:
         return _detail(exc.status_code, str(exc.detail), headers or None)
 
     @app.exception_handler(RequestValidationError)
-    async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    async def validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:
         return _detail(422, _validation_message(exc))
 
     # errors whose message is the whole answer
@@ -70,16 +70,16 @@ def install_error_handlers(app: FastAPI) -> None:
         app.add_exception_handler(exc_type, _plain_handler(status))
 
     @app.exception_handler(Saturated)
-    async def saturated(request: Request, exc: Saturated) -> JSONResponse:
+    async def saturated(_request: Request, exc: Saturated) -> JSONResponse:
         return _detail(429, str(exc), {"Retry-After": str(exc.retry_after_s)})
 
     @app.exception_handler(StoreUnavailable)
-    async def store_down(request: Request, exc: StoreUnavailable) -> JSONResponse:
+    async def store_down(_request: Request, exc: StoreUnavailable) -> JSONResponse:
         log.warning("store unavailable", extra={"error": str(exc)})
         return _detail(503, f"scene store unavailable: {exc}", {"Retry-After": "2"})
 
     @app.exception_handler(NotReady)
-    async def not_ready(request: Request, exc: NotReady) -> JSONResponse:
+    async def not_ready(_request: Request, exc: NotReady) -> JSONResponse:
         return _detail(503, str(exc), {"Retry-After": "5"})
 
 

@@ -9,7 +9,8 @@ import time
 
 request_id_var: contextvars.ContextVar[str | None] = contextvars.ContextVar("request_id", default=None)
 
-_STANDARD = set(vars(logging.LogRecord("", 0, "", 0, "", None, None))) | {"message", "asctime", "taskName", "color_message"}
+_STANDARD = (set(vars(logging.LogRecord("", 0, "", 0, "", None, None)))
+             | {"message", "asctime", "taskName", "color_message"})
 
 
 class JsonFormatter(logging.Formatter):

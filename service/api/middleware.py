@@ -10,7 +10,7 @@ import logging
 import re
 import time
 import uuid
-from typing import Callable
+from collections.abc import Callable
 
 from service.api.logs import request_id_var
 from service.metrics import Metrics

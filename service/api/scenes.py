@@ -13,7 +13,8 @@ from service.schemas import LocalizeResult, SceneInfo, SceneList
 router = APIRouter(tags=["scenes"])
 
 
-@router.get("/scenes", operation_id="list_scenes", response_model=SceneList, summary="list registered scenes", responses=error_responses(503))
+@router.get("/scenes", operation_id="list_scenes", response_model=SceneList, summary="list registered scenes",
+            responses=error_responses(503))
 def list_scenes(runtime: RuntimeDep) -> SceneList:
     return SceneList(scenes=[SceneInfo(**info) for info in runtime.store.list()])
 

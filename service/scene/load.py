@@ -135,7 +135,7 @@ def _read_trimesh(data: bytes, ftype: str) -> tuple[np.ndarray, np.ndarray, np.n
             raise MeshError("mesh file contains no triangle mesh")
         offsets = np.cumsum([0] + [len(p[0]) for p in parts[:-1]])
         verts = np.concatenate([p[0] for p in parts])
-        faces = np.concatenate([p[1] + o for p, o in zip(parts, offsets)])
+        faces = np.concatenate([p[1] + o for p, o in zip(parts, offsets, strict=True)])
         colors = None if any(p[2] is None for p in parts) else np.concatenate([p[2] for p in parts])
         return verts, faces, colors
     if not isinstance(loaded, trimesh.Trimesh):
@@ -237,7 +237,9 @@ def load_scene_mesh(mesh: bytes, mesh_filename: str | None = None, semantic: byt
         sem_colors = np.zeros((n, 3), np.uint8)
     movable = np.zeros(n, dtype=bool)
     if len(dyn) and semantic is not None:
-        key = lambda c: (c[:, 0].astype(np.int32) << 16) | (c[:, 1].astype(np.int32) << 8) | c[:, 2]
+        def key(c: np.ndarray) -> np.ndarray:
+            return (c[:, 0].astype(np.int32) << 16) | (c[:, 1].astype(np.int32) << 8) | c[:, 2]
+
         movable = np.isin(key(sem_colors), key(dyn))
     return SceneMesh(vertices=verts, faces=faces, colors=colors, semantic_colors=sem_colors,
                      movable=movable, up=up_vec)

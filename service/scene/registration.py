@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Any
 
 from core.mesh import MeshArrays, SceneMesh
@@ -25,7 +25,7 @@ def prepare_record(mesh: SceneMesh, methods: list[Method[Any, Any]], scene_id: s
     registration = Registration(arrays, model, list(keyframes or []))
     artifacts = {m.name: m.prepare(registration, clock) for m in methods}
     record = SceneRecord(scene_id, model, dataclasses.replace(arrays, semantic_colors=None),
-                         datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ"), artifacts)
+                         datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ"), artifacts)
     record.check()
     return record
 

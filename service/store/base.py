@@ -163,4 +163,5 @@ class SceneStore(abc.ABC):
         """Raise StoreUnavailable when the store cannot answer."""
 
     def close(self) -> None:
-        """Release connections."""
+        """Release connections (a concrete no-op by default: a store without any keeps it)."""
+        return None

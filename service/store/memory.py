@@ -4,6 +4,8 @@ from __future__ import annotations
 import threading
 from typing import Any
 
+from typing_extensions import override
+
 from service.store.base import SceneRecord, SceneStore, VersionConflict
 
 
@@ -42,6 +44,7 @@ class MemoryStore(SceneStore):
         rec = self._scenes.get(scene_id)
         return None if rec is None else rec.info()
 
+    @override
     def get(self, scene_id: str, version: int | None = None,
             methods: tuple[str, ...] | None = None) -> SceneRecord | None:
         return self._scenes.get(scene_id)

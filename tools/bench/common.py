@@ -107,10 +107,12 @@ def table(headers: list[str], rows: list[list], title: str | None = None) -> str
     cells = [[cell(x) for x in r] for r in rows]
     widths = [max(len(h), *(len(r[i]) for r in cells)) if cells else len(h) for i, h in enumerate(headers)]
     lines = [title] if title else []
-    lines.append("  ".join(h.ljust(w) if i == 0 else h.rjust(w) for i, (h, w) in enumerate(zip(headers, widths))))
+    lines.append("  ".join(h.ljust(w) if i == 0 else h.rjust(w)
+                           for i, (h, w) in enumerate(zip(headers, widths, strict=True))))
     lines.append("  ".join("-" * w for w in widths))
     for r in cells:
-        lines.append("  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths))))
+        lines.append("  ".join(c.ljust(w) if i == 0 else c.rjust(w)
+                               for i, (c, w) in enumerate(zip(r, widths, strict=False))))
     return "\n".join(lines)
 
 
@@ -183,7 +185,8 @@ def presets_line(settings) -> str:
 
 
 def model_dir(args: argparse.Namespace) -> str:
-    from methods.paper.encoders import DEFAULT_MODEL, available_models
+    from methods.base import DEFAULT_MODEL
+    from methods.paper.encoders import available_models
 
     models = available_models(args.models_dir)
     name = args.model or DEFAULT_MODEL
@@ -297,8 +300,8 @@ def encoder_baseline(bundle, netframes: list, runs: int, progress_label: str = "
 def fpfh_baseline(icp_target, frames: list[Frame], runs: int, seed: int = 0) -> dict:
     """The FPFH + RANSAC + ICP baseline of tools/eval/fpfh.py on `runs` frames: per-scene
     preparation time and summarise() of the per-frame milliseconds."""
-    from tools.eval.fpfh import FpfhBaseline
     from core.progress import Progress
+    from tools.eval.fpfh import FpfhBaseline
 
     base = FpfhBaseline()
     t = time.perf_counter()
@@ -346,7 +349,7 @@ class BenchRedis:
         self.prefix = f"reloc-bench-{uuid.uuid4().hex[:10]}:"
         self.url, self.proc, self._tmp = url, None, None
 
-    def __enter__(self) -> "BenchRedis":
+    def __enter__(self) -> BenchRedis:
         import shutil
         import subprocess
         import tempfile
@@ -410,7 +413,7 @@ class ServerProcess:
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
-    def __enter__(self) -> "ServerProcess":
+    def __enter__(self) -> ServerProcess:
         import subprocess
         import sys
 
@@ -521,7 +524,8 @@ def closed_loop(url: str, scene_ids: list[str], uploads: list[tuple[bytes, bytes
                 t = time.perf_counter()
                 try:
                     r = c.post(f"/scenes/{scene_id}/localize", data=form,
-                               files={"rgb": ("rgb.jpg", rgb, "image/jpeg"), "depth": ("depth.png", depth, "image/png")})
+                               files={"rgb": ("rgb.jpg", rgb, "image/jpeg"),
+                                      "depth": ("depth.png", depth, "image/png")})
                     ms = (time.perf_counter() - t) * 1000.0
                     body = r.json() if r.status_code == 200 else None
                     cause = None if r.status_code == 200 else f"http_{r.status_code}"

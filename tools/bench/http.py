@@ -158,7 +158,8 @@ def _locust(args, server, bench, mesh_ply: bytes, semantic_ply: bytes, workers: 
         users = args.locust_users + 1
         print(f"locust: {args.locust_users} localising users + 1 re-registering, {args.locust:.0f} s, "
               f"{workers} workers")
-        run = subprocess.run([sys.executable, "-m", "locust", "-f", str(common.REPO_ROOT / "tests" / "load" / "locustfile.py"),
+        run = subprocess.run([sys.executable, "-m", "locust",
+                              "-f", str(common.REPO_ROOT / "tests" / "load" / "locustfile.py"),
                               "--headless", "-u", str(users), "-r", str(users), "-t", f"{args.locust:.0f}s",
                               "--host", server.url, "--only-summary", "--stop-timeout", "30"],
                              env=env, capture_output=True, text=True, timeout=args.locust + 180)
@@ -186,8 +187,9 @@ def _report(figures: dict) -> None:
     if rows:
         print(common.table(["run", "p50 ms", "p95 ms", "p99 ms", "server p50", "req/s", "errors", "p50 / encoder",
                             "req/s x encoder s"], rows,
-                           title=f"HTTP end to end, {figures['vertices']}-vertex scene, {figures['requests_per_level']} "
-                                 f"requests per row ({m['cores']} cores, {m['cpu_model']}; clients on the same machine)"))
+                           title=f"HTTP end to end, {figures['vertices']}-vertex scene, "
+                                 f"{figures['requests_per_level']} requests per row ({m['cores']} cores, "
+                                 f"{m['cpu_model']}; clients on the same machine)"))
     print(f"baseline: image encoder alone median {enc:.1f} ms ({figures['encoder_threads']} threads); "
           "'req/s x encoder s' = throughput relative to back-to-back encoder calls in one process")
     for r in figures["runs"]:

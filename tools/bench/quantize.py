@@ -40,15 +40,20 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace, tmp: str) -> int:
     import onnxruntime as ort
-    from onnxruntime.quantization import (CalibrationDataReader, QuantFormat, QuantType, quantize_dynamic,
-                                          quantize_static)
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        QuantFormat,
+        QuantType,
+        quantize_dynamic,
+        quantize_static,
+    )
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    from methods.paper.encoders import ModelBundle, _session
-    from methods.paper.routing import RoutingConfig, level0_keep
-    from core.progress import Progress
     from core.mesh import vertex_normals
+    from core.progress import Progress
+    from methods.paper.encoders import ModelBundle, _session
     from methods.paper.features import neighbour_lists, normalisation, vertex_features
+    from methods.paper.routing import RoutingConfig, level0_keep
 
     info = common.announce_machine()
     path = common.model_dir(args)
@@ -117,7 +122,8 @@ def _run(args: argparse.Namespace, tmp: str) -> int:
     feed = {"features": vertex_features(v, vertex_normals(v, f), mesh.colors, mesh.semantic_colors, center,
                                         scale).astype(np.float32),
             "neighbours": neighbour_lists(f, len(v), bundle.neighbours).astype(np.int64)}
-    mesh_sessions = {"fp32": _session(mesh_fp32, threads, arena=False), "int8": _session(mesh_int8, threads, arena=False)}
+    mesh_sessions = {"fp32": _session(mesh_fp32, threads, arena=False),
+                     "int8": _session(mesh_int8, threads, arena=False)}
     mesh_s: dict[str, list[float]] = {k: [] for k in mesh_sessions}
     embeddings: dict[str, np.ndarray] = {}
     prog = Progress(args.runs * 2, "mesh encoder fp32 / int8")
@@ -127,7 +133,8 @@ def _run(args: argparse.Namespace, tmp: str) -> int:
             embeddings[k] = s.run(["embeddings"], feed)[0].astype(np.float16)
             mesh_s[k].append(time.perf_counter() - t)
             prog.update()
-    mesh_err = [_relative_error(embeddings["fp32"][:, sl].astype(np.float32), embeddings["int8"][:, sl].astype(np.float32))
+    mesh_err = [_relative_error(embeddings["fp32"][:, sl].astype(np.float32),
+                                embeddings["int8"][:, sl].astype(np.float32))
                 for sl in bundle.level_slices]
 
     # ---- what routing's first decision makes of it: the level-0 kept set, fp32 vs int8 (both encoders)
@@ -146,8 +153,10 @@ def _run(args: argparse.Namespace, tmp: str) -> int:
                "mesh_int8_speedup": float(np.median(mesh_s["fp32"]) / np.median(mesh_s["int8"])),
                "mesh_level_error": mesh_err,
                "level0_kept_jaccard": common.summarise(overlaps),
-               "file_mb": {"image_fp32": os.path.getsize(image_fp32) / 2**20, "image_int8": os.path.getsize(image_int8) / 2**20,
-                           "mesh_fp32": os.path.getsize(mesh_fp32) / 2**20, "mesh_int8": os.path.getsize(mesh_int8) / 2**20}}
+               "file_mb": {"image_fp32": os.path.getsize(image_fp32) / 2**20,
+                           "image_int8": os.path.getsize(image_int8) / 2**20,
+                           "mesh_fp32": os.path.getsize(mesh_fp32) / 2**20,
+                           "mesh_int8": os.path.getsize(mesh_int8) / 2**20}}
     _report(figures)
     common.write_json(args.out, figures)
     return 0

@@ -227,7 +227,8 @@ def _report(figures: dict) -> None:
                              f"{figures['onnx_threads']} onnxruntime threads)"))
     cores = figures["machine"]["cores"]
     print("CPU seconds of the whole registration (all threads): " + ", ".join(
-        f"{r['vertices']}: {r['cpu_ms'] / 1000:.1f} s (>= {r['cpu_ms'] / 1000 / cores:.1f} s wall on {cores} idle cores)"
+        f"{r['vertices']}: {r['cpu_ms'] / 1000:.1f} s "
+        f"(>= {r['cpu_ms'] / 1000 / cores:.1f} s wall on {cores} idle cores)"
         for r in figures["sizes"] if "cpu_ms" in r))
     print("MB of arrays in the record, per method: " + "; ".join(
         f"{r['vertices']} vertices: " + ", ".join(f"{k} {v:.1f}" for k, v in r["artifacts_mb"].items())

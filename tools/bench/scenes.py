@@ -39,12 +39,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tools.bench.solver import single_threaded_blas
-    from methods.paper.encoders import ModelBundle
-    from core.progress import Progress
     import methods as registry
+    from core.progress import Progress
     from methods.base import Resources
+    from methods.paper.encoders import ModelBundle
     from service.scene.registration import prepare_record
+    from tools.bench.solver import single_threaded_blas
 
     single_threaded_blas()
     info = common.announce_machine()

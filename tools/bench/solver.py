@@ -51,11 +51,11 @@ def single_threaded_blas() -> None:
 
 def run(args: argparse.Namespace) -> int:
     single_threaded_blas()
-    from tools.eval.oracle import OracleConfig, oracle_correspondences
     from core.geometry import Intrinsics, look_at, rotation_error_deg
     from core.icp import IcpTarget, icp_source_points, refine_icp
     from core.ransac import RansacConfig, solve_pose
     from core.render import MeshRenderer
+    from tools.eval.oracle import OracleConfig, oracle_correspondences
 
     vertices, faces = bench_room()
     intr = Intrinsics(525.0, 525.0, 320.0, 240.0, 640, 480)
@@ -100,7 +100,8 @@ def run(args: argparse.Namespace) -> int:
         "median_solve_pose_ms": float(np.median(solve_ms)), "median_icp_source_ms": float(np.median(src_ms)),
         "median_refine_icp_ms": float(np.median(icp_ms)), "pose_5cm_5deg": float(np.mean(ok)),
     }
-    print(f"solve_pose {figures['median_solve_pose_ms']:.1f} ms, ICP source points {figures['median_icp_source_ms']:.1f} ms, "
+    print(f"solve_pose {figures['median_solve_pose_ms']:.1f} ms, "
+          f"ICP source points {figures['median_icp_source_ms']:.1f} ms, "
           f"refine_icp {figures['median_refine_icp_ms']:.1f} ms (medians)")
     print(f"solver + ICP: median {figures['median_total_ms']:.1f} ms, p90 {figures['p90_total_ms']:.1f} ms "
           f"over {args.runs} runs; Pose(5cm,5deg) {figures['pose_5cm_5deg']:.2f}")

@@ -16,8 +16,8 @@ from __future__ import annotations
 import argparse
 import time
 from collections import defaultdict
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Iterator
 
 import numpy as np
 
@@ -39,7 +39,8 @@ OVERHEAD_STAGES = ("scene", "decode", "preprocess", "thumbnail", "confidence")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     common.add_common_arguments(p, vertices=60_000)
-    p.add_argument("--frames", type=int, default=60, help="timed localisations (frames cycle; at least 50 for the report)")
+    p.add_argument("--frames", type=int, default=60,
+                   help="timed localisations (frames cycle; at least 50 for the report)")
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--fpfh-runs", type=int, default=5, help="frames for the FPFH baseline (0 = skip it)")
     p.add_argument("--profile", help="also write a cProfile of the timed localisations here (.pstats)")
@@ -59,7 +60,7 @@ class RoutingTimer:
         self.ms = defaultdict(float)
 
     @contextmanager
-    def installed(self, bundle) -> Iterator["RoutingTimer"]:
+    def installed(self, bundle) -> Iterator[RoutingTimer]:
         from methods.paper import routing
 
         originals = {name: getattr(routing, name) for name in ("in_image_probability", "_descend", "_brute_force")}
@@ -78,12 +79,12 @@ class RoutingTimer:
                         timer.ms[key] += (time.perf_counter() - t) * 1000.0
             return wrapper
 
-        routing.in_image_probability = timed(lambda *a, **k: "level0", originals["in_image_probability"])
-        routing._descend = timed(lambda e, f, hv, hc, level, k: f"level{level}", originals["_descend"])
-        routing._brute_force = timed(lambda *a, **k: "brute_force", originals["_brute_force"])
+        routing.in_image_probability = timed(lambda *_args, **_kwargs: "level0", originals["in_image_probability"])
+        routing._descend = timed(lambda _e, _f, _hv, _hc, level, _k: f"level{level}", originals["_descend"])
+        routing._brute_force = timed(lambda *_args, **_kwargs: "brute_force", originals["_brute_force"])
         # level 0's head runs inside in_image_probability, already counted there
-        heads.confidence = timed(lambda level, *a, **k: f"level{level}" if level else None, conf)
-        heads.offset = timed(lambda *a, **k: "offset", offset)
+        heads.confidence = timed(lambda level, *_args, **_kwargs: f"level{level}" if level else None, conf)
+        heads.offset = timed(lambda *_args, **_kwargs: "offset", offset)
         try:
             yield self
         finally:
@@ -214,7 +215,8 @@ def _time_stages(args, runtime, bench, uploads, result_model, progress_cls) -> d
             "statuses": dict(statuses), "encoder_share_median": float(np.median(share)) if len(share) else float("nan"),
             "encoder_share_of_medians": common.ratio(float(np.median(encode)), float(np.median(total))),
             "overhead_ms": common.summarise(overhead),
-            "overhead_share_median": float(np.median(np.asarray(overhead) / np.asarray(total))) if total else float("nan")}
+            "overhead_share_median": (float(np.median(np.asarray(overhead) / np.asarray(total))) if total
+                                      else float("nan"))}
 
 
 def _stage_rows(figures: dict) -> list[list]:
@@ -223,7 +225,8 @@ def _stage_rows(figures: dict) -> list[list]:
     rows = []
 
     def row(label: str, s: dict) -> list:
-        return [label, s["median"], s["p95"], s["n"], 100.0 * common.ratio(s["median"], total), common.ratio(s["median"], enc)]
+        return [label, s["median"], s["p95"], s["n"], 100.0 * common.ratio(s["median"], total),
+                common.ratio(s["median"], enc)]
 
     for name in STAGE_ORDER:
         if name in stages:
@@ -255,7 +258,8 @@ def _report(figures: dict) -> None:
           f"(median per-frame share {100 * figures['encoder_share_median']:.0f}%; target >= 40%)"
           + ("; method 'views' runs no image encoder" if figures.get("method") == "views" else ""))
     over = figures["overhead_ms"]
-    print(f"overhead ({', '.join(STAGE_LABELS[s] for s in OVERHEAD_STAGES + ('serialise',))}): median {over['median']:.1f} ms, "
+    print(f"overhead ({', '.join(STAGE_LABELS[s] for s in OVERHEAD_STAGES + ('serialise',))}): "
+          f"median {over['median']:.1f} ms, "
           f"{100 * figures['overhead_share_median']:.0f}% of a localisation (median per-frame share); the rest is the "
           "method's network and its search for the pose")
     cpu = figures["cpu_ms"]

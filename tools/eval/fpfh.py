@@ -56,8 +56,9 @@ class FpfhBaseline:
         self.target_features = _features(pcd, self.cfg)
         self.icp_target = icp_target
 
-    def localize(self, color: np.ndarray, depth: np.ndarray, intr: Intrinsics, rng: np.random.Generator) -> dict:
-        """Returns {'world_from_camera' (4, 4) | None, 'confidence', 'reason', 'inliers', 'timing_ms'}."""
+    def localize(self, _color: np.ndarray, depth: np.ndarray, intr: Intrinsics, rng: np.random.Generator) -> dict:
+        """Depth only (colour is unused; the argument keeps the baselines' common signature).
+        Returns {'world_from_camera' (4, 4) | None, 'confidence', 'reason', 'inliers', 'timing_ms'}."""
         times: dict[str, float] = {}
         t = time.perf_counter()
         pts, _ = backproject_depth(depth, intr)
@@ -79,7 +80,8 @@ class FpfhBaseline:
         result = reg.registration_ransac_based_on_feature_matching(
             src, self.target_pcd, feats, self.target_features, True, 1.5 * self.cfg.voxel,
             reg.TransformationEstimationPointToPoint(False), 3,
-            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * self.cfg.voxel)],
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+             reg.CorrespondenceCheckerBasedOnDistance(1.5 * self.cfg.voxel)],
             reg.RANSACConvergenceCriteria(self.cfg.ransac_iterations, self.cfg.ransac_confidence))
         times["global_registration"] = (time.perf_counter() - t) * 1000.0
         if result.fitness <= 0 or len(result.correspondence_set) < 3:

@@ -22,11 +22,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scenes.dataset import Frame, SceneMesh
 from core.geometry import Intrinsics
 from core.icp import IcpConfig, IcpTarget, icp_source_points, refine_icp
 from core.ransac import RansacConfig, solve_pose
 from methods.paper.confidence import confidence_features, pose_confidence
+from scenes.dataset import Frame, SceneMesh
 
 
 @dataclass
@@ -42,7 +42,7 @@ class SceneAssets:
     keyframes: list | None = None   # [(colour, depth, intrinsics, world_from_camera)] of mapping frames
 
     @classmethod
-    def build(cls, name: str, mesh: SceneMesh, intr: Intrinsics) -> "SceneAssets":
+    def build(cls, name: str, mesh: SceneMesh, intr: Intrinsics) -> SceneAssets:
         static = ~np.asarray(mesh.movable, dtype=bool)
         return cls(name, mesh, static, IcpTarget.from_mesh(mesh.vertices, mesh.faces, static), intr)
 
@@ -136,8 +136,8 @@ class OursMethod:
     def __init__(self, model: str | None = None, models_root: str = "models", seed: int = 0,
                  pipeline: str = "views", keyframes: str = "", preset: str = "") -> None:
         import methods as registry
-        from methods.base import Resources
-        from methods.paper.encoders import DEFAULT_MODEL, ModelBundle, available_models
+        from methods.base import DEFAULT_MODEL, Resources
+        from methods.paper.encoders import ModelBundle, available_models
         from service.scene.registration import load_record, prepare_record
 
         names = registry.with_requirements([pipeline])

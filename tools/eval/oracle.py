@@ -12,7 +12,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.geometry import Intrinsics, backproject_pixels, in_image, invert_rigid, project, sample_depth, transform_points
+from core.geometry import (
+    Intrinsics,
+    backproject_pixels,
+    in_image,
+    invert_rigid,
+    project,
+    sample_depth,
+    transform_points,
+)
 
 
 @dataclass

@@ -19,14 +19,14 @@ import math
 import os
 import sys
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import numpy as np
 
-from tools.eval.metrics import dcre, pose_errors, write_submission
-from tools.eval.methods import (METHOD_NAMES, FpfhMethod, OracleMethod, OursMethod, RetrievalMethod, SceneAssets)
-from tools.eval.report import GROSS_M, build_report, flags_line, method_summary, table, timing_table
 from core.progress import Progress
+from tools.eval.methods import METHOD_NAMES, FpfhMethod, OracleMethod, OursMethod, RetrievalMethod, SceneAssets
+from tools.eval.metrics import dcre, pose_errors, write_submission
+from tools.eval.report import GROSS_M, build_report, flags_line, method_summary, table, timing_table
 
 POSE_T, POSE_R = 0.05, 5.0
 
@@ -209,7 +209,8 @@ def _reference_mesh(ds, args: argparse.Namespace, scene: str):
     from scenes.resample import resample_mesh
 
     coarse = resample_mesh(mesh, args.mesh_vertices, cache_key=f"{os.path.abspath(args.data)}:{scene}")
-    print(f"scene {scene}: mesh decimated from {len(mesh.vertices)} to {len(coarse.vertices)} vertices", file=sys.stderr)
+    print(f"scene {scene}: mesh decimated from {len(mesh.vertices)} to {len(coarse.vertices)} vertices",
+          file=sys.stderr)
     return coarse
 
 
@@ -217,7 +218,7 @@ def evaluate(args: argparse.Namespace) -> dict:
     try:
         from scenes import open_dataset
     except ImportError as exc:
-        raise SystemExit(f"reloc eval needs scenes.open_dataset (the dataset readers): {exc}")
+        raise SystemExit(f"reloc eval needs scenes.open_dataset (the dataset readers): {exc}") from exc
     ds = open_dataset(args.data)
     seqs = ds.sequences(args.split, held_out=args.held_out)
     if not seqs:
@@ -283,7 +284,7 @@ def evaluate(args: argparse.Namespace) -> dict:
     meta = {"dataset": args.data, "split": args.split, "held_out": args.held_out, "stride": args.stride,
             "min_confidence": args.min_confidence,
             "max_frames": args.max_frames, "sequences": [s.sequence for s in seqs], "signatures": sigs,
-            "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "finished_at": datetime.now(UTC).isoformat(timespec="seconds"),
             "wall_seconds": round(time.monotonic() - t_start, 1)}
     report = build_report(summaries, primary, meta)
 
@@ -362,7 +363,7 @@ def calibrate(records: dict[str, list[dict]], primary: str, args: argparse.Names
                   "correct": int(y.sum()), "auc_fitted": fitted_auc, "auc_2fold": cv_auc,
                   f"auc_2fold_mean_of_{CV_REPEATS}": repeated, "auc_prior": prior_auc,
                   f"auc_2fold_mean_of_{CV_REPEATS}_without": without, "thresholds_out_of_fold": thresholds,
-                  "fitted_at": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+                  "fitted_at": datetime.now(UTC).isoformat(timespec="seconds")}
     path = save_model(model, args.calibration_out or known[names].PATH)
     print(f"calibrated confidence on {len(y)} frames of {name} ({int(y.sum())} correct): AUC prior {prior_auc:.3f}, "
           f"fitted {fitted_auc:.3f}, 2-fold {cv_auc:.3f} (mean of {CV_REPEATS} splits {repeated:.3f}) -> {path}")
