@@ -1,6 +1,12 @@
-"""Shared fixtures: a random-weight model exported once per session, a small synthetic room
-with a movable box and a rendered RGB-D frame of it, and a Redis server (the machine's on
-127.0.0.1:6379 under a key prefix of this run, else one started on a free loopback port)."""
+"""Shared fixtures: the shipped models folder (real ONNX, no torch needed), a small synthetic
+room with a movable box and a rendered RGB-D frame of it, and a Redis server (the one given by
+--redis-url, else the machine's on 127.0.0.1:6379 under a key prefix of this run, else one
+started on a free loopback port).
+
+Test-only knobs are pytest options (`pytest --help`, group "reloc"), not environment variables;
+services the tests start in subprocesses are configured by the operational RELOC_* variables.
+Markers: `slow` (a test of more than about 5 s: `pytest -m "not slow"` skips them) and `redis`
+(talks to a real Redis server)."""
 from __future__ import annotations
 
 import io
@@ -29,24 +35,109 @@ MOVABLE_COLOR = (200, 30, 30)
 WALL_COLOR = (90, 90, 200)
 
 
+SHIPPED_MODELS = Path(__file__).resolve().parent.parent / "models"
+# fixtures that talk to a real Redis: a test using one is marked `redis`
+REDIS_FIXTURES = {"redis_url", "redis_prefix", "own_redis", "private_redis", "redis_store", "persistent_redis"}
+
+
+def pytest_addoption(parser):
+    group = parser.getgroup("reloc", "reloc test options")
+    group.addoption("--redis-url", default=None,
+                    help="the Redis the tests use (default: 127.0.0.1:6379 when it answers, else a redis-server "
+                         "started for the run)")
+    group.addoption("--fuzz-seconds", type=int, default=25,
+                    help="time budget of each schemathesis run of tests/reliability (default 25)")
+    group.addoption("--reliability-results", default=None, metavar="FILE",
+                    help="write the reliability tally as JSON to FILE (tests/reliability/results_table.py prints it)")
+    group.addoption("--mesh-cache", default=None, metavar="DIR",
+                    help="folder of the resampled-mesh cache (scenes.resample) for the tests that use the "
+                         "`mesh_cache` fixture (default: the package's own, data/cache/meshes)")
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if REDIS_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.redis)
+
+
 @pytest.fixture(scope="session")
-def model_root(tmp_path_factory) -> Path:
-    """A models/ folder holding one random-weight model named like the default model."""
-    from models.train.export import export_random_model
-    from methods.paper.encoders import DEFAULT_MODEL
+def shipped_models() -> Path:
+    """The models/ folder of the repository: the shipped ONNX model(s), loadable without torch."""
+    from methods.base import DEFAULT_MODEL
 
-    root = tmp_path_factory.mktemp("models")
-    export_random_model(str(root / DEFAULT_MODEL), seed=0)
-    return root
+    assert (SHIPPED_MODELS / DEFAULT_MODEL / "mesh_encoder.onnx").exists(), "the shipped model is missing"
+    return SHIPPED_MODELS
 
 
 @pytest.fixture(scope="session")
-def bundles(model_root):
-    from service.runtime import load_bundles
+def model_root(shipped_models) -> Path:
+    """A models/ folder holding the default model (the shipped one; tests/train exports its own
+    random-weight model with torch)."""
+    return shipped_models
 
-    out = load_bundles(model_root, threads=1)
-    assert out, "the exported random model did not load"
+
+@pytest.fixture(scope="session")
+def bundles(shipped_models):
+    """The shipped models loaded once per session (one ONNX thread each), by name."""
+    from methods import load_models
+
+    out = load_models(shipped_models, threads=1)
+    assert out, "the shipped model did not load"
     return out
+
+
+@pytest.fixture
+def mesh_cache(request, tmp_path, monkeypatch) -> Path:
+    """The resampled-mesh cache of scenes.resample for this test: --mesh-cache when given, else
+    the package's default folder."""
+    from scenes import resample
+
+    given = request.config.getoption("--mesh-cache")
+    folder = Path(given) if given else resample.cache_dir()
+    monkeypatch.setattr(resample, "cache_dir", lambda: folder)
+    return folder
+
+
+# (mesh digest, methods and their configs) -> (record, steps) of a registration run earlier
+_REGISTERED: dict[tuple, tuple] = {}
+
+
+@pytest.fixture
+def fast_registration(monkeypatch):
+    """Registrations through the service (`service.runtime.prepare_record`) of a mesh registered
+    before under the same methods and configs reuse that registration's artifacts instead of
+    computing them again (the API tests register the same room hundreds of times; what
+    registration computes is tested on its own, tests/methods). Everything else of a
+    registration (upload, validation, the store, the worker's cache) runs as always."""
+    import dataclasses
+    import hashlib
+    from datetime import datetime, timezone
+
+    import service.runtime
+    from methods.base import describe
+
+    real = service.runtime.prepare_record
+
+    def prepare_record(mesh, methods, scene_id="scene", model="", keyframes=None, timing_ms=None):
+        if keyframes:
+            return real(mesh, methods, scene_id, model, keyframes, timing_ms)
+        digest = hashlib.sha1()
+        for arr in (mesh.vertices, mesh.faces, mesh.colors, mesh.semantic_colors, mesh.movable, mesh.up):
+            a = np.ascontiguousarray(arr) if arr is not None else np.zeros(0)
+            digest.update(f"{a.dtype}{a.shape}".encode())
+            digest.update(a.tobytes())
+        key = (digest.hexdigest(), model, tuple((m.name, repr(describe(m.config))) for m in methods))
+        if key not in _REGISTERED:
+            steps: dict[str, float] = {}
+            _REGISTERED[key] = (real(mesh, methods, scene_id, model, None, steps), steps)
+        record, steps = _REGISTERED[key]
+        if timing_ms is not None:
+            timing_ms.update(steps)
+        now = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+        return dataclasses.replace(record, scene_id=scene_id, artifacts=dict(record.artifacts), registered_at=now,
+                                   version=0)
+
+    monkeypatch.setattr(service.runtime, "prepare_record", prepare_record)
 
 
 @dataclass
@@ -191,10 +282,12 @@ class RedisServer:
 
 
 @pytest.fixture(scope="session")
-def redis_url(tmp_path_factory):
-    """URL of a Redis for this run: 127.0.0.1:6379 when it answers, else our own server."""
-    if os.environ.get("RELOC_TEST_REDIS_URL"):
-        yield os.environ["RELOC_TEST_REDIS_URL"]
+def redis_url(request, tmp_path_factory):
+    """URL of a Redis for this run: --redis-url when given, else 127.0.0.1:6379 when it answers,
+    else our own server."""
+    given = request.config.getoption("--redis-url")
+    if given:
+        yield given
         return
     if _redis_answers(6379):
         yield "redis://127.0.0.1:6379/0"

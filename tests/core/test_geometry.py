@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service import geometry as g
+from core import geometry as g
 from core.mesh import vertex_normals
 
 

@@ -2,21 +2,25 @@
 occasional re-registrations. Headless, bounded in time and in request count; exits non-zero
 when any request fails or the localisations' p95 exceeds a bound.
 
-    locust -f tests/load/locustfile.py --headless -u 5 -r 5 -t 60s --host http://127.0.0.1:8000
+    locust -f tests/load/locustfile.py --headless -u 5 -r 5 -t 60s --host http://127.0.0.1:8000 \
+        --scenes sample --p95-ms 200
 
-One user (when RELOC_ADMIN_TOKEN is set) re-registers a scene every RELOC_LOAD_REREGISTER_S
-seconds; every other user is a closed-loop client (next frame as soon as the last answered),
-so `-u 5` is concurrency 4 plus the admin. Configuration (environment):
-- RELOC_LOAD_SCENES: comma list of registered scene ids to localise against (default: sample)
-- RELOC_LOAD_FRAMES: folder of query frames `*.color.(png|jpg)` + `*.depth.png` (uint16 mm)
-  (default: scenes/sample/frames); intrinsics from RELOC_LOAD_INTRINSICS "fx,fy,cx,cy" or the
+One user (when --admin-token is given) re-registers a scene every --reregister-s seconds;
+every other user is a closed-loop client (next frame as soon as the last answered), so `-u 5`
+is concurrency 4 plus the admin. Configuration: custom arguments of locust's command line
+(OPTIONS below):
+- --scenes: comma list of registered scene ids to localise against (default: sample)
+- --frames: folder of query frames `*.color.(png|jpg)` + `*.depth.png` (uint16 mm)
+  (default: scenes/sample/frames); intrinsics from --intrinsics "fx,fy,cx,cy" or the
   `intrinsics` of scene.json in that folder or its parent
-- RELOC_ADMIN_TOKEN: enables re-registrations; RELOC_LOAD_REREGISTER_SCENE (default: the first
-  scene), RELOC_LOAD_REREGISTER_MESH (default: scenes/sample/mesh.ply, with semantic.ply and
-  scene.json beside it when present), RELOC_LOAD_REREGISTER_S (default 20)
-- RELOC_LOAD_MAX_REQUESTS (default 5000): stop after this many requests in all
-- RELOC_LOAD_MAX_SECONDS (default 600): stop after this long even without `-t`
-- RELOC_LOAD_P95_MS (default 200): bound on the p95 of the localisations
+- --admin-token: enables re-registrations; --reregister-scene (default: the first scene),
+  --reregister-mesh (default: scenes/sample/mesh.ply, with semantic.ply and scene.json beside
+  it when present), --reregister-s (default 20)
+- --max-requests (default 5000): stop after this many requests in all
+- --max-seconds (default 600): stop after this long even without `-t`
+- --p95-ms (default 200): bound on the p95 of the localisations
+Each also reads the environment variable named in its help (RELOC_LOAD_*, RELOC_ADMIN_TOKEN)
+when it is not given on the command line, for callers that set those.
 """
 from __future__ import annotations
 
@@ -26,10 +30,11 @@ import logging
 import os
 import random
 import time
+from dataclasses import dataclass
 from urllib.parse import urlparse
 
 import gevent
-from locust import HttpUser, between, constant, events, task
+from locust import HttpUser, constant, events, task
 from locust.exception import StopUser
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -37,26 +42,60 @@ log = logging.getLogger("reloc.load")
 LOOPBACK = "127.0.0.1"
 LOCALIZE_NAME = "POST /scenes/[scene_id]/localize"
 REGISTER_NAME = "PUT /admin/scenes/[scene_id]"
+SAMPLE_FRAMES = os.path.join(REPO_ROOT, "scenes", "sample", "frames")
+SAMPLE_MESH = os.path.join(REPO_ROOT, "scenes", "sample", "mesh.ply")
+
+# option (dest), environment variable read when it is not given, default, help
+OPTIONS: list[tuple[str, str, str, str]] = [
+    ("scenes", "RELOC_LOAD_SCENES", "sample", "comma list of registered scene ids to localise against"),
+    ("frames", "RELOC_LOAD_FRAMES", SAMPLE_FRAMES, "folder of *.color.(png|jpg) + *.depth.png query frames"),
+    ("intrinsics", "RELOC_LOAD_INTRINSICS", "", "fx,fy,cx,cy of the frames (default: scene.json beside them)"),
+    ("admin_token", "RELOC_ADMIN_TOKEN", "", "the service's admin token: enables the re-registrations"),
+    ("reregister_scene", "RELOC_LOAD_REREGISTER_SCENE", "", "scene re-registered (default: the first scene)"),
+    ("reregister_mesh", "RELOC_LOAD_REREGISTER_MESH", SAMPLE_MESH,
+     "mesh of the re-registrations (semantic.ply and scene.json beside it are sent too)"),
+    ("reregister_s", "RELOC_LOAD_REREGISTER_S", "20", "seconds between re-registrations"),
+    ("max_requests", "RELOC_LOAD_MAX_REQUESTS", "5000", "stop after this many requests in all"),
+    ("max_seconds", "RELOC_LOAD_MAX_SECONDS", "600", "stop after this long even without -t"),
+    ("p95_ms", "RELOC_LOAD_P95_MS", "200", "bound on the p95 of the localisations (ms)"),
+]
 
 
-def _env(name: str, default: str) -> str:
-    value = os.environ.get(name, "").strip()
-    return value or default
+@events.init_command_line_parser.add_listener
+def _add_arguments(parser) -> None:
+    for dest, env, default, text in OPTIONS:
+        parser.add_argument(f"--{dest.replace('_', '-')}", dest=dest, env_var=env, default=default,
+                           include_in_web_ui=False, help=f"{text} (default {default!r}; env {env})")
 
 
-SCENES = [s.strip() for s in _env("RELOC_LOAD_SCENES", "sample").split(",") if s.strip()]
-FRAMES_DIR = _env("RELOC_LOAD_FRAMES", os.path.join(REPO_ROOT, "scenes", "sample", "frames"))
-ADMIN_TOKEN = os.environ.get("RELOC_ADMIN_TOKEN", "").strip()
-REREGISTER_SCENE = _env("RELOC_LOAD_REREGISTER_SCENE", SCENES[0] if SCENES else "sample")
-REREGISTER_MESH = _env("RELOC_LOAD_REREGISTER_MESH", os.path.join(REPO_ROOT, "scenes", "sample", "mesh.ply"))
-REREGISTER_S = float(_env("RELOC_LOAD_REREGISTER_S", "20"))
-MAX_REQUESTS = int(_env("RELOC_LOAD_MAX_REQUESTS", "5000"))
-MAX_SECONDS = float(_env("RELOC_LOAD_MAX_SECONDS", "600"))
-P95_MS = float(_env("RELOC_LOAD_P95_MS", "200"))
+@dataclass
+class Config:
+    scenes: list[str]
+    frames: str
+    intrinsics: str
+    admin_token: str
+    reregister_scene: str
+    reregister_mesh: str
+    reregister_s: float
+    max_requests: int
+    max_seconds: float
+    p95_ms: float
+
+    @classmethod
+    def of(cls, options) -> "Config":
+        def get(dest: str, default: str) -> str:
+            value = getattr(options, dest, None) if options is not None else None
+            return str(value).strip() if value is not None and str(value).strip() else default
+
+        raw = {dest: get(dest, default) for dest, _, default, _ in OPTIONS}
+        scenes = [s.strip() for s in raw["scenes"].split(",") if s.strip()]
+        return cls(scenes, raw["frames"], raw["intrinsics"], raw["admin_token"],
+                   raw["reregister_scene"] or (scenes[0] if scenes else "sample"), raw["reregister_mesh"],
+                   float(raw["reregister_s"]), int(raw["max_requests"]), float(raw["max_seconds"]),
+                   float(raw["p95_ms"]))
 
 
-def _intrinsics(frames_dir: str) -> dict[str, str]:
-    given = os.environ.get("RELOC_LOAD_INTRINSICS", "").strip()
+def _intrinsics(frames_dir: str, given: str) -> dict[str, str]:
     if given:
         fx, fy, cx, cy = (float(x) for x in given.split(","))
         return {"fx": repr(fx), "fy": repr(fy), "cx": repr(cx), "cy": repr(cy)}
@@ -66,7 +105,7 @@ def _intrinsics(frames_dir: str) -> dict[str, str]:
             with open(path) as fh:
                 k = json.load(fh)["intrinsics"]
             return {name: repr(float(k[name])) for name in ("fx", "fy", "cx", "cy")}
-    raise SystemExit(f"no intrinsics: set RELOC_LOAD_INTRINSICS or put scene.json in {frames_dir}")
+    raise SystemExit(f"no intrinsics: pass --intrinsics or put scene.json in {frames_dir}")
 
 
 def _frames(frames_dir: str) -> list[tuple[bytes, str, bytes]]:
@@ -106,6 +145,7 @@ def _registration_form(mesh_path: str) -> tuple[dict, dict]:
 
 
 class _Shared:
+    config: Config = Config.of(None)
     frames: list[tuple[bytes, str, bytes]] = []
     intrinsics: dict[str, str] = {}
     registration: tuple[dict, dict] | None = None
@@ -123,10 +163,11 @@ def _on_init(environment, **_kw) -> None:
         environment.process_exit_code = 2
         raise SystemExit(2)
     _Shared.environment = environment
-    _Shared.frames = _frames(FRAMES_DIR)
-    _Shared.intrinsics = _intrinsics(FRAMES_DIR)
-    if ADMIN_TOKEN and os.path.isfile(REREGISTER_MESH):
-        _Shared.registration = _registration_form(REREGISTER_MESH)
+    config = _Shared.config = Config.of(environment.parsed_options)
+    _Shared.frames = _frames(config.frames)
+    _Shared.intrinsics = _intrinsics(config.frames, config.intrinsics)
+    if config.admin_token and os.path.isfile(config.reregister_mesh):
+        _Shared.registration = _registration_form(config.reregister_mesh)
 
 
 @events.test_start.add_listener
@@ -134,8 +175,8 @@ def _on_start(environment, **_kw) -> None:
     _Shared.started = time.monotonic()
 
     def stop_later() -> None:
-        gevent.sleep(MAX_SECONDS)
-        log.warning("RELOC_LOAD_MAX_SECONDS=%s reached, stopping", MAX_SECONDS)
+        gevent.sleep(_Shared.config.max_seconds)
+        log.warning("--max-seconds %s reached, stopping", _Shared.config.max_seconds)
         environment.runner.quit()
 
     gevent.spawn(stop_later)
@@ -144,8 +185,8 @@ def _on_start(environment, **_kw) -> None:
 @events.request.add_listener
 def _on_request(**_kw) -> None:
     _Shared.requests += 1
-    if _Shared.requests == MAX_REQUESTS:
-        log.warning("RELOC_LOAD_MAX_REQUESTS=%s reached, stopping", MAX_REQUESTS)
+    if _Shared.requests == _Shared.config.max_requests:
+        log.warning("--max-requests %s reached, stopping", _Shared.config.max_requests)
         gevent.spawn(_Shared.environment.runner.quit)
 
 
@@ -160,15 +201,16 @@ def _on_quitting(environment, **_kw) -> None:
                "localize_p50_ms": loc.get_response_time_percentile(0.5) if loc.num_requests else None,
                "localize_p95_ms": p95, "localize_per_s": loc.total_rps if loc.num_requests else 0.0,
                "reregistrations": reg.num_requests, "reregistration_failures": reg.num_failures,
-               "total_failures": stats.total.num_failures, "p95_bound_ms": P95_MS, "elapsed_s": elapsed}
+               "total_failures": stats.total.num_failures, "p95_bound_ms": _Shared.config.p95_ms,
+               "elapsed_s": elapsed}
     print("reloc load summary: " + json.dumps(summary))
     problems = []
     if stats.total.num_failures:
         problems.append(f"{stats.total.num_failures} failed requests")
     if not loc.num_requests:
         problems.append("no localisation was made")
-    elif p95 > P95_MS:
-        problems.append(f"localize p95 {p95:.0f} ms > {P95_MS:.0f} ms")
+    elif p95 > _Shared.config.p95_ms:
+        problems.append(f"localize p95 {p95:.0f} ms > {_Shared.config.p95_ms:.0f} ms")
     if problems:
         print("reloc load FAILED: " + "; ".join(problems))
         environment.process_exit_code = 1
@@ -177,7 +219,7 @@ def _on_quitting(environment, **_kw) -> None:
 
 
 class LocalizeUser(HttpUser):
-    """A closed-loop client: one frame, to a random scene of RELOC_LOAD_SCENES, at a time."""
+    """A closed-loop client: one frame, to a random scene of --scenes, at a time."""
 
     wait_time = constant(0)
     weight = 10
@@ -185,7 +227,7 @@ class LocalizeUser(HttpUser):
     @task
     def localize(self) -> None:
         rgb, rgb_type, depth = random.choice(_Shared.frames)
-        scene_id = random.choice(SCENES)
+        scene_id = random.choice(_Shared.config.scenes)
         with self.client.post(f"/scenes/{scene_id}/localize", name=LOCALIZE_NAME, data=_Shared.intrinsics,
                               files={"rgb": ("rgb", rgb, rgb_type), "depth": ("depth.png", depth, "image/png")},
                               catch_response=True, timeout=60) as r:
@@ -204,22 +246,26 @@ class LocalizeUser(HttpUser):
 
 
 class ReregisterUser(HttpUser):
-    """Replaces RELOC_LOAD_REREGISTER_SCENE every RELOC_LOAD_REREGISTER_S seconds (admin)."""
+    """Replaces --reregister-scene every --reregister-s seconds (admin)."""
 
     fixed_count = 1
-    wait_time = between(REREGISTER_S, REREGISTER_S * 1.05)
+
+    def wait_time(self) -> float:
+        period = _Shared.config.reregister_s
+        return random.uniform(period, period * 1.05)
 
     def on_start(self) -> None:
         if _Shared.registration is None:
             raise StopUser()
         # the first replacement comes after one period, not at once
-        gevent.sleep(REREGISTER_S)
+        gevent.sleep(_Shared.config.reregister_s)
 
     @task
     def reregister(self) -> None:
         files, data = _Shared.registration
-        with self.client.put(f"/admin/scenes/{REREGISTER_SCENE}", name=REGISTER_NAME, files=files, data=data,
-                             headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}, catch_response=True,
+        config = _Shared.config
+        with self.client.put(f"/admin/scenes/{config.reregister_scene}", name=REGISTER_NAME, files=files, data=data,
+                             headers={"Authorization": f"Bearer {config.admin_token}"}, catch_response=True,
                              timeout=300) as r:
             if r.status_code not in (200, 201):
                 r.failure(f"HTTP {r.status_code}: {r.text[:200]}")

@@ -1,10 +1,9 @@
 """Fixtures of the reliability suite: apps on the in-memory or a Redis store of our own, and a
-tally of every bad input tried, written as JSON when RELOC_RELIABILITY_RESULTS names a file
+tally of every bad input tried, written as JSON when `--reliability-results FILE` is given
 (`python tests/reliability/results_table.py FILE` prints it as the note's table)."""
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Iterator
 
@@ -17,9 +16,9 @@ from tests.reliability.helpers import TALLY, Tally, settings
 
 
 @pytest.fixture(scope="session")
-def tally() -> Iterator[Tally]:
+def tally(pytestconfig) -> Iterator[Tally]:
     yield TALLY
-    target = os.environ.get("RELOC_RELIABILITY_RESULTS")
+    target = pytestconfig.getoption("--reliability-results")
     if target:
         path = Path(target)
         old = json.loads(path.read_text()) if path.exists() else {}
@@ -33,18 +32,20 @@ def tally() -> Iterator[Tally]:
 
 
 @pytest.fixture
-def make_app(bundles):
-    """make_app(scene_store=None, **settings) -> an entered TestClient (server errors become 500s)."""
+def make_app(fast_registration):
+    """make_app(scene_store=None, models=None, **settings) -> an entered TestClient (server
+    errors become 500s); models: the loaded model bundles (default none: the default method
+    reads none). Registrations reuse the artifacts of an identical earlier one."""
     from service.store.redis import RedisStore
 
     clients = []
 
-    def make(scene_store=None, **kw) -> TestClient:
+    def make(scene_store=None, models=None, **kw) -> TestClient:
         if isinstance(scene_store, RedisStore):
             kw.setdefault("store", "redis")
         s = settings(**kw)
         client = TestClient(create_app(s, store=scene_store if scene_store is not None else MemoryStore(),
-                                       bundles=bundles),
+                                       bundles={} if models is None else models),
                             raise_server_exceptions=False)
         client.__enter__()
         clients.append(client)

@@ -82,18 +82,28 @@ def register(client: TestClient, room, scene_id: str = "room", semantic: bool = 
     return client.put(f"/admin/scenes/{scene_id}", headers=ADMIN, files=files, data=data)
 
 
-def snapshot(client: TestClient, scene_id: str) -> tuple[dict, np.ndarray, np.ndarray]:
-    """(SceneInfo, embeddings, vertices) of the scene's current version, read from the store."""
+def snapshot(client: TestClient, scene_id: str) -> tuple[dict, dict[str, np.ndarray], dict]:
+    """(SceneInfo, every array by its store name, each method's artifact metadata) of the
+    scene's current version, read from the store."""
     runtime = client.app.state.runtime
     record = runtime.store.get(scene_id)
-    return runtime.store.head(scene_id), np.array(record.embeddings), np.array(record.vertices)
+    return (runtime.store.head(scene_id), {k: np.array(v) for k, v in record.arrays().items()},
+            {m: a.meta for m, a in record.artifacts.items()})
 
 
-def assert_unchanged(client: TestClient, scene_id: str, before: tuple[dict, np.ndarray, np.ndarray]) -> None:
-    info, emb, verts = snapshot(client, scene_id)
-    assert info == before[0]
-    np.testing.assert_array_equal(emb, before[1])
-    np.testing.assert_array_equal(verts, before[2])
+def assert_same_record(after, before) -> None:
+    """Two SceneRecords hold the same mesh and artifacts, array for array."""
+    assert after.info() == before.info() and sorted(after.arrays()) == sorted(before.arrays())
+    for name, arr in before.arrays().items():
+        np.testing.assert_array_equal(after.arrays()[name], arr, err_msg=f"{before.scene_id}.{name}")
+    assert {m: a.meta for m, a in after.artifacts.items()} == {m: a.meta for m, a in before.artifacts.items()}
+
+
+def assert_unchanged(client: TestClient, scene_id: str, before: tuple[dict, dict[str, np.ndarray], dict]) -> None:
+    info, arrays, meta = snapshot(client, scene_id)
+    assert info == before[0] and meta == before[2] and sorted(arrays) == sorted(before[1])
+    for name, arr in before[1].items():
+        np.testing.assert_array_equal(arrays[name], arr, err_msg=name)
 
 
 # ---------------------------------------------------------------------- live server
@@ -169,8 +179,11 @@ class ServeProcess:
 
 
 def serve_env(model_root: Path, **extra: str) -> dict[str, str]:
+    """The environment of a `reloc serve` of this suite: the operational RELOC_* variables only
+    (the sparse view index of the test services, RELOC_PRESET)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("RELOC_")}
     env.update({"RELOC_MODELS_DIR": str(model_root), "RELOC_ADMIN_TOKEN": TOKEN, "RELOC_SAMPLE_SCENE": "false",
-                "RELOC_ORT_THREADS": "1", "RELOC_LOG_LEVEL": "WARNING"})
+                "RELOC_ORT_THREADS": "1", "RELOC_LOG_LEVEL": "WARNING",
+                "RELOC_PRESET": os.environ.get("RELOC_PRESET", "sparse")})
     env.update(extra)
     return env

@@ -1,7 +1,7 @@
-"""Print the reliability tally (JSON written by the suite under RELOC_RELIABILITY_RESULTS) as
+"""Print the reliability tally (JSON written by the suite with --reliability-results FILE) as
 Markdown tables: bad inputs per kind, the schemathesis run, the fault scenarios.
 
-    RELOC_RELIABILITY_RESULTS=data/reliability.json .venv/bin/pytest tests/reliability
+    .venv/bin/pytest tests/reliability --reliability-results data/reliability.json
     .venv/bin/python tests/reliability/results_table.py data/reliability.json
 """
 from __future__ import annotations

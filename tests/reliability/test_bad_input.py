@@ -1,6 +1,6 @@
 """Bad input over both endpoints: every variant gets its documented 4xx with a readable
 `detail` and no trace, and a failed replacement leaves the old scene exactly as it was
-(same SceneInfo and version, same embeddings and vertices, still localising).
+(same SceneInfo and version, the same mesh and method artifacts array for array, still localising).
 
 Decisions where the contract leaves room (shared/API.md says "PNG or JPEG, 8-bit colour"):
 - RGBA, grey, grey+alpha, palette, 1-bit and 16-bit colour images are refused with 422 rather
@@ -139,13 +139,13 @@ LOCALIZE_KINDS = ["truncated PNG", "truncated JPEG", "corrupt PNG", "corrupt JPE
 
 
 @pytest.fixture(scope="module")
-def localize_client(bundles, room):
+def localize_client(room):
     from fastapi.testclient import TestClient
 
     from service.app import create_app
     from tests.reliability.helpers import settings
 
-    with TestClient(create_app(settings(), bundles=bundles), raise_server_exceptions=False) as c:
+    with TestClient(create_app(settings(), bundles={}), raise_server_exceptions=False) as c:
         assert register(c, room).status_code == 201
         yield c
 
@@ -340,18 +340,20 @@ def registration_cases(room) -> dict[str, list[tuple[str, dict]]]:
     bad_up = ["[0, 0, 0]", "[1, 2]", "[1, 2, 3, 4]", "up", "[NaN, 0, 1]", "[1e999, 0, 0]", "{\"x\": 1}",
               "[\"a\", \"b\", \"c\"]", "[true, false, true]", "1", "[[0, 0, 1]]", "[1e-12, 0, 0]"]
     cases["invalid up"] = [(u, mesh("m.ply", room.mesh_ply, data={"up": u})) for u in bad_up]
-    cases["unknown model"] = [(m, mesh("m.ply", room.mesh_ply, data={"model": m}))
+    # a model name is checked by a deployment that runs a method reading models (the paper method)
+    cases["unknown model"] = [(m, mesh("m.ply", room.mesh_ply, data={"model": m}, settings=WITH_MODELS))
                               for m in ("no-such-model", "../models/gatsloc", "GATSLOC-CPU ", "x" * 300)]
     return cases
 
 
+WITH_MODELS = {"methods": "views,paper"}
 REGISTRATION_KINDS = ["unreadable mesh", "empty mesh", "NaN/inf vertices", "faces out of range", "no colours",
                       "too many vertices (limit set to 2700 / default 500000)", "semantic mesh vertex count differs",
                       "invalid dynamic_classes", "invalid up", "unknown model"]
 
 
-@pytest.fixture(params=["memory", "redis"])
-def store_factory(request, private_redis):
+@pytest.fixture(params=["memory", pytest.param("redis", marks=pytest.mark.redis)])
+def store_factory(request):
     """() -> a fresh store of the parametrised kind (Redis: a prefix of its own, purged after)."""
     import uuid
 
@@ -363,7 +365,7 @@ def store_factory(request, private_redis):
     def make():
         if request.param == "memory":
             return MemoryStore()
-        store = RedisStore(private_redis.url, prefix=f"rel-bad-{uuid.uuid4().hex[:8]}:")
+        store = RedisStore(request.getfixturevalue("private_redis").url, prefix=f"rel-bad-{uuid.uuid4().hex[:8]}:")
         made.append(store)
         return store
 
@@ -378,13 +380,14 @@ def _redis_keys(store) -> set[str]:
 
 
 @pytest.mark.parametrize("kind", REGISTRATION_KINDS)
-def test_bad_registration_is_422_and_leaves_old_scene(make_app, store_factory, room, frame, tally, kind):
+def test_bad_registration_is_422_and_leaves_old_scene(make_app, store_factory, room, frame, tally, kind, request):
     apps = {}
     for name, spec in registration_cases(room)[kind]:
         key = tuple(sorted(spec.get("settings", {}).items()))
         if key not in apps:  # one app per settings variant, with the good scene registered
             store = store_factory()
-            c = make_app(scene_store=store, **spec.get("settings", {}))
+            models = request.getfixturevalue("bundles") if spec.get("settings") == WITH_MODELS else None
+            c = make_app(scene_store=store, models=models, **spec.get("settings", {}))
             assert register(c, room).status_code == 201
             apps[key] = (c, snapshot(c, "room"), _redis_keys(store) if store_factory.kind == "redis" else None)
         c, before, keys_before = apps[key]
@@ -445,7 +448,7 @@ def test_body_over_limit_is_413(make_app, room, frame, tally):
     assert_unchanged(c, "room", before)
 
 
-def test_multi_gigabyte_streamed_body_is_refused_early(bundles, room, frame, tally):
+def test_multi_gigabyte_streamed_body_is_refused_early(room, frame, tally):
     """A 4 GiB body without Content-Length, streamed from a generator (never allocated): the
     live server answers 413 once the limit is crossed, having read little more than the limit."""
     import time
@@ -456,7 +459,7 @@ def test_multi_gigabyte_streamed_body_is_refused_early(bundles, room, frame, tal
     from tests.reliability.helpers import live_server, settings
 
     limit = 1024 * 1024
-    app = create_app(settings(max_body_bytes=limit, max_mesh_body_bytes=2 * limit), bundles=bundles)
+    app = create_app(settings(max_body_bytes=limit, max_mesh_body_bytes=2 * limit), bundles={})
     sent = {"bytes": 0}
     chunk = b"\0" * 65536
 

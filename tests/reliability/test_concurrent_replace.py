@@ -25,13 +25,16 @@ REPLACEMENTS = 5
 EDGES = (0.5, 0.45, 0.4, 0.35, 0.3, 0.25)  # six versions, six vertex counts
 
 
-@pytest.mark.parametrize("kind", ["memory", "redis"])
-def test_parallel_localize_during_replacements(kind, bundles, room_factory, frame, private_redis, tally):
+@pytest.mark.slow
+@pytest.mark.usefixtures("fast_registration")
+@pytest.mark.parametrize("kind", ["memory", pytest.param("redis", marks=pytest.mark.redis)])
+def test_parallel_localize_during_replacements(kind, room_factory, frame, request, tally):
     meshes = [room_factory(max_edge=e) for e in EDGES]
     assert len({len(m.vertices) for m in meshes}) == len(meshes)
     prefix = f"conc-{uuid.uuid4().hex[:8]}:"
-    stores = [MemoryStore()] if kind == "memory" else [RedisStore(private_redis.url, prefix=prefix) for _ in range(2)]
-    apps = [create_app(settings(store=kind, queue_size=64, localize_threads=2), store=s, bundles=bundles)
+    stores = [MemoryStore()] if kind == "memory" else \
+        [RedisStore(request.getfixturevalue("private_redis").url, prefix=prefix) for _ in range(2)]
+    apps = [create_app(settings(store=kind, queue_size=64, localize_threads=2), store=s, bundles={})
             for s in stores]
     answers: list[tuple[int, int, float, dict | str]] = []  # (caller, status, t, body)
     vertices_of: dict[int, int] = {}

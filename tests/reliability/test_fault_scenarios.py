@@ -10,7 +10,7 @@ machine's 6379):
    version intact; its half-written keys expire by themselves; the next registration works.
    Also a real `reloc serve` killed while it embeds a large mesh.
 3. A restarted service (and a restarted Redis) serves every scene registered before, unchanged:
-   same SceneInfo, byte-equal embeddings and arrays.
+   same SceneInfo, byte-equal mesh and method arrays.
 
 Observed behaviour goes to the tally (section "faults") for the note.
 """
@@ -27,13 +27,15 @@ import uuid
 from collections import Counter, defaultdict
 
 import httpx
-import numpy as np
 import pytest
 
 from service.app import create_app
 from service.settings import REPO_ROOT
 from service.store.redis import RedisStore
-from tests.reliability.helpers import ADMIN, ServeProcess, persistent_redis_server, live_server, serve_env, settings
+from tests.reliability.helpers import (ADMIN, ServeProcess, assert_same_record, live_server, persistent_redis_server,
+                                      serve_env, settings)
+
+pytestmark = pytest.mark.slow   # every scenario runs for seconds (outages, kills, restarts)
 
 REDIS_TIMEOUT_S = 0.5
 # A request may touch Redis a few times (pointer, record, fallback): bounded well below this.
@@ -66,11 +68,12 @@ def _localize(url: str, frame, scene_id: str, timeout: float = 30.0) -> httpx.Re
 # ---------------------------------------------------------------------- 1. Redis away under load
 
 
-def test_redis_stops_and_freezes_under_load(persistent_redis, bundles, room, frame, tally):
+@pytest.mark.usefixtures("fast_registration")
+def test_redis_stops_and_freezes_under_load(persistent_redis, room, frame, tally):
     prefix = f"fault-{uuid.uuid4().hex[:8]}:"
     store = RedisStore(persistent_redis.url, prefix=prefix, timeout_s=REDIS_TIMEOUT_S)
     app = create_app(settings(store="redis", queue_size=64, redis_timeout_s=REDIS_TIMEOUT_S), store=store,
-                     bundles=bundles)
+                     bundles={})
     log: list[tuple[str, str, int, float, dict]] = []
     phase = {"name": "up"}
     stop = threading.Event()
@@ -177,7 +180,7 @@ def test_redis_stops_and_freezes_under_load(persistent_redis, bundles, room, fra
     assert final_cold.status_code == 200 and final_cold.json()["scene_version"] == 1
     after = store.get("cold-a")
     assert after.version == cold_before.version == 1
-    np.testing.assert_array_equal(after.embeddings, cold_before.embeddings)
+    assert_same_record(after, cold_before)
     store.purge()
     def counts(name: str) -> str:
         return ", ".join(f"{op} {'/'.join(f'{s}x{n}' for s, n in sorted(by[(name, op)].items()))}"
@@ -225,22 +228,24 @@ def _keys(store: RedisStore) -> set[str]:
 
 
 @pytest.mark.parametrize("where", ["execute-1", "execute-2", "before-commit"])
-def test_worker_killed_mid_registration_keeps_previous_version(persistent_redis, bundles, room, room_factory,
+@pytest.mark.usefixtures("fast_registration")
+def test_worker_killed_mid_registration_keeps_previous_version(persistent_redis, room, room_factory,
                                                                  frame, tmp_path, tally, where):
     from fastapi.testclient import TestClient
 
-    from service.scene.registration import prepare_scene
+    from core.mesh import SceneMesh
+    from service.scene.registration import prepare_record
 
     prefix = f"kill-{uuid.uuid4().hex[:8]}:"
     store = RedisStore(persistent_redis.url, prefix=prefix, chunk_bytes=64 * 1024)
-    client = TestClient(create_app(settings(store="redis"), store=store, bundles=bundles))
+    client = TestClient(create_app(settings(store="redis"), store=store, bundles={}))
     with client:
         assert client.put("/admin/scenes/k", headers=ADMIN, files={"mesh": ("m.ply", room.mesh_ply)}).status_code == 201
         before = store.get("k")
         keys_before = _keys(store)
         other = room_factory(max_edge=0.35)
-        record = prepare_scene(other.vertices, other.faces, other.colors, None, None, np.array([0, 0, 1.0]),
-                               bundles[next(iter(bundles))], scene_id="k")
+        record = prepare_record(SceneMesh(other.vertices, other.faces, other.colors, None, None),
+                                list(client.app.state.runtime.methods.values()), "k")
         (tmp_path / "record.pkl").write_bytes(pickle.dumps(record))
         proc = subprocess.run([sys.executable, "-c", _CHILD, persistent_redis.url, prefix, str(tmp_path / "record.pkl"),
                                where], cwd=REPO_ROOT, env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
@@ -252,8 +257,7 @@ def test_worker_killed_mid_registration_keeps_previous_version(persistent_redis,
         # the previous version is still the current one, whole, and it still localises
         after = store.get("k")
         assert store.head("k") == before.info() and after.version == before.version
-        for name in ("embeddings", "vertices", "faces", "static", "normals", "colors"):
-            np.testing.assert_array_equal(getattr(after, name), getattr(before, name))
+        assert_same_record(after, before)
         r = client.post("/scenes/k/localize", files=frame.files(), data=frame.form())
         assert r.status_code == 200 and r.json()["scene_version"] == before.version, r.text
         # the half-written keys expire by themselves ...
@@ -276,10 +280,10 @@ def test_worker_killed_mid_registration_keeps_previous_version(persistent_redis,
 def test_reloc_serve_killed_while_registering(persistent_redis, model_root, room, room_factory, frame, tmp_path,
                                               tally):
     prefix = f"killsrv-{uuid.uuid4().hex[:8]}:"
-    # RELOC_EMBEDDINGS=always: the mesh encoder runs too, so the kill lands in seconds of work, and the stored
-    # embeddings the test compares are not empty
+    # RELOC_METHODS with the paper method: the mesh encoder (the shipped model) runs too, so the kill lands in
+    # seconds of work, and the stored embeddings the test compares are not empty
     env = serve_env(model_root, RELOC_STORE="redis", RELOC_REDIS_URL=persistent_redis.url, RELOC_REDIS_PREFIX=prefix,
-                    RELOC_MAX_VERTICES="1000000", RELOC_EMBEDDINGS="always")
+                    RELOC_MAX_VERTICES="1000000", RELOC_METHODS="views,paper")
     store = RedisStore(persistent_redis.url, prefix=prefix)
     # A room, not a flat grid: a flat grid has no views to render, and its 160000 vertices registered in about a
     # second (CI once saw that registration land in the store before the kill). 268292 vertices with views to render
@@ -313,14 +317,14 @@ def test_reloc_serve_killed_while_registering(persistent_redis, model_root, room
         b.wait_ready()
         info = httpx.get(f"{b.url}/scenes/s", timeout=10).json()
         assert info == before.info(), info
-        np.testing.assert_array_equal(store.get("s").embeddings, before.embeddings)
+        assert_same_record(store.get("s"), before)
         r = _localize(b.url, frame, "s")
         assert r.status_code == 200 and r.json()["scene_version"] == before.version
         assert _put(b.url, room.mesh_ply, "s").status_code == 200
     finally:
         b.kill(signal.SIGTERM)
     store.purge()
-    assert before.embeddings.size > 0
+    assert before.artifacts["paper"].arrays["embeddings"].size > 0 and before.info()["methods"] == ["paper", "views"]
     tally.note("faults", f"reloc serve SIGKILLed while registering a {len(big_room.vertices)}-vertex mesh",
                f"client got {result.get('error', '')[:40]}...; restarted service serves version {before.version} "
                "unchanged (embeddings equal), localises, accepts the next registration")
@@ -356,10 +360,8 @@ def test_restarted_service_and_redis_serve_same_scenes(persistent_redis, model_r
         for sid, rec in before.items():
             assert httpx.get(f"{b.url}/scenes/{sid}", timeout=10).json() == rec.info()
             now = store.get(sid)
-            for name in ("embeddings", "vertices", "faces", "normals", "colors", "static"):
-                np.testing.assert_array_equal(getattr(now, name), getattr(rec, name), err_msg=f"{sid}.{name}")
-            np.testing.assert_array_equal(now.center, rec.center)
-            assert now.scale == rec.scale and list(now.up) == list(rec.up)
+            assert_same_record(now, rec)
+            assert list(now.mesh.up) == list(rec.mesh.up)
             r = _localize(b.url, frame, sid)
             assert r.status_code == 200 and r.json()["scene_version"] == versions[sid]
     finally:
@@ -368,4 +370,4 @@ def test_restarted_service_and_redis_serve_same_scenes(persistent_redis, model_r
     assert versions["replaced"] == 3 and before["semantic"].info()["static_vertices"] < len(room.vertices)
     tally.note("faults", "service restarted (SIGTERM) and Redis restarted (AOF)",
                f"{len(before)} scenes ({', '.join(f'{k} v{v}' for k, v in sorted(versions.items()))}) listed and "
-               "served unchanged: SceneInfo equal, embeddings/vertices/faces/normals/colours/static byte-equal")
+               "served unchanged: SceneInfo equal, mesh and method arrays byte-equal")

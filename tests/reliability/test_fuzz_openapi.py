@@ -16,7 +16,7 @@ In the "real payloads" run `negative_data_rejection` is off too: schemathesis 4.
 a binary field that a hook overwrote as a schema violation (checked: even an untouched
 generated body turns "negative" once its `mesh` is replaced by a Binary), so it would report
 the accepted real mesh as "schema-violating request accepted". The "pure" run keeps it.
-Budget: about 25 s per run (RELOC_FUZZ_SECONDS overrides it).
+Budget: about 25 s per run (`pytest --fuzz-seconds N` sets it).
 """
 from __future__ import annotations
 
@@ -38,8 +38,10 @@ from tests.reliability.helpers import ADMIN, TOKEN, live_server, settings
 ST = str(Path(sys.executable).parent / "schemathesis")
 
 
+@pytest.mark.slow
+@pytest.mark.usefixtures("fast_registration")
 @pytest.mark.parametrize("run", ["pure", "real payloads"])
-def test_schemathesis_all_operations_and_phases(bundles, room, frame, tmp_path, tally, run):
+def test_schemathesis_all_operations_and_phases(room, frame, tmp_path, tally, run, pytestconfig):
     files = tmp_path / "files"
     files.mkdir()
     (files / "mesh.ply").write_bytes(room.mesh_ply)
@@ -49,8 +51,8 @@ def test_schemathesis_all_operations_and_phases(bundles, room, frame, tmp_path, 
     i = frame.intrinsics
     (files / "intrinsics.json").write_text(json.dumps({"fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy}))
     log = tmp_path / "calls.log"
-    budget = int(os.environ.get("RELOC_FUZZ_SECONDS", "25"))
-    app = create_app(settings(queue_size=64), bundles=bundles)
+    budget = int(pytestconfig.getoption("--fuzz-seconds"))
+    app = create_app(settings(queue_size=64), bundles={})
     operations = sum(len(ops) for ops in app.openapi()["paths"].values())
     with live_server(app) as url:
         # the schema's example id, so example-driven cases reach a real scene

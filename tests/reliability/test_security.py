@@ -90,7 +90,8 @@ ESCAPES = ["...", "..%2F..%2Fetc%2Fpasswd", "%2e%2e", "%2e%2e%2f%2e%2e", "..%5C.
            "%2F", "a:b", "a:b*", "*", "a*", "%3F", "a%3Fb", "[ab]", "a%20b", "a%09b", "a%0d%0aSET%20x%201", "a%00b",
            "%C3%BC", "%F0%9D%94%98", "caf%C3%A9", "%EF%BC%8E%EF%BC%8E", "a" * 65, ".hidden", "ptr:x", "v:x:1:meta",
            "%252e%252e", "a%7Cb", "a;b", "a'b", "a%22b", "{x}", "a$b", "~x", "a,b", "a+b", "a=b", "@", "%", "a\\b"]
-LAYOUT = re.compile(r"^(ids|seq:(?P<a>[^:]+)|ptr:(?P<b>[^:]+)|v:(?P<c>[^:]+):\d+:(meta|a:[a-z_]+:\d+))$")
+# array keys: a:<mesh array>:<chunk> or a:<method>.<array>:<chunk>
+LAYOUT = re.compile(r"^(ids|seq:(?P<a>[^:]+)|ptr:(?P<b>[^:]+)|v:(?P<c>[^:]+):\d+:(meta|a:[a-z_]+(\.[A-Za-z0-9_]+)?:\d+))$")
 
 
 def test_scene_id_cannot_escape_key_space(make_app, room, frame, private_redis, tally):
@@ -148,7 +149,7 @@ def test_ids_that_look_like_key_parts_do_not_collide(make_app, room, frame, priv
 # ---------------------------------------------------------------------- limits and traces
 
 
-def test_limits_are_configurable_from_the_environment(monkeypatch, bundles, room, frame):
+def test_limits_are_configurable_from_the_environment(monkeypatch, room, frame):
     from fastapi.testclient import TestClient
 
     from service.app import create_app
@@ -159,7 +160,7 @@ def test_limits_are_configurable_from_the_environment(monkeypatch, bundles, room
         monkeypatch.setenv(k, v)
     s = Settings()
     assert (s.max_body_bytes, s.max_mesh_body_bytes, s.max_vertices, s.max_image_pixels) == (4096, 2048, 10, 1000)
-    with TestClient(create_app(s, bundles=bundles), raise_server_exceptions=False) as c:
+    with TestClient(create_app(s, bundles={}), raise_server_exceptions=False) as c:
         assert_clean_error(c.put("/admin/scenes/r", headers=ADMIN, files={"mesh": ("m.ply", room.mesh_ply)}), 413)
         assert_clean_error(c.post("/scenes/r/localize", files=frame.files(), data=frame.form()), 413)
         tiny = b"OFF\n12 1 0\n" + b"0 0 0\n" * 12 + b"3 0 1 2\n"
@@ -221,7 +222,7 @@ def test_dockerfile_runs_as_non_root_without_secrets():
     assert "chmod -R 777" not in text and "chmod 777" not in text
 
 
-def test_unauthenticated_upload_gets_no_more_than_the_public_body_limit(bundles, room):
+def test_unauthenticated_upload_gets_no_more_than_the_public_body_limit(room):
     """The large mesh limit is for the admin only: without the token a PUT body is capped at the
     general limit, so nobody can make the service buffer a 256 MiB upload just to answer 401."""
     import httpx
@@ -229,7 +230,7 @@ def test_unauthenticated_upload_gets_no_more_than_the_public_body_limit(bundles,
     from service.app import create_app
     from tests.reliability.helpers import live_server, settings
 
-    app = create_app(settings(max_body_bytes=64 * 1024, max_mesh_body_bytes=256 * 1024 * 1024), bundles=bundles)
+    app = create_app(settings(max_body_bytes=64 * 1024, max_mesh_body_bytes=256 * 1024 * 1024), bundles={})
     sent = {"bytes": 0}
 
     def body():

@@ -6,6 +6,7 @@ import numpy as np
 import open3d as o3d
 
 from core.mesh import SceneMesh
+from scenes import resample
 from scenes.resample import resample_mesh
 
 
@@ -24,7 +25,7 @@ def _two_boxes() -> SceneMesh:
 
 
 def test_decimation_keeps_the_count_and_the_attributes_of_each_part(tmp_path, monkeypatch):
-    monkeypatch.setenv("RELOC_MESH_CACHE", str(tmp_path))
+    monkeypatch.setattr(resample, "cache_dir", lambda: tmp_path)
     mesh = _two_boxes()
     out = resample_mesh(mesh, 600)
     assert abs(len(out.vertices) - 600) <= 0.05 * 600 and len(out.vertices) < len(mesh.vertices)
@@ -40,14 +41,14 @@ def test_decimation_keeps_the_count_and_the_attributes_of_each_part(tmp_path, mo
 
 
 def test_upsampling_subdivides_first(tmp_path, monkeypatch):
-    monkeypatch.setenv("RELOC_MESH_CACHE", str(tmp_path))
+    monkeypatch.setattr(resample, "cache_dir", lambda: tmp_path)
     mesh = _two_boxes()
     out = resample_mesh(mesh, 8000)
     assert abs(len(out.vertices) - 8000) <= 0.05 * 8000
 
 
 def test_cached_by_source_name_and_size(tmp_path, monkeypatch):
-    monkeypatch.setenv("RELOC_MESH_CACHE", str(tmp_path))
+    monkeypatch.setattr(resample, "cache_dir", lambda: tmp_path)
     mesh = _two_boxes()
     first = resample_mesh(mesh, 600, cache_key="boxes")
     files = sorted(tmp_path.glob("mesh-*.npz"))

@@ -45,6 +45,7 @@ def test_layout_and_split(synth_root) -> None:
     assert scene["up"] == [0.0, 0.0, 1.0] and len(scene["dynamic_classes"]) >= 5
 
 
+@pytest.mark.slow
 def test_every_frame_backprojects_onto_its_configuration_mesh(synth_root) -> None:
     ds = SyntheticDataset(str(synth_root))
     for seq in ds.sequences():

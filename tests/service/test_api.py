@@ -1,5 +1,7 @@
 """Every endpoint and every error of the public contract (shared/API.md), against the in-memory
-store and a real Redis."""
+store and a real Redis. The service runs the default method ('views', no model) unless a test
+says otherwise; registrations reuse the artifacts of an identical earlier one
+(`fast_registration`)."""
 from __future__ import annotations
 
 import io
@@ -16,8 +18,11 @@ from service.store.redis import RedisStore
 
 TOKEN = "s3cret-admin-token"
 ADMIN = {"Authorization": f"Bearer {TOKEN}"}
-SCENE_INFO_KEYS = {"scene_id", "version", "vertices", "faces", "static_vertices", "registered_at", "model"}
-RESULT_KEYS = {"scene_id", "scene_version", "pose", "nan", "status", "reason", "confidence", "inliers", "timing_ms"}
+SCENE_INFO_KEYS = {"scene_id", "version", "vertices", "faces", "static_vertices", "registered_at", "model",
+                   "methods", "learning"}
+RESULT_KEYS = {"scene_id", "scene_version", "pose", "nan", "status", "reason", "confidence", "inliers", "timing_ms",
+               "method"}
+pytestmark = pytest.mark.usefixtures("fast_registration")
 
 
 def settings(**kw) -> Settings:
@@ -26,20 +31,23 @@ def settings(**kw) -> Settings:
     return Settings(**base)
 
 
-@pytest.fixture(params=["memory", "redis"])
+@pytest.fixture(params=["memory", pytest.param("redis", marks=pytest.mark.redis)])
 def store_kind(request):
     return request.param
 
 
 @pytest.fixture
-def make_client(store_kind, bundles, redis_url, redis_prefix):
-    """make_client(**settings) -> a TestClient on a fresh app and store of the parametrised kind."""
+def make_client(request, store_kind):
+    """make_client(models=None, **settings) -> a TestClient on a fresh app and store of the
+    parametrised kind; models: the loaded model bundles (default none: the default method
+    reads none)."""
     clients = []
 
     def make(store=None, models=None, **kw):
         if store is None:
-            store = MemoryStore() if store_kind == "memory" else RedisStore(redis_url, prefix=redis_prefix)
-        app = create_app(settings(store=store_kind, **kw), store=store, bundles=bundles if models is None else models)
+            store = MemoryStore() if store_kind == "memory" else \
+                RedisStore(request.getfixturevalue("redis_url"), prefix=request.getfixturevalue("redis_prefix"))
+        app = create_app(settings(store=store_kind, **kw), store=store, bundles={} if models is None else models)
         client = TestClient(app, raise_server_exceptions=False)
         client.__enter__()
         clients.append(client)
@@ -83,7 +91,16 @@ def test_health_and_ready(make_client):
     c = make_client()
     assert c.get("/healthz").json() == {"status": "ok"}
     r = c.get("/readyz")
-    assert r.status_code == 200 and r.json()["status"] == "ready" and r.json()["models"]
+    assert r.status_code == 200 and r.json()["status"] == "ready"
+    assert r.json()["methods"] == ["views"] and r.json()["models"] == []   # the default method reads no model
+
+
+def test_ready_with_models_for_the_methods_that_read_them(make_client, bundles):
+    c = make_client(models=bundles, method="paper", methods="views,paper")
+    r = c.get("/readyz")
+    assert r.status_code == 200, r.text
+    assert r.json()["methods"] == ["paper", "views"] and r.json()["models"] == sorted(bundles)
+    assert r.json()["default_model"] in bundles
 
 
 def test_register_list_get_replace_delete(make_client, room):
@@ -93,6 +110,7 @@ def test_register_list_get_replace_delete(make_client, room):
     assert r.status_code == 201, r.text
     info = r.json()
     assert SCENE_INFO_KEYS <= set(info)
+    assert info["methods"] == ["views"] and info["learning"] is None
     assert info["version"] == 1 and info["vertices"] == len(room.vertices) and info["faces"] == len(room.faces)
     assert info["static_vertices"] == int((~room.movable).sum())
     assert c.get("/scenes/room").json() == info
@@ -118,7 +136,7 @@ def test_localize_answers_contract(make_client, room, frame):
     assert r.status_code == 200, r.text
     body = r.json()
     assert RESULT_KEYS <= set(body)
-    assert body["scene_id"] == "room" and body["scene_version"] == 1
+    assert body["scene_id"] == "room" and body["scene_version"] == 1 and body["method"] == "views"
     assert body["status"] in ("ok", "limited", "failed")
     assert 0.0 <= body["confidence"] <= 1.0 and body["inliers"] >= 0
     assert body["nan"] == (body["pose"] is None)
@@ -265,10 +283,12 @@ def test_missing_fields_and_wrong_content_type_are_422(make_client, room, frame)
 
 
 @pytest.mark.parametrize("case", ["garbage", "no_colour", "semantic_count", "dynamic_json", "up", "model", "nan"])
-def test_bad_registration_is_422_and_keeps_old_version(make_client, room, frame, case):
+def test_bad_registration_is_422_and_keeps_old_version(make_client, room, frame, case, request):
     import trimesh
 
-    c = make_client()
+    # a model name is checked where a method reads models: the paper method's
+    c = make_client(models=request.getfixturevalue("bundles"), methods="views,paper") if case == "model" \
+        else make_client()
     assert register(c, room).status_code == 201
     sphere = trimesh.creation.icosphere(subdivisions=1)
     files = {"mesh": ("m.ply", room.mesh_ply)}
@@ -312,8 +332,13 @@ def test_body_limit_413_declared_and_streamed(make_client, room, frame):
     assert register(c, room, scene_id="other").status_code == 201
 
 
-def test_queue_full_is_429_with_retry_after(make_client, room, frame):
-    c = make_client(queue_size=2, retry_after_s=3)
+def test_queue_full_is_429_with_retry_after(make_client, room, frame, monkeypatch):
+    import service.app
+    import service.runtime
+
+    monkeypatch.setattr(service.runtime, "RETRY_AFTER_S", 3)
+    monkeypatch.setattr(service.app, "RETRY_AFTER_S", 3)
+    c = make_client(queue_size=2)
     register(c, room)
     queue = c.app.state.runtime.localize_queue
     queue.inside = 2  # two localisations pending
@@ -327,9 +352,12 @@ def test_queue_full_is_429_with_retry_after(make_client, room, frame):
     assert 'reloc_http_requests_total{method="POST",route="/scenes/{scene_id}/localize",status="429"} 1' in text
 
 
-def test_readyz_503_without_models(make_client):
-    c = make_client(models={})
+def test_readyz_503_without_models(make_client, room):
+    """A method that reads models and none installed: not ready. The default method reads none."""
+    c = make_client(models={}, methods="views,paper")
     assert_error(c.get("/readyz"), 503, "no model")
+    assert_error(register(c, room), 503, "no model")
+    assert make_client(models={}).get("/readyz").status_code == 200
 
 
 def test_unknown_routes_are_json(make_client):
@@ -341,14 +369,14 @@ def test_unknown_routes_are_json(make_client):
 @pytest.mark.parametrize("pose_ok", [True, False])
 def test_pose_shaping(make_client, room, frame, monkeypatch, pose_ok):
     """A pose comes back as a 4x4 list; a non-finite one is never sent (nan, failed instead)."""
-    import service.runtime as runtime_module
-    from service.pipeline.localize import LocalizeOutcome
+    from methods.base import Outcome
+    from methods.views import Views
 
     world_from_camera = np.eye(4)
     world_from_camera[:3, 3] = [0.5, -1.0, 2.0]
     if not pose_ok:
         world_from_camera[0, 0] = np.nan
-    monkeypatch.setattr(runtime_module, "localize", lambda *a, **k: LocalizeOutcome(
+    monkeypatch.setattr(Views, "answer", lambda self, frame, scene, clock: Outcome(
         world_from_camera, 0.8, "ok", None, 42, {"encode": 1.0}))
     c = make_client()
     register(c, room)
@@ -356,17 +384,18 @@ def test_pose_shaping(make_client, room, frame, monkeypatch, pose_ok):
     if pose_ok:
         assert body["pose"] == world_from_camera.tolist() and not body["nan"]
         assert (body["status"], body["reason"], body["inliers"], body["confidence"]) == ("ok", None, 42, 0.8)
+        assert body["method"] == "views" and body["timing_ms"]["encode"] == 1.0
     else:
         assert body["pose"] is None and body["nan"] and body["status"] == "failed" and body["confidence"] == 0.0
 
 
 def test_internal_error_is_json_500_without_trace(make_client, room, frame, monkeypatch):
-    import service.runtime as runtime_module
+    from methods.views import Views
 
     def boom(*args, **kwargs):
         raise RuntimeError("secret internals /etc/passwd")
 
-    monkeypatch.setattr(runtime_module, "localize", boom)
+    monkeypatch.setattr(Views, "answer", boom)
     c = make_client()
     register(c, room)
     r = localize(c, frame, headers={"X-Request-ID": "trace-me"})
@@ -388,3 +417,28 @@ def test_registration_warms_the_worker_cache(make_client, room, frame):
     assert runtime.cache.misses == 1 and len(runtime.cache) == 1
     r = localize(c, frame)
     assert r.status_code == 200 and runtime.cache.misses == 1 and runtime.cache.hits >= 1
+
+
+def test_localize_names_a_method(make_client, room, frame):
+    """method= picks one of the methods the service runs and the scene has artifacts of; any
+    other name is 422 and says which ones answer."""
+    c = make_client()
+    register(c, room)
+    r = localize(c, frame, method="views")
+    assert r.status_code == 200 and r.json()["method"] == "views"
+    assert_error(localize(c, frame, method="paper"), 422, "not run by this service")
+    assert_error(localize(c, frame, method="no-such-method"), 422, "views")
+
+
+def test_a_scene_without_a_methods_artifacts_says_so(make_client, room, frame, bundles):
+    """A scene registered by a deployment of 'views' alone, read by one that also runs 'paper':
+    the views method answers it, the paper method is 422 (register it again)."""
+    views_only = make_client()
+    register(views_only, room)
+    both = make_client(store=views_only.app.state.runtime.store, models=bundles, methods="views,paper")
+    assert both.get("/scenes/room").json()["methods"] == ["views"]
+    assert localize(both, frame).json()["method"] == "views"
+    assert_error(localize(both, frame, method="paper"), 422, "no 'paper' artifacts")
+    r = register(both, room)
+    assert r.status_code == 200 and r.json()["methods"] == ["paper", "views"]
+    assert localize(both, frame, method="paper").json()["method"] == "paper"

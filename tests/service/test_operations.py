@@ -153,15 +153,17 @@ def test_queue_place_held_until_work_ends_even_if_client_leaves():
         runtime.close()
 
 
-def test_registration_thread_runs_at_lower_priority():
+def test_registration_thread_runs_at_lower_priority(monkeypatch):
     """Registrations take seconds of CPU; their thread is niced so that localisations of the
     same worker and of the others get the cores first. Localisation threads keep theirs."""
     import os
 
+    import service.runtime
     from service.runtime import Runtime
     from service.store import MemoryStore
 
-    runtime = Runtime(Settings(sample_scene=False, register_nice=7), MemoryStore(), {})
+    monkeypatch.setattr(service.runtime, "REGISTER_NICE", 7)
+    runtime = Runtime(Settings(sample_scene=False), MemoryStore(), {})
     try:
         def niceness() -> int:
             return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
@@ -175,13 +177,65 @@ def test_registration_thread_runs_at_lower_priority():
         runtime.close()
 
 
-def test_registrations_run_the_mesh_encoder_only_where_its_output_is_read():
-    from service.runtime import registers_embeddings
+def test_the_methods_a_deployment_runs(monkeypatch):
+    """RELOC_METHOD answers when a localisation names none; RELOC_METHODS are those
+    registration prepares (each after what it requires); the default method's alone by default."""
+    for key in ("RELOC_METHOD", "RELOC_METHODS", "RELOC_PRESET"):
+        monkeypatch.delenv(key, raising=False)
+    assert Settings().method == "views" and Settings().method_names == ["views"]
+    assert Settings(methods="views,paper").method_names == ["views", "paper"]
+    assert Settings(method="paper").method_names == ["paper"]
+    assert Settings(method="paper", methods="views").method_names == ["views", "paper"]
+    assert Settings(method="hybrid").method_names == ["views", "paper", "hybrid"]   # what it requires first
+    assert Settings(methods=" paper , views ,").method_names == ["paper", "views"]
+    monkeypatch.setenv("RELOC_METHODS", "views,paper")
+    monkeypatch.setenv("RELOC_METHOD", "paper")
+    assert Settings().method_names == ["views", "paper"] and Settings().method == "paper"
+    with pytest.raises(Exception, match="unknown method"):
+        Settings(method="no-such-method")
+    with pytest.raises(Exception, match="unknown method"):
+        Settings(methods="views,nope")
 
-    assert not registers_embeddings(Settings())                                  # views: never reads them
-    assert registers_embeddings(Settings(embeddings="always"))
-    assert registers_embeddings(Settings(localize_method="paper"))
-    assert registers_embeddings(Settings(localize_method="hybrid"))
-    assert registers_embeddings(Settings(view_positions=0))                     # no view index: paper fallback
-    with pytest.raises(Exception):
-        Settings(embeddings="never")
+
+def test_presets_choose_the_algorithm_knobs(monkeypatch):
+    """RELOC_PRESET: a name for every method that has it (the others keep their default), or
+    method=preset pairs; unknown names are refused when the settings are read."""
+    import methods
+
+    monkeypatch.delenv("RELOC_PRESET", raising=False)
+    assert Settings().presets == {"views": "default"}
+    assert Settings(preset="sparse", methods="views,paper").presets == {"views": "sparse", "paper": "default"}
+    assert Settings(preset="views=dense,paper=no-icp", methods="views,paper").presets == \
+        {"views": "dense", "paper": "no-icp"}
+    for bad in ("no-such-preset", "paper=sparse", "hybrid=default"):
+        with pytest.raises(Exception):
+            Settings(preset=bad)
+    sparse = methods.configure("views", Settings(preset="sparse").presets)
+    assert sparse.index.positions == 24 and methods.configure("views").index.positions == 160
+    assert methods.configure("views", {"views": "static-surfaces"}).retrieve.movable_icp is False
+
+
+def test_runtime_overrides_are_merged_over_the_preset():
+    from service.runtime import Runtime
+    from service.store import MemoryStore
+
+    runtime = Runtime(Settings(sample_scene=False, preset="sparse"), MemoryStore(), {},
+                      overrides={"views": {"confidence_threshold": 0.3, "retrieve": {"movable_weight": 0.5}}})
+    try:
+        conf = runtime.methods["views"].config
+        assert conf.index.positions == 24 and conf.confidence_threshold == 0.3
+        assert conf.retrieve.movable_weight == 0.5 and conf.retrieve.movable_icp is True
+        assert not runtime.needs_models and runtime.readiness_problem() is None
+    finally:
+        runtime.close()
+    with pytest.raises(ValueError, match="no field"):
+        Runtime(Settings(sample_scene=False), MemoryStore(), {}, overrides={"views": {"positions": 24}})
+
+
+def test_removed_settings_are_ignored_not_applied(monkeypatch):
+    """Settings that became method presets or constants are no longer read: an old
+    environment still starts the service (extra='ignore') with the defaults."""
+    monkeypatch.setenv("RELOC_VIEW_POSITIONS", "7")
+    monkeypatch.setenv("RELOC_LOCALIZE_METHOD", "paper")
+    s = Settings()
+    assert s.method == "views" and not hasattr(s, "view_positions") and not hasattr(s, "localize_method")

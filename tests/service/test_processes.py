@@ -23,9 +23,12 @@ RELOC = str(Path(sys.executable).parent / "reloc")
 
 
 def serve_env(model_root: Path, **extra: str) -> dict[str, str]:
+    """The environment of a `reloc serve` of these tests: the operational RELOC_* variables only
+    (the sparse view index of the test services, RELOC_PRESET)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("RELOC_")}
     env.update({"RELOC_MODELS_DIR": str(model_root), "RELOC_ADMIN_TOKEN": TOKEN, "RELOC_SAMPLE_SCENE": "false",
-                "RELOC_ORT_THREADS": "1", "RELOC_LOG_LEVEL": "INFO"})
+                "RELOC_ORT_THREADS": "1", "RELOC_LOG_LEVEL": "INFO",
+                "RELOC_PRESET": os.environ.get("RELOC_PRESET", "sparse")})
     env.update(extra)
     return env
 
@@ -95,6 +98,7 @@ def post_localize(url: str, frame, scene_id: str = "shared") -> httpx.Response:
     return httpx.post(f"{url}/scenes/{scene_id}/localize", files=frame.files(), data=frame.form(), timeout=60)
 
 
+@pytest.mark.slow
 def test_register_through_one_localize_through_other(two_servers, room, frame):
     a, b = two_servers
     r = put(a.url, room.mesh_ply)
@@ -108,6 +112,7 @@ def test_register_through_one_localize_through_other(two_servers, room, frame):
     assert post_localize(a.url, frame).status_code == 404
 
 
+@pytest.mark.slow
 def test_replacement_under_concurrent_localize_never_mixes(two_servers, frame, room_factory):
     a, b = two_servers
     # Versions of different sizes, so each answer tells which arrays it really used.
@@ -151,6 +156,7 @@ def test_memory_store_with_several_workers_refused(model_root):
     assert "RELOC_STORE=redis" in r.stderr
 
 
+@pytest.mark.slow
 def test_graceful_shutdown_finishes_inflight_request(model_root, room, frame, tmp_path):
     s = Server(serve_env(model_root), tmp_path / "s.log")
     try:
@@ -174,8 +180,11 @@ def test_graceful_shutdown_finishes_inflight_request(model_root, room, frame, tm
     assert "Application shutdown complete" in (tmp_path / "s.log").read_text()
 
 
+@pytest.mark.slow
 def test_saturated_worker_answers_429_at_once(model_root, room, frame, tmp_path):
-    s = Server(serve_env(model_root, RELOC_QUEUE_SIZE="1", RELOC_RETRY_AFTER_S="2"), tmp_path / "q.log")
+    from service.runtime import RETRY_AFTER_S
+
+    s = Server(serve_env(model_root, RELOC_QUEUE_SIZE="1"), tmp_path / "q.log")
     try:
         s.wait_ready()
         assert put(s.url, room.mesh_ply, "q").status_code == 201
@@ -184,7 +193,7 @@ def test_saturated_worker_answers_429_at_once(model_root, room, frame, tmp_path)
         codes = sorted(r.status_code for r in answers)
         assert set(codes) == {200, 429}, codes
         busy = next(r for r in answers if r.status_code == 429)
-        assert busy.headers["retry-after"] == "2" and "retry" in busy.json()["detail"]
+        assert busy.headers["retry-after"] == str(RETRY_AFTER_S) and "retry" in busy.json()["detail"]
         assert busy.elapsed.total_seconds() < 2.0  # refused at once, not after waiting
         assert "reloc_localize_rejected_total" in httpx.get(f"{s.url}/metrics").text
     finally:

@@ -4,6 +4,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
@@ -13,14 +14,17 @@ from service.store.redis import RedisStore
 ADMIN = {"Authorization": "Bearer t"}
 
 
-def app_on(url: str, bundles) -> TestClient:
+pytestmark = pytest.mark.usefixtures("fast_registration")
+
+
+def app_on(url: str) -> TestClient:
     store = RedisStore(url, prefix="fault:", timeout_s=0.5)
     return TestClient(create_app(Settings(sample_scene=False, admin_token="t", store="redis"), store=store,
-                                 bundles=bundles), raise_server_exceptions=False)
+                                 bundles={}), raise_server_exceptions=False)
 
 
-def test_redis_down_then_back(own_redis, bundles, room, frame):
-    with app_on(own_redis.url, bundles) as c:
+def test_redis_down_then_back(own_redis, room, frame):
+    with app_on(own_redis.url) as c:
         c.put("/admin/scenes/cached", headers=ADMIN, files={"mesh": ("m.ply", room.mesh_ply)})
         c.put("/admin/scenes/cold", headers=ADMIN, files={"mesh": ("m.ply", room.mesh_ply)})
         c.app.state.runtime.cache.forget("cold")   # as if another worker had registered it
@@ -46,11 +50,11 @@ def test_redis_down_then_back(own_redis, bundles, room, frame):
         assert r.status_code == 404
 
 
-def test_restarted_service_serves_same_scenes(redis_url, redis_prefix, bundles, room):
+def test_restarted_service_serves_same_scenes(redis_url, redis_prefix, room):
     def client():
         store = RedisStore(redis_url, prefix=redis_prefix)
         return TestClient(create_app(Settings(sample_scene=False, admin_token="t", store="redis"), store=store,
-                                     bundles=bundles)), store
+                                     bundles={})), store
 
     c1, s1 = client()
     with c1:
@@ -60,5 +64,7 @@ def test_restarted_service_serves_same_scenes(redis_url, redis_prefix, bundles, 
     with c2:
         assert c2.get("/scenes/keep").json() == info
         after = s2.get("keep")
-    np.testing.assert_array_equal(before.embeddings, after.embeddings)
-    np.testing.assert_array_equal(before.vertices, after.vertices)
+    assert info["methods"] == ["views"] and sorted(after.arrays()) == sorted(before.arrays())
+    for name, arr in before.arrays().items():
+        np.testing.assert_array_equal(after.arrays()[name], arr)
+    assert after.artifacts["views"].meta == before.artifacts["views"].meta

@@ -8,27 +8,40 @@ import numpy as np
 import pytest
 import redis
 
+from core.mesh import MeshArrays
+from methods.base import Artifacts
 from service.store import MemoryStore, SceneCache, SceneRecord, StoreUnavailable, VersionConflict
 from service.store.redis import RedisStore
 
 
 def make_record(scene_id: str = "office", n: int = 500, dim: int = 768, seed: int = 0) -> SceneRecord:
+    """A record of random arrays: the mesh, and the artifacts of two methods (the store sees
+    them as named arrays and JSON metadata, whatever they mean)."""
     rng = np.random.default_rng(seed)
-    return SceneRecord(
-        scene_id=scene_id, model="m", vertices=rng.normal(size=(n, 3)).astype(np.float32),
-        faces=rng.integers(0, n, size=(2 * n, 3)).astype(np.int32),
-        normals=rng.normal(size=(n, 3)).astype(np.float32), colors=rng.integers(0, 255, (n, 3)).astype(np.uint8),
-        static=rng.random(n) > 0.2, embeddings=rng.normal(size=(n, dim)).astype(np.float16),
-        center=np.array([0.5, 1.0, -2.0]), scale=3.25, up=np.array([0.0, -1.0, 0.0]),
-        registered_at="2026-12-12T00:00:00Z")
+    mesh = MeshArrays(rng.normal(size=(n, 3)).astype(np.float32), rng.integers(0, n, size=(2 * n, 3)).astype(np.int32),
+                      rng.normal(size=(n, 3)).astype(np.float32), rng.integers(0, 255, (n, 3)).astype(np.uint8),
+                      rng.random(n) > 0.2, np.array([0.0, -1.0, 0.0]))
+    artifacts = {
+        "paper": Artifacts({"embeddings": rng.normal(size=(n, dim)).astype(np.float16)},
+                           {"center": [0.5, 1.0, -2.0], "scale": 3.25, "model": "m"}, 1),
+        "views": Artifacts({"view_depth": rng.random((7, 12)).astype(np.float16),
+                            "view_poses": np.tile(np.eye(4, dtype=np.float32), (7, 1, 1)),
+                            "empty": np.zeros(0, np.uint8)}, {"views": 7, "icp_grid": None}, 3),
+    }
+    return SceneRecord(scene_id, "m", mesh, "2026-12-12T00:00:00Z", artifacts)
 
 
-@pytest.fixture(params=["memory", "redis"])
-def store(request, redis_url, redis_prefix):
+def embeddings(record: SceneRecord) -> np.ndarray:
+    return record.artifacts["paper"].arrays["embeddings"]
+
+
+@pytest.fixture(params=["memory", pytest.param("redis", marks=pytest.mark.redis)])
+def store(request):
     if request.param == "memory":
         yield MemoryStore()
     else:
-        s = RedisStore(redis_url, prefix=redis_prefix, chunk_bytes=64 * 1024)
+        url, prefix = request.getfixturevalue("redis_url"), request.getfixturevalue("redis_prefix")
+        s = RedisStore(url, prefix=prefix, chunk_bytes=64 * 1024)
         yield s
         s.close()
 
@@ -39,20 +52,25 @@ def test_put_get_roundtrip(store):
     assert (version, replaced) == (1, False)
     got = store.get("office")
     assert got is not None and got.version == 1
+    arrays = got.arrays()
+    assert sorted(arrays) == sorted(rec.arrays()) and "paper.embeddings" in arrays and "vertices" in arrays
     for name, arr in rec.arrays().items():
-        np.testing.assert_array_equal(getattr(got, name), arr)
-        assert getattr(got, name).dtype == arr.dtype
-    np.testing.assert_allclose(got.center, rec.center)
-    assert got.scale == rec.scale and got.model == "m"
+        np.testing.assert_array_equal(arrays[name], arr)
+        assert arrays[name].dtype == arr.dtype and arrays[name].shape == arr.shape
+    np.testing.assert_allclose(got.mesh.up, rec.mesh.up)
+    for method, art in rec.artifacts.items():
+        assert got.artifacts[method].meta == art.meta and got.artifacts[method].format == art.format
+    assert got.model == "m" and got.registered_at == rec.registered_at
     assert store.head("office") == rec.info()
-    assert store.head("office")["static_vertices"] == int(rec.static.sum())
+    assert store.head("office")["static_vertices"] == int(rec.mesh.static.sum())
+    assert store.head("office")["methods"] == ["paper", "views"] and store.head("office")["learning"] is None
 
 
 def test_versions_grow_and_survive_delete(store):
     assert store.put(make_record(seed=1)) == (1, False)
     assert store.put(make_record(seed=2)) == (2, True)
     got = store.get("office")
-    np.testing.assert_array_equal(got.vertices, make_record(seed=2).vertices)
+    np.testing.assert_array_equal(got.mesh.vertices, make_record(seed=2).mesh.vertices)
     assert store.delete("office") is True
     assert store.delete("office") is False
     assert store.head("office") is None and store.get("office") is None
@@ -70,24 +88,50 @@ def test_list_sorted(store):
 
 def test_bad_record_rejected(store):
     rec = make_record()
-    rec.embeddings = rec.embeddings.astype(np.float32)
-    with pytest.raises(ValueError):
+    rec.mesh.vertices = rec.mesh.vertices.astype(np.float64)
+    with pytest.raises(ValueError, match="vertices must be float32"):
         store.put(rec)
+    rec = make_record()
+    rec.mesh.static = rec.mesh.static[:-1]
+    with pytest.raises(ValueError, match="static has"):
+        store.put(rec)
+    for method, name in (("views", "a.b"), ("vi:ews", "x"), ("views", "")):
+        rec = make_record()
+        rec.artifacts[method] = Artifacts({name: np.zeros(3, np.uint8)})
+        with pytest.raises(ValueError, match="artifact name"):
+            store.put(rec)
     assert store.head("office") is None
+
+
+def test_the_methods_arrays_the_caller_reads(store):
+    """get(methods=...) names the methods whose arrays the caller reads: the Redis store leaves
+    the others' unread (their entries keep the metadata, without arrays); the mesh is always read."""
+    rec = make_record()
+    store.put(rec)
+    lean = store.get("office", methods=("views",))
+    assert sorted(lean.artifacts) == ["paper", "views"] and lean.info()["methods"] == ["paper", "views"]
+    np.testing.assert_array_equal(lean.artifacts["views"].arrays["view_depth"], rec.artifacts["views"].arrays["view_depth"])
+    np.testing.assert_array_equal(lean.mesh.faces, rec.mesh.faces)
+    assert lean.artifacts["paper"].meta == rec.artifacts["paper"].meta
+    if isinstance(store, RedisStore):
+        assert lean.artifacts["paper"].arrays == {}
+    full = store.get("office", methods=None)
+    np.testing.assert_array_equal(embeddings(full), embeddings(rec))
+    assert store.get("office", methods=()).mesh.vertices.shape == rec.mesh.vertices.shape
 
 
 def test_redis_layout_chunks_and_expiry(redis_url, redis_prefix):
     s = RedisStore(redis_url, prefix=redis_prefix, chunk_bytes=64 * 1024, grace_s=30)
     r = redis.Redis.from_url(redis_url)
     s.put(make_record(n=2000, seed=1))
-    chunk_keys = r.keys(f"{redis_prefix}v:office:1:a:embeddings:*")
+    chunk_keys = r.keys(f"{redis_prefix}v:office:1:a:paper.embeddings:*")
     assert len(chunk_keys) == int(np.ceil(2000 * 768 * 2 / (64 * 1024)))
     assert all(r.ttl(k) == -1 for k in chunk_keys)  # committed versions are permanent
     s.put(make_record(n=2000, seed=2))
     old = r.keys(f"{redis_prefix}v:office:1:*")
     assert old and all(0 < r.ttl(k) <= 30 for k in old)  # replaced version expires after the grace
     assert all(r.ttl(k) == -1 for k in r.keys(f"{redis_prefix}v:office:2:*"))
-    np.testing.assert_array_equal(s.get("office").embeddings, make_record(n=2000, seed=2).embeddings)
+    np.testing.assert_array_equal(embeddings(s.get("office")), embeddings(make_record(n=2000, seed=2)))
 
 
 def test_redis_unfinished_registration_leaves_previous_intact(redis_url, redis_prefix):
@@ -100,9 +144,29 @@ def test_redis_unfinished_registration_leaves_previous_intact(redis_url, redis_p
     r.set(f"{redis_prefix}v:office:2:a:vertices:0", b"x" * 10, ex=60)
     got = s.get("office")
     assert got.version == 1
-    np.testing.assert_array_equal(got.vertices, make_record(seed=1).vertices)
+    np.testing.assert_array_equal(got.mesh.vertices, make_record(seed=1).mesh.vertices)
     assert 0 < r.ttl(f"{redis_prefix}v:office:2:meta") <= 60  # garbage expires by itself
     assert s.put(make_record(seed=3))[0] == 3
+
+
+def test_redis_record_of_another_layout_reads_back_without_methods(redis_url, redis_prefix):
+    """A record whose metadata has another layout (RECORD_FORMAT) is read back with its mesh and
+    no method's artifacts: every method then answers 'register it again', none misreads it."""
+    import json
+
+    from service.store.base import RECORD_FORMAT
+
+    s = RedisStore(redis_url, prefix=redis_prefix)
+    rec = make_record()
+    s.put(rec)
+    r = redis.Redis.from_url(redis_url)
+    key = f"{redis_prefix}v:office:1:meta"
+    meta = json.loads(r.get(key))
+    assert meta["format"] == RECORD_FORMAT
+    r.set(key, json.dumps({**meta, "format": RECORD_FORMAT - 1}))
+    got = s.get("office")
+    assert got.artifacts == {} and got.info()["methods"] == []
+    np.testing.assert_array_equal(got.mesh.vertices, rec.mesh.vertices)
 
 
 def test_redis_follows_pointer_when_version_vanished(redis_url, redis_prefix):
@@ -155,7 +219,7 @@ class CountingBuild:
 
     def __call__(self, record: SceneRecord) -> tuple[int, float]:
         self.calls += 1
-        return record.version, float(record.vertices[0, 0])
+        return record.version, float(record.mesh.vertices[0, 0])
 
 
 def test_cache_hits_and_sees_replacements(store):
@@ -232,4 +296,4 @@ def test_put_if_absent(store):
     with pytest.raises(VersionConflict, match="exists"):
         store.put(make_record(seed=2), if_absent=True)
     assert store.head("office")["version"] == 1
-    np.testing.assert_array_equal(store.get("office").vertices, make_record(seed=1).vertices)
+    np.testing.assert_array_equal(store.get("office").mesh.vertices, make_record(seed=1).mesh.vertices)

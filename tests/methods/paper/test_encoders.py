@@ -6,15 +6,36 @@ import shutil
 import numpy as np
 import pytest
 
-from models.train.export import export_random_model
 from core.geometry import Intrinsics, LEVEL_DIMS, LEVEL_SHAPES
-from methods.paper.encoders import DEFAULT_MODEL, ModelBundle, available_models
+from methods.base import DEFAULT_MODEL
+from methods.paper.encoders import ModelBundle, available_models
 from methods.paper.preprocess import prepare_frame
 
 
 @pytest.fixture(scope="module")
-def bundle_dir(tmp_path_factory):
-    return export_random_model(str(tmp_path_factory.mktemp("models") / "rnd"), seed=0)
+def bundle_dir(tmp_path_factory, shipped_models):
+    """A copy of the shipped default model, installed as 'rnd' in a models folder of its own."""
+    out = tmp_path_factory.mktemp("models") / "rnd"
+    shutil.copytree(shipped_models / DEFAULT_MODEL, out)
+    return str(out)
+
+
+def _other_model(src: str, dst) -> str:
+    """A copy of the model at `src` whose metadata says it is another model (another version)."""
+    import json
+
+    import onnx
+
+    shutil.copytree(src, dst)
+    for name in ("mesh_encoder.onnx", "image_encoder.onnx"):
+        model = onnx.load(os.path.join(dst, name))
+        for prop in model.metadata_props:
+            if prop.key == "reloc":
+                meta = json.loads(prop.value)
+                meta["version"] = f"{meta.get('version', '')}-other"
+                prop.value = json.dumps(meta)
+        onnx.save(model, os.path.join(dst, name))
+    return str(dst)
 
 
 def test_encode_image_shapes(bundle_dir):
@@ -42,7 +63,8 @@ def test_load_rejects_incomplete_or_mismatched_dirs(bundle_dir, tmp_path):
     os.remove(broken / "heads.npz")
     with pytest.raises(FileNotFoundError):
         ModelBundle.load(str(broken))
-    other = export_random_model(str(tmp_path / "other"), seed=5)
+    other = _other_model(bundle_dir, tmp_path / "other")
+    ModelBundle.load(other)   # whole, it loads
     mixed = tmp_path / "mixed"
     shutil.copytree(bundle_dir, mixed)
     shutil.copy(os.path.join(other, "mesh_encoder.onnx"), mixed / "mesh_encoder.onnx")

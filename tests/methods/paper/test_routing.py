@@ -3,7 +3,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.train.export import export_random_model
 from models.train.labels import cells_and_offsets
 from core.geometry import LEVEL_DIMS, LEVEL_SHAPES, Intrinsics, pixel_of_cell
 from methods.paper.correspond import correspondences
@@ -13,8 +12,11 @@ from methods.paper.routing import Routed, RoutingConfig, route
 
 
 @pytest.fixture(scope="module")
-def bundle(tmp_path_factory):
-    return ModelBundle.load(export_random_model(str(tmp_path_factory.mktemp("m") / "rnd")))
+def bundle(shipped_models):
+    """The shipped default model, loaded for this module alone (the tests replace its heads)."""
+    from methods.base import DEFAULT_MODEL
+
+    return ModelBundle.load(str(shipped_models / DEFAULT_MODEL), threads=1)
 
 
 def _logit(p):
@@ -148,18 +150,29 @@ def test_split_levels_route_the_same_as_the_matrix(bundle):
         route(bundle, [levels[0][:10]] + levels[1:], image, cfg)
 
 
-def test_prepared_scene_splits_its_embeddings_once(bundle):
-    """A worker cuts a scene's embeddings per level on first use, keeps the split and drops
-    the whole matrix from its copy of the record (the stored record is untouched)."""
-    from service.scene.registration import PreparedScene
-    from tests.service.test_store import make_record
+def test_loaded_scene_holds_its_embeddings_split_by_level(bundle):
+    """A worker cuts a scene's stored embeddings per level once, when it loads the scene for
+    the paper method (the stored artifacts are untouched)."""
+    from core.icp import NO_GRID
+    from core.mesh import MeshArrays
+    from methods import build
+    from methods.base import Artifacts, LoadedScene, Resources
 
-    record = make_record(n=400)
-    scene = PreparedScene.from_record(record)
-    first = scene.embedding_levels(LEVEL_DIMS)
-    assert scene.record.embeddings.shape == (400, 0) and record.embeddings.shape == (400, 768)
-    assert scene.embedding_levels(LEVEL_DIMS) is first
-    np.testing.assert_array_equal(np.concatenate(first, axis=1), record.embeddings)
+    rng = np.random.default_rng(0)
+    n = 400
+    vertices = rng.normal(size=(n, 3)).astype(np.float32)
+    faces = rng.integers(0, n, size=(2 * n, 3)).astype(np.int32)
+    mesh = MeshArrays(vertices, faces, rng.normal(size=(n, 3)).astype(np.float32),
+                      rng.integers(0, 255, (n, 3)).astype(np.uint8), np.ones(n, bool), np.array([0.0, 0.0, 1.0]))
+    embeddings = rng.normal(size=(n, sum(bundle.level_dims))).astype(np.float16)
+    art = Artifacts({"embeddings": embeddings, "icp_grid": NO_GRID}, {"model": bundle.name})
+    scene = LoadedScene("s", 1, mesh, {"paper": art}, bundle.name)
+    paper = build("paper", resources=Resources({bundle.name: bundle}, bundle.name))
+    state = paper.load(scene)
+    assert [e.shape for e in state.levels] == [(n, d) for d in bundle.level_dims]
+    assert all(e.flags.c_contiguous for e in state.levels)
+    np.testing.assert_array_equal(np.concatenate(state.levels, axis=1), embeddings)
+    assert art.arrays["embeddings"] is embeddings and state.bundle is bundle
 
 
 def test_float16_rows_convert_to_the_same_bits():

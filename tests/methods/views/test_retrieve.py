@@ -201,6 +201,7 @@ def test_localize_by_views_without_depth_gives_no_pose(room):
     assert out.world_from_camera is None
 
 
+@pytest.mark.slow   # the sample's full view index, 20 frames
 def test_sample_scene_frames_localise():
     """The committed sample: the reference mesh of a generated room, queried with frames of a
     changed configuration (moved objects, new lighting), through registration's defaults."""

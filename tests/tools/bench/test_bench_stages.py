@@ -50,7 +50,8 @@ def test_bench_stages_reports_every_stage(model_root, tmp_path, capsys, method, 
 def test_routing_timer_restores_the_routing_functions(model_root):
     from tools.bench.stages import RoutingTimer
     from methods.paper import routing
-    from methods.paper.encoders import DEFAULT_MODEL, ModelBundle
+    from methods.base import DEFAULT_MODEL
+    from methods.paper.encoders import ModelBundle
 
     bundle = ModelBundle.load(str(model_root / DEFAULT_MODEL), threads=1)
     before = (routing._descend, routing.in_image_probability, bundle.heads.confidence)
@@ -64,7 +65,8 @@ def test_route_chunk_reaches_every_method_that_routes(model_root):
     """--route-chunk sets RoutingConfig.chunk of 'paper' and of the paper part of 'hybrid'."""
     import argparse
 
-    from methods.paper.encoders import DEFAULT_MODEL, ModelBundle
+    from methods.base import DEFAULT_MODEL
+    from methods.paper.encoders import ModelBundle
     from tools.bench import stages
 
     parser = argparse.ArgumentParser()
