@@ -3,8 +3,8 @@
 
 Quadric decimation below the source size, midpoint subdivision then decimation above it;
 colours, semantic colours and the movable flag of each new vertex come from its nearest source
-vertex. Results are cached under data/cache/meshes/ (or $RELOC_MESH_CACHE): decimating some
-100k-vertex rooms takes minutes.
+vertex. Results are cached under `CACHE_DIR` (data/cache/meshes/): decimating some 100k-vertex
+rooms takes minutes.
 """
 from __future__ import annotations
 
@@ -17,11 +17,11 @@ import numpy as np
 from scenes.dataset import SceneMesh
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-CACHE_ENV = "RELOC_MESH_CACHE"  # overrides the cache folder (tests point it at a tmp dir)
+CACHE_DIR = REPO_ROOT / "data" / "cache" / "meshes"
 
 
 def cache_dir() -> Path:
-    return Path(os.environ.get(CACHE_ENV) or REPO_ROOT / "data" / "cache" / "meshes")
+    return CACHE_DIR
 
 
 def resample_mesh(mesh: SceneMesh, vertices: int, cache_key: str | None = None) -> SceneMesh:

@@ -127,7 +127,9 @@ def decode_depth(data: bytes, depth_scale: float = 1000.0, max_depth_m: float = 
     raw = _load(img, "depth")
     if raw.ndim != 2:
         raise DecodeError("depth must be a single-channel PNG")
-    with np.errstate(over="ignore"):   # a tiny depth_scale overflows to inf, which the next line drops
+    # a tiny depth_scale overflows to inf, or is 0 in float32 (inf, and nan for raw 0): the next
+    # line drops both
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
         depth = raw.astype(np.float32) / np.float32(depth_scale)
     depth[~(depth <= max_depth_m)] = 0.0
     return depth

@@ -17,6 +17,7 @@ import subprocess
 import time
 import uuid
 from dataclasses import dataclass
+from datetime import UTC
 from pathlib import Path
 
 import numpy as np
@@ -54,7 +55,7 @@ def pytest_addoption(parser):
                          "`mesh_cache` fixture (default: the package's own, data/cache/meshes)")
 
 
-def pytest_collection_modifyitems(config, items):
+def pytest_collection_modifyitems(items):
     for item in items:
         if REDIS_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.redis)
@@ -87,7 +88,7 @@ def bundles(shipped_models):
 
 
 @pytest.fixture
-def mesh_cache(request, tmp_path, monkeypatch) -> Path:
+def mesh_cache(request, monkeypatch) -> Path:
     """The resampled-mesh cache of scenes.resample for this test: --mesh-cache when given, else
     the package's default folder."""
     from scenes import resample
@@ -111,7 +112,7 @@ def fast_registration(monkeypatch):
     registration (upload, validation, the store, the worker's cache) runs as always."""
     import dataclasses
     import hashlib
-    from datetime import datetime, timezone
+    from datetime import datetime
 
     import service.runtime
     from methods.base import describe
@@ -133,7 +134,7 @@ def fast_registration(monkeypatch):
         record, steps = _REGISTERED[key]
         if timing_ms is not None:
             timing_ms.update(steps)
-        now = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+        now = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
         return dataclasses.replace(record, scene_id=scene_id, artifacts=dict(record.artifacts), registered_at=now,
                                    version=0)
 

@@ -62,7 +62,7 @@ def full_plan(work: str, data: str) -> list[Step]:
         Step("eval-heldout-30k", [*ev, f"{d}/heldout", "--split", "test", "--methods", "ours", "--stride", "3",
                                   "--fresh", "--mesh-vertices", "30000", "--out", f"{w}/eval-heldout-30k.json"],
              f"{w}/eval-heldout-30k.json"),
-        Step("eval-kitchen", [*ev, str(KITCHEN), "--split", "test", "--methods", "ours", "--stride", "1", "--fresh",
+        Step("eval-kitchen", [*ev, os.path.relpath(KITCHEN), "--split", "test", "--methods", "ours", "--stride", "1", "--fresh",
                               "--out", f"{w}/eval-kitchen.json"], f"{w}/eval-kitchen.json", needs=_kitchen_missing),
         Step("bench-stages", ["bench", "stages", *bench_scene, "--out", f"{w}/bench-stages.json"],
              f"{w}/bench-stages.json"),

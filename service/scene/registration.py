@@ -4,6 +4,7 @@ state, built once per scene version)."""
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from datetime import UTC, datetime
 from typing import Any
@@ -12,6 +13,8 @@ from core.mesh import MeshArrays, SceneMesh
 from core.timing import StageClock
 from methods.base import LoadedScene, Method, MethodUnavailable, Registration
 from service.store.base import SceneRecord
+
+log = logging.getLogger("reloc.registration")
 
 
 def prepare_record(mesh: SceneMesh, methods: list[Method[Any, Any]], scene_id: str = "scene", model: str = "",
@@ -32,12 +35,18 @@ def prepare_record(mesh: SceneMesh, methods: list[Method[Any, Any]], scene_id: s
 
 def load_record(record: SceneRecord, methods: list[Method[Any, Any]]) -> LoadedScene:
     """The worker's state of a scene for each of `methods` (in order) whose artifacts the
-    record has and whose requirements loaded; a method that cannot run here (its model is not
-    installed) is left out and answers as unavailable."""
+    record has, in the format this code writes, and whose requirements loaded; a method that
+    cannot run here (its model is not installed, or its artifacts are of another format: the
+    scene needs registering again) is left out and answers as unavailable."""
     t0 = time.perf_counter()
     scene = LoadedScene(record.scene_id, record.version, record.mesh, record.artifacts, record.model)
     for method in methods:
         if method.name not in record.artifacts or any(r not in scene.states for r in method.requires):
+            continue
+        if record.artifacts[method.name].format != method.format:
+            log.warning("artifacts of another format", extra={
+                "scene_id": record.scene_id, "method": method.name,
+                "format": record.artifacts[method.name].format, "expected": method.format})
             continue
         try:
             scene.states[method.name] = method.load(scene)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.geometry import rotation_error_deg
 from core import ransac
+from core.geometry import rotation_error_deg
 from core.kabsch import kabsch, kabsch_batched
 from core.ransac import PoseEstimate, RansacConfig, solve_pose, valid_triplets
 

@@ -19,8 +19,6 @@ is concurrency 4 plus the admin. Configuration: custom arguments of locust's com
 - --max-requests (default 5000): stop after this many requests in all
 - --max-seconds (default 600): stop after this long even without `-t`
 - --p95-ms (default 200): bound on the p95 of the localisations
-Each also reads the environment variable named in its help (RELOC_LOAD_*, RELOC_ADMIN_TOKEN)
-when it is not given on the command line, for callers that set those.
 """
 from __future__ import annotations
 
@@ -45,27 +43,27 @@ REGISTER_NAME = "PUT /admin/scenes/[scene_id]"
 SAMPLE_FRAMES = os.path.join(REPO_ROOT, "scenes", "sample", "frames")
 SAMPLE_MESH = os.path.join(REPO_ROOT, "scenes", "sample", "mesh.ply")
 
-# option (dest), environment variable read when it is not given, default, help
-OPTIONS: list[tuple[str, str, str, str]] = [
-    ("scenes", "RELOC_LOAD_SCENES", "sample", "comma list of registered scene ids to localise against"),
-    ("frames", "RELOC_LOAD_FRAMES", SAMPLE_FRAMES, "folder of *.color.(png|jpg) + *.depth.png query frames"),
-    ("intrinsics", "RELOC_LOAD_INTRINSICS", "", "fx,fy,cx,cy of the frames (default: scene.json beside them)"),
-    ("admin_token", "RELOC_ADMIN_TOKEN", "", "the service's admin token: enables the re-registrations"),
-    ("reregister_scene", "RELOC_LOAD_REREGISTER_SCENE", "", "scene re-registered (default: the first scene)"),
-    ("reregister_mesh", "RELOC_LOAD_REREGISTER_MESH", SAMPLE_MESH,
+# option (dest), default, help
+OPTIONS: list[tuple[str, str, str]] = [
+    ("scenes", "sample", "comma list of registered scene ids to localise against"),
+    ("frames", SAMPLE_FRAMES, "folder of *.color.(png|jpg) + *.depth.png query frames"),
+    ("intrinsics", "", "fx,fy,cx,cy of the frames (default: scene.json beside them)"),
+    ("admin_token", "", "the service's admin token: enables the re-registrations"),
+    ("reregister_scene", "", "scene re-registered (default: the first scene)"),
+    ("reregister_mesh", SAMPLE_MESH,
      "mesh of the re-registrations (semantic.ply and scene.json beside it are sent too)"),
-    ("reregister_s", "RELOC_LOAD_REREGISTER_S", "20", "seconds between re-registrations"),
-    ("max_requests", "RELOC_LOAD_MAX_REQUESTS", "5000", "stop after this many requests in all"),
-    ("max_seconds", "RELOC_LOAD_MAX_SECONDS", "600", "stop after this long even without -t"),
-    ("p95_ms", "RELOC_LOAD_P95_MS", "200", "bound on the p95 of the localisations (ms)"),
+    ("reregister_s", "20", "seconds between re-registrations"),
+    ("max_requests", "5000", "stop after this many requests in all"),
+    ("max_seconds", "600", "stop after this long even without -t"),
+    ("p95_ms", "200", "bound on the p95 of the localisations (ms)"),
 ]
 
 
 @events.init_command_line_parser.add_listener
 def _add_arguments(parser) -> None:
-    for dest, env, default, text in OPTIONS:
-        parser.add_argument(f"--{dest.replace('_', '-')}", dest=dest, env_var=env, default=default,
-                           include_in_web_ui=False, help=f"{text} (default {default!r}; env {env})")
+    for dest, default, text in OPTIONS:
+        parser.add_argument(f"--{dest.replace('_', '-')}", dest=dest, default=default,
+                            include_in_web_ui=False, help=f"{text} (default {default!r})")
 
 
 @dataclass
@@ -82,12 +80,12 @@ class Config:
     p95_ms: float
 
     @classmethod
-    def of(cls, options) -> "Config":
+    def of(cls, options) -> Config:
         def get(dest: str, default: str) -> str:
             value = getattr(options, dest, None) if options is not None else None
             return str(value).strip() if value is not None and str(value).strip() else default
 
-        raw = {dest: get(dest, default) for dest, _, default, _ in OPTIONS}
+        raw = {dest: get(dest, default) for dest, default, _ in OPTIONS}
         scenes = [s.strip() for s in raw["scenes"].split(",") if s.strip()]
         return cls(scenes, raw["frames"], raw["intrinsics"], raw["admin_token"],
                    raw["reregister_scene"] or (scenes[0] if scenes else "sample"), raw["reregister_mesh"],

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from core.mesh import SceneMesh
-from tools.bench.common import ServerProcess
 from tests.conftest import MOVABLE_COLOR
+from tools.bench.common import ServerProcess
 
 LOCUSTFILE = Path(__file__).with_name("locustfile.py")
 SCENES = ("load-a", "load-b")
@@ -51,8 +51,7 @@ def load_setup(model_root, room, frame, tmp_path_factory):
 
 
 def _locust(server_url: str, options: dict[str, str], seconds: int, users: int = 3) -> subprocess.CompletedProcess:
-    """locust -f locustfile.py with the locustfile's own options (--name value); none of its
-    environment fallbacks (RELOC_*) reach it."""
+    """locust -f locustfile.py with the locustfile's own options (--name value)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("RELOC_")}
     args = [a for name, value in options.items() for a in (f"--{name}", value)]
     return subprocess.run([sys.executable, "-m", "locust", "-f", str(LOCUSTFILE), "--headless", "-u", str(users),
@@ -62,7 +61,7 @@ def _locust(server_url: str, options: dict[str, str], seconds: int, users: int =
 
 
 def _summary(out: str) -> dict:
-    line = [l for l in out.splitlines() if l.startswith("reloc load summary: ")]
+    line = [ln for ln in out.splitlines() if ln.startswith("reloc load summary: ")]
     assert line, out
     return json.loads(line[-1].split(": ", 1)[1])
 
@@ -100,7 +99,7 @@ def test_exits_non_zero_on_unknown_scene(load_setup):
     assert _summary(run.stdout)["localize_failures"] >= 1
 
 
-def test_refuses_hosts_other_than_loopback(tmp_path):
+def test_refuses_hosts_other_than_loopback():
     run = subprocess.run([sys.executable, "-m", "locust", "-f", str(LOCUSTFILE), "--headless", "-u", "1", "-r", "1",
                           "-t", "2s", "--host", "http://192.0.2.1:8000"], capture_output=True, text=True, timeout=60)
     assert run.returncode != 0

@@ -172,6 +172,18 @@ def test_a_worker_loads_only_the_methods_a_record_has(lean, methods):
     assert list(scene.states) == ["views"] and scene.version == 1 and scene.scene_id == "lean"
 
 
+def test_artifacts_of_another_format_are_not_loaded(lean, methods):
+    """A record whose views artifacts another format wrote (older code): the worker leaves the
+    method out rather than misreading the arrays; the scene must be registered again."""
+    import dataclasses
+
+    record, _ = lean
+    old = dataclasses.replace(record, artifacts={
+        "views": dataclasses.replace(record.artifacts["views"], format=methods["views"].format + 1)})
+    assert load_record(old, list(methods.values())).states == {}
+    assert list(load_record(record, list(methods.values())).states) == ["views"]
+
+
 @pytest.mark.slow
 def test_a_method_whose_model_is_not_installed_is_left_out(prepared, room):
     """A worker without the model the scene was registered with loads every other method."""
@@ -198,7 +210,7 @@ def test_oracle_routing_recovers_the_true_pose(prepared, methods, frame, monkeyp
     record, scene = prepared
     vertices, static = record.mesh.vertices, record.mesh.static
 
-    def oracle_route(bundle_, embeddings, image_embedding, config=None):
+    def oracle_route(bundle_, _embeddings, _image_embedding, _config=None):
         net = bundle_.input_size  # (height, width)
         cam = transform_points(invert_rigid(frame.world_from_camera), vertices.astype(np.float64))
         uv, z = project(cam, frame.intrinsics)

@@ -32,7 +32,8 @@ def test_paper_fit_round_trips(tmp_path):
     good = rng.random(n) < 0.5
     inliers = np.where(good, rng.integers(100, 400, n), rng.integers(5, 60, n))
     fitness = np.where(good, rng.uniform(0.7, 1.0, n), rng.uniform(0.0, 0.6, n))
-    x = np.stack([P.confidence_features(int(i), 500, 0.02, float(f), 0.01, 0.9) for i, f in zip(inliers, fitness)])
+    x = np.stack([P.confidence_features(int(i), 500, 0.02, float(f), 0.01, 0.9)
+                  for i, f in zip(inliers, fitness, strict=True)])
     model = C.fit_model(x, good, P.FEATURES)
     assert C.roc_auc(model.predict(x), good) > 0.95
     path = C.save_model(model, str(tmp_path / "c.json"))

@@ -45,7 +45,7 @@ class Centroid(Method[CentroidConfig, np.ndarray]):
     def load(self, scene: LoadedScene) -> np.ndarray:
         return np.asarray(scene.artifacts[self.name].arrays["centroid"], np.float64)
 
-    def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
+    def answer(self, _frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
         pose = np.eye(4)
         pose[:3, 3] = scene.state(self.name)
         clock.lap("centroid")
@@ -62,6 +62,7 @@ def centroid(monkeypatch):
 def serve(centroid, fast_registration):
     """serve(scene_store=None, **settings) -> an entered TestClient of the service (the
     views method and 'centroid' unless the settings say otherwise)."""
+    del centroid, fast_registration  # requested for their side effect
     clients = []
 
     def make(scene_store=None, **kw) -> TestClient:
@@ -89,7 +90,8 @@ def localize(client: TestClient, frame, scene_id: str = "room", **form):
     return client.post(f"/scenes/{scene_id}/localize", files=frame.files(), data=frame.form(**form))
 
 
-def test_the_registry_line_is_all_the_registry_needs(centroid):
+@pytest.mark.usefixtures("centroid")
+def test_the_registry_line_is_all_the_registry_needs():
     cls = methods.method_class("centroid")
     assert issubclass(cls, Method) and cls.name == "centroid"
     assert methods.with_requirements(["centroid", "views"]) == ["centroid", "views"]

@@ -76,7 +76,8 @@ def replace_idat_with_garbage(data: bytes) -> bytes:
 def ply_ascii(vertices, faces, colors=None, declared_vertices: int | None = None) -> bytes:
     vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    head = ["ply", "format ascii 1.0", f"element vertex {declared_vertices if declared_vertices is not None else len(vertices)}",
+    n_vertices = declared_vertices if declared_vertices is not None else len(vertices)
+    head = ["ply", "format ascii 1.0", f"element vertex {n_vertices}",
             "property float x", "property float y", "property float z"]
     if colors is not None:
         head += ["property uchar red", "property uchar green", "property uchar blue"]

@@ -4,8 +4,8 @@ tally of every bad input tried, written as JSON when `--reliability-results FILE
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import pytest
 from fastapi.testclient import TestClient
@@ -36,6 +36,7 @@ def make_app(fast_registration):
     """make_app(scene_store=None, models=None, **settings) -> an entered TestClient (server
     errors become 500s); models: the loaded model bundles (default none: the default method
     reads none). Registrations reuse the artifacts of an identical earlier one."""
+    del fast_registration  # requested for its side effect
     from service.store.redis import RedisStore
 
     clients = []

@@ -7,9 +7,9 @@ import os
 import threading
 import time
 from collections import defaultdict
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 from fastapi.testclient import TestClient
@@ -47,7 +47,8 @@ class Tally:
     """kind -> counts of tries by status; exported as JSON at the end of the session."""
 
     def __init__(self) -> None:
-        self.kinds: dict[str, dict] = defaultdict(lambda: {"endpoints": set(), "tried": 0, "statuses": defaultdict(int)})
+        self.kinds: dict[str, dict] = defaultdict(
+            lambda: {"endpoints": set(), "tried": 0, "statuses": defaultdict(int)})
         self.extra: dict[str, dict] = {}
 
     def add(self, kind: str, endpoint: str, status: int) -> None:

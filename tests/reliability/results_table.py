@@ -20,10 +20,12 @@ def tables(doc: dict) -> str:
     out.append(f"| **all** | | {total[0]} | {total[1]} | {total[2]} | |")
     fuzz = doc.get("schemathesis")
     if fuzz:
-        out += ["", "| schemathesis phase | operations | examples | failures | statuses |", "| --- | --- | --- | --- | --- |"]
+        out += ["", "| schemathesis phase | operations | examples | failures | statuses |",
+                "| --- | --- | --- | --- | --- |"]
         for phase, f in sorted(fuzz.items()):
             st = ", ".join(f"{s}: {n}" for s, n in sorted(f.get("statuses", {}).items()))
-            out.append(f"| {phase} | {f.get('operations', '')} | {f.get('examples', '')} | {f.get('failures', 0)} | {st} |")
+            out.append(f"| {phase} | {f.get('operations', '')} | {f.get('examples', '')} | {f.get('failures', 0)} "
+                       f"| {st} |")
     for section in sorted(set(doc) - {"bad_input", "schemathesis"}):
         out += ["", f"| {section} | observed |", "| --- | --- |"]
         for name, observed in sorted(doc[section].items()):

@@ -40,7 +40,7 @@ def _positive(case) -> bool:
 
 
 @schemathesis.hook
-def map_case(context, case):
+def map_case(_context, case):
     body = case.body
     # A negative case must stay schema-violating, or the negative_data_rejection check would
     # blame the service for accepting what this hook repaired.
@@ -62,7 +62,7 @@ def map_case(context, case):
 
 
 @schemathesis.hook
-def after_call(context, case, response):
+def after_call(_context, case, response):
     log = os.environ.get("RELIABILITY_ST_LOG")
     if not log:
         return

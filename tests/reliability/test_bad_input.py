@@ -22,10 +22,23 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tests.reliability.badinput import (crafted_png, flip_png_chunk, glb, grid_mesh, jpeg, jpeg_claiming, obj_text,
-                                        off_text, pil_bytes, ply_ascii, ply_binary, png, replace_idat_with_garbage,
-                                        tetra)
-from tests.reliability.helpers import ADMIN, assert_clean_error, register, snapshot, assert_unchanged
+from tests.reliability.badinput import (
+    crafted_png,
+    flip_png_chunk,
+    glb,
+    grid_mesh,
+    jpeg,
+    jpeg_claiming,
+    obj_text,
+    off_text,
+    pil_bytes,
+    ply_ascii,
+    ply_binary,
+    png,
+    replace_idat_with_garbage,
+    tetra,
+)
+from tests.reliability.helpers import ADMIN, assert_clean_error, assert_unchanged, register, snapshot
 
 LOCALIZE = "POST /scenes/{id}/localize"
 PUT = "PUT /admin/scenes/{id}"
@@ -208,10 +221,9 @@ def test_missing_fields(localize_client, frame, tally):
     r = c.post("/scenes/room/localize")
     tally.add("missing fields", LOCALIZE, r.status_code)
     assert_clean_error(r, 422, "required")
-    for missing, contains in (("mesh", "'mesh' is required"),):
-        r = c.put("/admin/scenes/room", headers=ADMIN, data={"up": "[0, 0, 1]"})
-        tally.add("missing fields", PUT, r.status_code)
-        assert_clean_error(r, 422, contains)
+    r = c.put("/admin/scenes/room", headers=ADMIN, data={"up": "[0, 0, 1]"})  # no mesh
+    tally.add("missing fields", PUT, r.status_code)
+    assert_clean_error(r, 422, "'mesh' is required")
     r = c.put("/admin/scenes/room", headers=ADMIN)
     tally.add("missing fields", PUT, r.status_code)
     assert_clean_error(r, 422, "required")
@@ -229,7 +241,8 @@ def test_wrong_content_types(localize_client, frame, tally):
          {400, 422}),
         ("POST", "/scenes/room/localize", {"content": b"--b\r\nContent-Disposition: form-data; name=\"rgb\"\r\n\r\nxx",
                                            "headers": {"Content-Type": "multipart/form-data; boundary=b"}}, {400, 422}),
-        ("POST", "/scenes/room/localize", {"content": frame.color_png, "headers": {"Content-Type": "image/png"}}, {422}),
+        ("POST", "/scenes/room/localize", {"content": frame.color_png, "headers": {"Content-Type": "image/png"}},
+         {422}),
         ("POST", "/scenes/room/localize", {"data": {**form, "rgb": "not a file", "depth": "nor this"}}, {422}),
         ("POST", "/scenes/room/localize", {"files": {"rgb": ("a.png", frame.color_png)},
                                            "data": {**form, "depth": "text instead of a file"}}, {422}),
@@ -448,7 +461,7 @@ def test_body_over_limit_is_413(make_app, room, frame, tally):
     assert_unchanged(c, "room", before)
 
 
-def test_multi_gigabyte_streamed_body_is_refused_early(room, frame, tally):
+def test_multi_gigabyte_streamed_body_is_refused_early(tally):
     """A 4 GiB body without Content-Length, streamed from a generator (never allocated): the
     live server answers 413 once the limit is crossed, having read little more than the limit."""
     import time

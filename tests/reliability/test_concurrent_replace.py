@@ -52,7 +52,8 @@ def test_parallel_localize_during_replacements(kind, room_factory, frame, reques
             with httpx.Client(timeout=120) as client:
                 while n == 0 or not stop.is_set():
                     resp = client.post(f"{url}/scenes/busy/localize", files=frame.files(), data=frame.form())
-                    body = resp.json() if resp.headers.get("content-type", "").startswith("application/json") else resp.text
+                    is_json = resp.headers.get("content-type", "").startswith("application/json")
+                    body = resp.json() if is_json else resp.text
                     answers.append((i, resp.status_code, time.monotonic(), body))
                     n += 1
             return n

@@ -32,8 +32,15 @@ import pytest
 from service.app import create_app
 from service.settings import REPO_ROOT
 from service.store.redis import RedisStore
-from tests.reliability.helpers import (ADMIN, ServeProcess, assert_same_record, live_server, persistent_redis_server,
-                                      serve_env, settings)
+from tests.reliability.helpers import (
+    ADMIN,
+    ServeProcess,
+    assert_same_record,
+    live_server,
+    persistent_redis_server,
+    serve_env,
+    settings,
+)
 
 pytestmark = pytest.mark.slow   # every scenario runs for seconds (outages, kills, restarts)
 
@@ -155,7 +162,7 @@ def test_redis_stops_and_freezes_under_load(persistent_redis, room, frame, tally
 
     by = defaultdict(Counter)
     worst = defaultdict(float)
-    for name, op, status, elapsed, body in log:
+    for name, op, status, elapsed, _ in log:
         by[(name, op)][status] += 1
         worst[name] = max(worst[name], elapsed)
     summary = {f"{n}/{op}": dict(c) for (n, op), c in sorted(by.items())}  # for assertion messages
@@ -342,7 +349,8 @@ def test_restarted_service_and_redis_serve_same_scenes(persistent_redis, model_r
     try:
         a.wait_ready()
         assert _put(a.url, room.mesh_ply, "plain").status_code == 201
-        assert _put(a.url, room.mesh_ply, "semantic", room.semantic_ply, dynamic_classes="[[200, 30, 30]]").status_code == 201
+        assert _put(a.url, room.mesh_ply, "semantic", room.semantic_ply,
+                    dynamic_classes="[[200, 30, 30]]").status_code == 201
         assert _put(a.url, room.mesh_ply, "ydown", up="[0, -1, 0]").status_code == 201
         for e in (0.5, 0.35, 0.3):
             assert _put(a.url, room_factory(max_edge=e).mesh_ply, "replaced").status_code in (200, 201)

@@ -7,21 +7,30 @@ import inspect
 import re
 import uuid
 
-import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from service.api import deps
 from service.settings import REPO_ROOT, Settings
 from service.store.base import SCENE_ID_PATTERN
 from service.store.redis import RedisStore
-from tests.reliability.helpers import ADMIN, TOKEN, TRACE_MARKERS, assert_clean_error, register, snapshot, assert_unchanged
+from tests.reliability.helpers import (
+    ADMIN,
+    TOKEN,
+    TRACE_MARKERS,
+    assert_clean_error,
+    assert_unchanged,
+    register,
+    snapshot,
+)
 
 WRONG_AUTH = [
     {}, {"Authorization": ""}, {"Authorization": "Bearer"}, {"Authorization": "Bearer "},
     {"Authorization": "Bearer wrong"}, {"Authorization": f"Bearer {TOKEN[:-1]}"},
     {"Authorization": f"Bearer {TOKEN}x"}, {"Authorization": f"Bearer {TOKEN.upper()}"},
     {"Authorization": f"Basic {TOKEN}"}, {"Authorization": TOKEN}, {"Authorization": f"Bearer{TOKEN}"},
-    {"Authorization": f"Token {TOKEN}"}, {"X-Admin-Token": TOKEN}, {"Authorization": "Bearer \u00ff\u00fe".encode("latin-1")},
+    {"Authorization": f"Token {TOKEN}"}, {"X-Admin-Token": TOKEN},
+    {"Authorization": "Bearer \u00ff\u00fe".encode("latin-1")},
     {"Authorization": f"Bearer {TOKEN} {TOKEN}"},
 ]
 
@@ -48,7 +57,7 @@ def test_admin_without_or_with_wrong_token_is_401(make_app, room, tally):
                "with WWW-Authenticate, one detail whether the scene exists or not; hmac.compare_digest asserted")
 
 
-def test_token_is_compared_in_constant_time(make_app, room, monkeypatch):
+def test_token_is_compared_in_constant_time(make_app, monkeypatch):
     source = inspect.getsource(deps)
     assert "hmac.compare_digest" in inspect.getsource(deps._equal)
     assert not re.search(r"(token|admin_token|key)\s*==|==\s*(settings\.admin_token|key)\b", source)
@@ -73,7 +82,7 @@ def test_token_is_compared_in_constant_time(make_app, room, monkeypatch):
     assert r.status_code != 401 and len(calls) == 3
 
 
-def test_empty_admin_token_disables_admin_not_opens_it(make_app, room, monkeypatch):
+def test_empty_admin_token_disables_admin_not_opens_it(make_app, room):
     for token in (None, "", "   "):
         c = make_app(admin_token=token)
         for headers in ({}, {"Authorization": "Bearer "}, {"Authorization": "Bearer"}, {"Authorization": "Bearer   "}):
@@ -87,11 +96,13 @@ def test_empty_admin_token_disables_admin_not_opens_it(make_app, room, monkeypat
 # (Literal "." and ".." segments are resolved by any HTTP client before sending; their encoded
 # forms below reach the server.)
 ESCAPES = ["...", "..%2F..%2Fetc%2Fpasswd", "%2e%2e", "%2e%2e%2f%2e%2e", "..%5C..%5Cwin.ini", "a%2Fb",
-           "%2F", "a:b", "a:b*", "*", "a*", "%3F", "a%3Fb", "[ab]", "a%20b", "a%09b", "a%0d%0aSET%20x%201", "a%00b",
-           "%C3%BC", "%F0%9D%94%98", "caf%C3%A9", "%EF%BC%8E%EF%BC%8E", "a" * 65, ".hidden", "ptr:x", "v:x:1:meta",
+           "%2F", "a:b", "a:b*", "*", "a*", "%3F", "a%3Fb", "[ab]", "a%20b", "a%09b", "a%0d%0aSET%20x%201",
+           "a%00b", "%C3%BC", "%F0%9D%94%98", "caf%C3%A9", "%EF%BC%8E%EF%BC%8E", "a" * 65, ".hidden", "ptr:x",
+           "v:x:1:meta",
            "%252e%252e", "a%7Cb", "a;b", "a'b", "a%22b", "{x}", "a$b", "~x", "a,b", "a+b", "a=b", "@", "%", "a\\b"]
 # array keys: a:<mesh array>:<chunk> or a:<method>.<array>:<chunk>
-LAYOUT = re.compile(r"^(ids|seq:(?P<a>[^:]+)|ptr:(?P<b>[^:]+)|v:(?P<c>[^:]+):\d+:(meta|a:[a-z_]+(\.[A-Za-z0-9_]+)?:\d+))$")
+LAYOUT = re.compile(r"^(ids|seq:(?P<a>[^:]+)|ptr:(?P<b>[^:]+)"
+                    r"|v:(?P<c>[^:]+):\d+:(meta|a:[a-z_]+(\.[A-Za-z0-9_]+)?:\d+))$")
 
 
 def test_scene_id_cannot_escape_key_space(make_app, room, frame, private_redis, tally):
@@ -119,7 +130,8 @@ def test_scene_id_cannot_escape_key_space(make_app, room, frame, private_redis, 
     assert_unchanged(c, "room", before)
     # the store itself refuses such ids too (defence in depth behind the API's check)
     for sid in ("a:b", "a*", "../x", ".x", "", "a" * 65, "ü", "a b", "a\nb"):
-        for call in (lambda: store.head(sid), lambda: store.get(sid), lambda: store.delete(sid)):
+        for call in (lambda sid=sid: store.head(sid), lambda sid=sid: store.get(sid),
+                     lambda sid=sid: store.delete(sid)):
             with pytest.raises(ValueError):
                 call()
     store.purge()
@@ -165,8 +177,8 @@ def test_limits_are_configurable_from_the_environment(monkeypatch, room, frame):
         assert_clean_error(c.post("/scenes/r/localize", files=frame.files(), data=frame.form()), 413)
         tiny = b"OFF\n12 1 0\n" + b"0 0 0\n" * 12 + b"3 0 1 2\n"
         assert_clean_error(c.put("/admin/scenes/r", headers=ADMIN, files={"mesh": ("m.off", tiny)}), 422, "allowed")
-    with pytest.raises(Exception):
-        monkeypatch.setenv("RELOC_MAX_BODY_BYTES", "-1")
+    monkeypatch.setenv("RELOC_MAX_BODY_BYTES", "-1")
+    with pytest.raises(ValidationError):
         Settings()
 
 
@@ -176,7 +188,7 @@ def test_no_stack_traces_in_answers(make_app, room, frame, monkeypatch, tally):
     runtime = c.app.state.runtime
     secret = "boom in /work/main/service/secret.py with password=hunter2"
 
-    def explode(*a, **k):
+    def explode(*_args, **_kwargs):
         raise RuntimeError(secret)
 
     tries = [
@@ -191,7 +203,8 @@ def test_no_stack_traces_in_answers(make_app, room, frame, monkeypatch, tally):
         with monkeypatch.context() as m:
             m.setattr(obj, name, explode)
             r = call()
-        assert r.status_code == 500 and r.json() == {"detail": "internal error; quote the X-Request-ID when reporting it"}
+        assert r.status_code == 500
+        assert r.json() == {"detail": "internal error; quote the X-Request-ID when reporting it"}
         assert r.headers.get("x-request-id")
         for marker in (*TRACE_MARKERS, "hunter2", "RuntimeError", "boom"):
             assert marker not in r.text
@@ -262,6 +275,6 @@ def test_unauthenticated_upload_gets_no_more_than_the_public_body_limit(room):
 def test_request_id_from_client_is_sanitised(make_app):
     c = make_app()
     assert c.get("/healthz", headers={"X-Request-ID": "client-42.a:b"}).headers["x-request-id"] == "client-42.a:b"
-    for bad in ("a" * 129, "a b", "a\tb", "<script>", "a;b", "é".encode("utf-8"), "x\x7f"):
+    for bad in ("a" * 129, "a b", "a\tb", "<script>", "a;b", "é".encode(), "x\x7f"):
         rid = c.get("/healthz", headers={"X-Request-ID": bad}).headers["x-request-id"]
         assert re.fullmatch(r"[0-9a-f]{32}", rid), (bad, rid)  # replaced, never echoed

@@ -48,7 +48,8 @@ def _write_models(folder: Path) -> tuple[np.ndarray, np.ndarray]:
               "property float z", "property uchar red", "property uchar green", "property uchar blue",
               "property ushort objectId", "property ushort NYU40", f"element face {len(f)}",
               "property list uchar int vertex_indices", "end_header"]
-    body = [f"{x} {y} {z} {c[0]} {c[1]} {c[2]} {7 if m else 1} {k}" for (x, y, z), c, m, k in zip(v, colors, movable, nyu)]
+    body = [f"{x} {y} {z} {c[0]} {c[1]} {c[2]} {7 if m else 1} {k}"
+            for (x, y, z), c, m, k in zip(v, colors, movable, nyu, strict=True)]
     body += [f"3 {a} {b} {c}" for a, b, c in f]
     (folder / "labels.ply").write_text("\n".join(header + body) + "\n")
     return v, movable
@@ -108,7 +109,7 @@ def test_rio10_fake_folder_loads(rio_root) -> None:
 
 def test_rio10_mesh_semantics_texture_and_up(rio_root) -> None:
     ds = RIO10Dataset(str(rio_root))
-    v, movable = _grid()[0], None
+    v = _grid()[0]
     mesh = ds.reference_mesh("seq01")
     assert mesh.vertices.shape == v.shape and len(mesh.faces) == 72
     expect_movable = mesh.vertices[:, 1] > 0.5

@@ -4,11 +4,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from core.geometry import Intrinsics, backproject_depth, look_at, transform_points
+from core.render import MeshRenderer
 from scenes.synth.configurations import Light, Lighting, SceneArrays
 from scenes.synth.primitives import box, merge, quad, vertex_normals
 from scenes.synth.renderer import FrameRenderer, SensorModel
-from core.geometry import Intrinsics, backproject_depth, look_at, transform_points
-from core.render import MeshRenderer
 
 
 def _floor_with_block() -> SceneArrays:
@@ -41,9 +41,9 @@ def test_cast_shadow_darkens_the_floor_under_an_object(light: Light) -> None:
     on_floor = np.abs(world[:, 2]) < 0.01
     under = on_floor & (np.abs(world[:, 0]) < 0.2) & (np.abs(world[:, 1]) < 0.2)
     open_floor = on_floor & (np.hypot(world[:, 0], world[:, 1]) > 0.6) & (np.hypot(world[:, 0], world[:, 1]) < 1.0)
-    l = lum[valid]
+    lum_valid = lum[valid]
     assert under.sum() > 50 and open_floor.sum() > 50
-    assert l[under].mean() < 0.6 * l[open_floor].mean()
+    assert lum_valid[under].mean() < 0.6 * lum_valid[open_floor].mean()
 
 
 def test_sensor_depth_invalid_out_of_range_and_quantised() -> None:

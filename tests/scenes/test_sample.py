@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
+from core.geometry import backproject_depth, transform_points
 from scenes import open_dataset
 from scenes.samplescene import SampleDataset
-from core.geometry import backproject_depth, transform_points
 
 SAMPLE = Path(__file__).resolve().parents[2] / "scenes" / "sample"
 

@@ -9,14 +9,14 @@ import numpy as np
 import open3d as o3d
 import pytest
 
+from core.geometry import backproject_depth, transform_points
+from core.render import MeshRenderer
 from scenes import open_dataset
 from scenes.synth.configurations import assemble
 from scenes.synth.renderer import SensorModel
 from scenes.synth.rooms import generate_layout
 from scenes.synth.writer import generate_scene, write_dataset
 from scenes.synthetic import SyntheticDataset
-from core.geometry import backproject_depth, transform_points
-from core.render import MeshRenderer
 
 SEED = 5  # the seed tests/scenes/conftest.py generates synth_root with
 
@@ -137,7 +137,7 @@ def test_generation_is_deterministic_by_seed() -> None:
 
 
 def test_written_frames_are_reproducible(synth_root, tmp_path) -> None:
-    write_dataset(str(tmp_path / "again"), 1, 2, 6, SEED, 320, 240, held_out=0, log=lambda s: None)
+    write_dataset(str(tmp_path / "again"), 1, 2, 6, SEED, 320, 240, held_out=0, log=lambda _s: None)
     for name in ("frame-000003.depth.png", "frame-000003.color.png", "frame-000003.pose.txt"):
         a = (synth_root / "seq01" / "seq01_02" / name).read_bytes()
         b = (tmp_path / "again" / "seq01" / "seq01_02" / name).read_bytes()
@@ -201,6 +201,6 @@ def test_resume_skips_finished_sequences(synth_root) -> None:
     redo = synth_root / "seq02" / "seq02_03"
     (redo / ".complete").unlink()
     (redo / "frame-000005.color.png").unlink()
-    write_dataset(str(synth_root), 2, 3, 6, SEED, 320, 240, held_out=1, log=lambda s: None)
+    write_dataset(str(synth_root), 2, 3, 6, SEED, 320, 240, held_out=1, log=lambda _s: None)
     assert os.stat(marker).st_mtime_ns == before
     assert (redo / ".complete").exists() and (redo / "frame-000005.color.png").exists()

@@ -376,7 +376,7 @@ def test_pose_shaping(make_client, room, frame, monkeypatch, pose_ok):
     world_from_camera[:3, 3] = [0.5, -1.0, 2.0]
     if not pose_ok:
         world_from_camera[0, 0] = np.nan
-    monkeypatch.setattr(Views, "answer", lambda self, frame, scene, clock: Outcome(
+    monkeypatch.setattr(Views, "answer", lambda *_a, **_k: Outcome(
         world_from_camera, 0.8, "ok", None, 42, {"encode": 1.0}))
     c = make_client()
     register(c, room)
@@ -392,7 +392,7 @@ def test_pose_shaping(make_client, room, frame, monkeypatch, pose_ok):
 def test_internal_error_is_json_500_without_trace(make_client, room, frame, monkeypatch):
     from methods.views import Views
 
-    def boom(*args, **kwargs):
+    def boom(*_args, **_kwargs):
         raise RuntimeError("secret internals /etc/passwd")
 
     monkeypatch.setattr(Views, "answer", boom)

@@ -6,10 +6,11 @@ import logging
 import threading
 
 import pytest
+from pydantic import ValidationError
 
 from service.admission import Admission
-from service.errors import Saturated
 from service.api.logs import JsonFormatter, request_id_var
+from service.errors import Saturated
 from service.metrics import Metrics
 from service.settings import Settings
 
@@ -83,7 +84,7 @@ def test_settings_from_environment(monkeypatch):
 
 def test_settings_reject_bad_values(monkeypatch):
     monkeypatch.setenv("RELOC_STORE", "postgres")
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError):
         Settings()
 
 
@@ -125,7 +126,7 @@ def test_queue_place_held_until_work_ends_even_if_client_leaves():
     runtime = Runtime(Settings(queue_size=1, sample_scene=False), MemoryStore(), {})
     started, finish = threading.Event(), threading.Event()
 
-    def slow(*args):
+    def slow(*_args):
         started.set()
         finish.wait(5)
         return {"done": True}
@@ -208,7 +209,7 @@ def test_presets_choose_the_algorithm_knobs(monkeypatch):
     assert Settings(preset="views=dense,paper=no-icp", methods="views,paper").presets == \
         {"views": "dense", "paper": "no-icp"}
     for bad in ("no-such-preset", "paper=sparse", "hybrid=default"):
-        with pytest.raises(Exception):
+        with pytest.raises(ValidationError):
             Settings(preset=bad)
     sparse = methods.configure("views", Settings(preset="sparse").presets)
     assert sparse.index.positions == 24 and methods.configure("views").index.positions == 160

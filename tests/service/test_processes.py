@@ -16,7 +16,6 @@ from pathlib import Path
 import httpx
 import pytest
 
-
 TOKEN = "proc-token"
 ADMIN = {"Authorization": f"Bearer {TOKEN}"}
 RELOC = str(Path(sys.executable).parent / "reloc")

@@ -110,7 +110,8 @@ def test_the_methods_arrays_the_caller_reads(store):
     store.put(rec)
     lean = store.get("office", methods=("views",))
     assert sorted(lean.artifacts) == ["paper", "views"] and lean.info()["methods"] == ["paper", "views"]
-    np.testing.assert_array_equal(lean.artifacts["views"].arrays["view_depth"], rec.artifacts["views"].arrays["view_depth"])
+    np.testing.assert_array_equal(lean.artifacts["views"].arrays["view_depth"],
+                                  rec.artifacts["views"].arrays["view_depth"])
     np.testing.assert_array_equal(lean.mesh.faces, rec.mesh.faces)
     assert lean.artifacts["paper"].meta == rec.artifacts["paper"].meta
     if isinstance(store, RedisStore):
@@ -180,7 +181,7 @@ def test_redis_follows_pointer_when_version_vanished(redis_url, redis_prefix):
     assert got.version == 2
 
 
-def test_redis_conflict_when_newer_committed(redis_url, redis_prefix, monkeypatch):
+def test_redis_conflict_when_newer_committed(redis_url, redis_prefix):
     s = RedisStore(redis_url, prefix=redis_prefix)
     s.put(make_record(seed=1))
     r = redis.Redis.from_url(redis_url)

@@ -8,12 +8,11 @@ import onnx
 import pytest
 import torch
 
-from models.train.export import export_model, export_random_model
-from models.train.networks import GatsLoc, NetConfig
-from core.geometry import LEVEL_DIMS, LEVEL_SHAPES
+from core.geometry import LEVEL_DIMS, LEVEL_SHAPES, Intrinsics
 from methods.paper.encoders import ModelBundle
 from methods.paper.preprocess import NetFrame
-from core.geometry import Intrinsics
+from models.train.export import export_model, export_random_model
+from models.train.networks import GatsLoc, NetConfig
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +39,7 @@ def test_image_encoder_parity(exported):
     got = bundle.encode_image(frame).levels
     with torch.no_grad():
         ref = [t[0].numpy() for t in model.image(torch.from_numpy(x))]
-    for g, r, shape, dim in zip(got, ref, LEVEL_SHAPES, LEVEL_DIMS):
+    for g, r, shape, dim in zip(got, ref, LEVEL_SHAPES, LEVEL_DIMS, strict=True):
         assert g.shape == (shape[0] * shape[1], dim)
         assert np.max(np.abs(g - r)) < 1e-4 * max(1.0, np.max(np.abs(r)))
 
@@ -80,8 +79,9 @@ def test_random_model_loads(tmp_path):
 
 
 def test_planned_mesh_forward_equals_full_forward():
-    from models.train.data import layer_plan
     import trimesh
+
+    from models.train.data import layer_plan
     torch.manual_seed(0)
     enc = GatsLoc(NetConfig.tiny()).mesh.eval()
     m = trimesh.creation.icosphere(subdivisions=4)

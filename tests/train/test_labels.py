@@ -1,13 +1,12 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
+from tiny_scene import INTR, TinyDataset
 
-from models.train.labels import frame_labels
-from scenes.dataset import SequenceRef
 from core.geometry import NET_HEIGHT, NET_WIDTH, Intrinsics, look_at, pixel_of_cell
 from methods.paper.preprocess import prepare_frame
-from tiny_scene import INTR, TinyDataset
+from models.train.labels import frame_labels
+from scenes.dataset import SequenceRef
 
 
 def _frame(ds, seq, pose):

@@ -6,11 +6,11 @@ import os
 
 import numpy as np
 import pytest
+from tiny_scene import TinyDataset
 
 from models.train.data import load_scene
 from models.train.networks import NetConfig
 from models.train.train import TrainConfig, Trainer
-from tiny_scene import TinyDataset
 
 
 @pytest.fixture(scope="module")

@@ -3,14 +3,14 @@ vertex colours from smooth patterns, frames rendered with the shared MeshRendere
 second configuration moves one box (so its reference vertices become negatives)."""
 from __future__ import annotations
 
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import trimesh
 
-from scenes.dataset import Frame, SceneMesh, SequenceRef
 from core.geometry import Intrinsics, look_at
 from core.render import MeshRenderer
+from scenes.dataset import Frame, SceneMesh, SequenceRef
 
 INTR = Intrinsics(320.0, 320.0, 160.0, 120.0, 320, 240)
 
@@ -32,7 +32,7 @@ def _mesh(box_pos: np.ndarray) -> SceneMesh:
     parts = [room, a, b]
     v = np.concatenate([p.vertices for p in parts]).astype(np.float32)
     offs = np.cumsum([0] + [len(p.vertices) for p in parts])
-    f = np.concatenate([p.faces + o for p, o in zip(parts, offs)]).astype(np.int32)
+    f = np.concatenate([p.faces + o for p, o in zip(parts, offs[:-1], strict=True)]).astype(np.int32)
     x, y, z = v[:, 0], v[:, 1], v[:, 2]
     col = np.stack([0.5 + 0.5 * np.sin(3 * x + 1), 0.5 + 0.5 * np.sin(4 * y), 0.5 + 0.5 * np.cos(5 * z)], 1)
     col = (col * 255).astype(np.uint8)
@@ -54,10 +54,11 @@ class TinyDataset:
         self._meshes = {"tiny_01": _mesh(np.array([-1.0, -0.5])), "tiny_02": _mesh(np.array([-0.2, 0.6]))}
         self._seqs = [SequenceRef("tiny", "tiny_01", "train"), SequenceRef("tiny", "tiny_02", "val")]
 
-    def sequences(self, split=None, held_out=None):
+    def sequences(self, split=None, **_kwargs):
+        # held_out= (by keyword) is accepted and ignored: the tiny scene holds nothing out
         return [s for s in self._seqs if split is None or s.split == split]
 
-    def reference_mesh(self, scene: str) -> SceneMesh:
+    def reference_mesh(self, _scene: str) -> SceneMesh:
         return self._meshes["tiny_01"]
 
     def sequence_mesh(self, seq: SequenceRef) -> SceneMesh:
@@ -83,5 +84,5 @@ class TinyDataset:
         for name in self.frame_names(seq)[::stride]:
             yield self.load_frame(seq, name)
 
-    def dynamic_colors(self, scene: str) -> np.ndarray:
+    def dynamic_colors(self, _scene: str) -> np.ndarray:
         return np.array([[200, 30, 30]], np.uint8)

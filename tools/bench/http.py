@@ -149,20 +149,18 @@ def _locust(args, server, bench, mesh_ply: bytes, semantic_ply: bytes, workers: 
             fh.write(mesh_ply)
         with open(os.path.join(mesh_dir, "semantic.ply"), "wb") as fh:
             fh.write(semantic_ply)
-        env = {**os.environ, "RELOC_LOAD_SCENES": "bench,bench-b", "RELOC_LOAD_FRAMES": frames_dir,
-               "RELOC_ADMIN_TOKEN": server.admin_token, "RELOC_LOAD_REREGISTER_SCENE": "bench-b",
-               "RELOC_LOAD_REREGISTER_MESH": os.path.join(mesh_dir, "mesh.ply"),
-               "RELOC_LOAD_REREGISTER_S": str(args.locust_reregister_s), "RELOC_LOAD_P95_MS": str(args.locust_p95_ms),
-               "RELOC_LOAD_MAX_REQUESTS": str(int(100 * args.locust) + 100),
-               "RELOC_LOAD_MAX_SECONDS": str(args.locust + 30)}
+        options = ["--scenes", "bench,bench-b", "--frames", frames_dir, "--admin-token", server.admin_token,
+                   "--reregister-scene", "bench-b", "--reregister-mesh", os.path.join(mesh_dir, "mesh.ply"),
+                   "--reregister-s", str(args.locust_reregister_s), "--p95-ms", str(args.locust_p95_ms),
+                   "--max-requests", str(int(100 * args.locust) + 100), "--max-seconds", str(args.locust + 30)]
         users = args.locust_users + 1
         print(f"locust: {args.locust_users} localising users + 1 re-registering, {args.locust:.0f} s, "
               f"{workers} workers")
         run = subprocess.run([sys.executable, "-m", "locust",
                               "-f", str(common.REPO_ROOT / "tests" / "load" / "locustfile.py"),
                               "--headless", "-u", str(users), "-r", str(users), "-t", f"{args.locust:.0f}s",
-                              "--host", server.url, "--only-summary", "--stop-timeout", "30"],
-                             env=env, capture_output=True, text=True, timeout=args.locust + 180)
+                              "--host", server.url, "--only-summary", "--stop-timeout", "30", *options],
+                             capture_output=True, text=True, timeout=args.locust + 180)
     lines = [line for line in run.stdout.splitlines() if line.startswith("reloc load")]
     print("\n".join(lines) or run.stdout[-2000:] + run.stderr[-2000:])
     summary = {}

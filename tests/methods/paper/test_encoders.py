@@ -6,7 +6,7 @@ import shutil
 import numpy as np
 import pytest
 
-from core.geometry import Intrinsics, LEVEL_DIMS, LEVEL_SHAPES
+from core.geometry import LEVEL_DIMS, LEVEL_SHAPES, Intrinsics
 from methods.base import DEFAULT_MODEL
 from methods.paper.encoders import ModelBundle, available_models
 from methods.paper.preprocess import prepare_frame
@@ -44,8 +44,8 @@ def test_encode_image_shapes(bundle_dir):
     nf = prepare_frame(rng.integers(0, 255, (480, 640, 3), dtype=np.uint8),
                        rng.uniform(0.5, 4, (480, 640)).astype(np.float32), Intrinsics(500, 500, 320, 240, 640, 480))
     emb = b.encode_image(nf)
-    assert [l.shape for l in emb.levels] == [(r * c, d) for (r, c), d in zip(LEVEL_SHAPES, LEVEL_DIMS)]
-    assert all(np.all(np.isfinite(l)) for l in emb.levels)
+    assert [lv.shape for lv in emb.levels] == [(r * c, d) for (r, c), d in zip(LEVEL_SHAPES, LEVEL_DIMS, strict=True)]
+    assert all(np.all(np.isfinite(lv)) for lv in emb.levels)
 
 
 def test_embed_mesh_checks_inputs(bundle_dir):

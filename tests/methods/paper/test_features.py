@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from methods.paper.features import (mesh_edges, neighbour_lists, normalisation, vertex_features)
 from core.mesh import vertex_normals
+from methods.paper.features import mesh_edges, neighbour_lists, normalisation, vertex_features
 
 
 def test_normalisation_maps_into_unit_cube():

@@ -3,12 +3,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.train.labels import cells_and_offsets
 from core.geometry import LEVEL_DIMS, LEVEL_SHAPES, Intrinsics, pixel_of_cell
 from methods.paper.correspond import correspondences
 from methods.paper.encoders import Heads, ImageEmbedding, ModelBundle
 from methods.paper.preprocess import prepare_frame
 from methods.paper.routing import Routed, RoutingConfig, route
+from models.train.labels import cells_and_offsets
 
 
 @pytest.fixture(scope="module")
@@ -29,10 +29,11 @@ def hand_made(bundle):
     cell their pixel falls in (plus noise), 30 vertices unlike the image. Heads accept small
     |f - e| and reject large ones; the offset head always says (0.25, 0.75)."""
     rng = np.random.default_rng(0)
-    levels = [rng.normal(size=(r * c, d)).astype(np.float32) for (r, c), d in zip(LEVEL_SHAPES, LEVEL_DIMS)]
+    levels = [rng.normal(size=(r * c, d)).astype(np.float32)
+              for (r, c), d in zip(LEVEL_SHAPES, LEVEL_DIMS, strict=True)]
     uv = np.array([[10.0, 10.0], [500.0, 280.0], [256.0, 144.0], [100.0, 200.0], [300.0, 20.0], [511.0, 0.0]])
     cells, _ = cells_and_offsets(uv)
-    pos = np.concatenate([levels[l][cells[:, l]] for l in range(7)], axis=1)
+    pos = np.concatenate([levels[lv][cells[:, lv]] for lv in range(7)], axis=1)
     pos += rng.normal(scale=0.01, size=pos.shape)
     neg = rng.normal(size=(30, 768)) + 5.0
     emb = np.concatenate([neg[:10], pos, neg[10:]]).astype(np.float16)
@@ -55,7 +56,7 @@ def test_routes_hand_made_case_exactly(hand_made):
     assert np.all((r.confidence > 0.9) & (r.confidence <= 1.0))
     # the trace holds the true cell of every vertex at every level
     for level, (v, c) in enumerate(r.trace):
-        got = {(int(a), int(b)) for a, b in zip(v, c)}
+        got = {(int(a), int(b)) for a, b in zip(v, c, strict=True)}
         assert {(int(p), int(cells[i, level])) for i, p in enumerate(positives)} <= got
 
 
@@ -104,7 +105,8 @@ def test_correspondences_lift_pixels_with_depth():
     c = correspondences(routed, nf, world, np.array([True, False]))
     np.testing.assert_allclose(c.camera_points[0], [0.0, 0.0, 2.0], atol=1e-6)
     # pixel (0.5, 0.5) of the net image is the original pixel (0.625, 0.833)
-    np.testing.assert_allclose(c.camera_points[1], [(0.625 - 320) / 400 * 2, (0.5 * 480 / 288 - 240) / 400 * 2, 2.0], atol=1e-6)
+    np.testing.assert_allclose(c.camera_points[1],
+                               [(0.625 - 320) / 400 * 2, (0.5 * 480 / 288 - 240) / 400 * 2, 2.0], atol=1e-6)
     np.testing.assert_array_equal(c.static, [True, False])
     np.testing.assert_allclose(c.world_points, world)
 
@@ -136,9 +138,11 @@ def test_split_levels_route_the_same_as_the_matrix(bundle):
 
     rng = np.random.default_rng(5)
     emb = rng.normal(size=(3000, 768)).astype(np.float16)
-    image = ImageEmbedding([rng.normal(size=(r * c, d)).astype(np.float32) for (r, c), d in zip(LEVEL_SHAPES, LEVEL_DIMS)])
+    image = ImageEmbedding([rng.normal(size=(r * c, d)).astype(np.float32)
+                            for (r, c), d in zip(LEVEL_SHAPES, LEVEL_DIMS, strict=True)])
     levels = split_levels(emb, LEVEL_DIMS)
-    assert all(e.flags.c_contiguous and e.shape == (3000, d) for e, d in zip(levels, LEVEL_DIMS))
+    assert len(levels) == len(LEVEL_DIMS)
+    assert all(e.flags.c_contiguous and e.shape == (3000, d) for e, d in zip(levels, LEVEL_DIMS, strict=True))
     cfg = RoutingConfig(min_in_image=500)
     a, b = route(bundle, emb, image, cfg), route(bundle, levels, image, cfg)
     assert len(a) > 0 and a.level_counts == b.level_counts

@@ -8,12 +8,18 @@ import pytest
 from scipy.spatial import cKDTree
 
 from core.geometry import Intrinsics, look_at, rotation_error_deg
-from core.icp import IcpTarget, NearestGrid, icp_source_points
-from core.icp import batch_score
-from methods.views.retrieve import (PreparedViews, RetrieveConfig, batch_icp, localize_by_views,
-                                       nearest_views, query_thumbnail, view_cost)
+from core.icp import IcpTarget, NearestGrid, batch_score, icp_source_points
 from core.render import MeshRenderer
 from methods.views.index import THUMB_HEIGHT, THUMB_WIDTH, VIEW_INTRINSICS, ViewIndexConfig, build_view_index
+from methods.views.retrieve import (
+    PreparedViews,
+    RetrieveConfig,
+    batch_icp,
+    localize_by_views,
+    nearest_views,
+    query_thumbnail,
+    view_cost,
+)
 
 UP = np.array([0.0, 0.0, 1.0])
 SAMPLE = Path(__file__).resolve().parents[3] / "scenes" / "sample"
@@ -205,8 +211,8 @@ def test_localize_by_views_without_depth_gives_no_pose(room):
 def test_sample_scene_frames_localise():
     """The committed sample: the reference mesh of a generated room, queried with frames of a
     changed configuration (moved objects, new lighting), through registration's defaults."""
-    from scenes import open_dataset
     from core.icp import GRID_VOXEL
+    from scenes import open_dataset
 
     ds = open_dataset(str(SAMPLE))
     mesh = ds.reference_mesh("sample")

@@ -7,7 +7,6 @@ import pytest
 
 from service.cli import main
 
-
 PAPER_STAGES = ("scene", "decode", "preprocess", "encode", "route", "correspond", "solve_pose", "serialise",
                 "route.level0", "route.level6")
 VIEW_STAGES = ("scene", "decode", "thumbnail", "retrieve", "verify", "refine", "confidence", "serialise")
@@ -48,10 +47,10 @@ def test_bench_stages_reports_every_stage(model_root, tmp_path, capsys, method, 
 
 
 def test_routing_timer_restores_the_routing_functions(model_root):
-    from tools.bench.stages import RoutingTimer
-    from methods.paper import routing
     from methods.base import DEFAULT_MODEL
+    from methods.paper import routing
     from methods.paper.encoders import ModelBundle
+    from tools.bench.stages import RoutingTimer
 
     bundle = ModelBundle.load(str(model_root / DEFAULT_MODEL), threads=1)
     before = (routing._descend, routing.in_image_probability, bundle.heads.confidence)

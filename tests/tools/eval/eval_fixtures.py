@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
-from scenes.dataset import Frame, SceneMesh, SequenceRef
 from core.geometry import Intrinsics, look_at
 from core.render import MeshRenderer
+from scenes.dataset import Frame, SceneMesh, SequenceRef
 
 INTR = Intrinsics(120.0, 120.0, 80.0, 60.0, 160, 120)
 
@@ -59,10 +59,10 @@ class TinyDataset:
         seqs = [SequenceRef("seq01", "seq01_01", "train", True), SequenceRef("seq01", "seq01_02", "test", True)]
         return [s for s in seqs if (split is None or s.split == split) and (held_out is None or s.held_out == held_out)]
 
-    def reference_mesh(self, scene: str) -> SceneMesh:
+    def reference_mesh(self, _scene: str) -> SceneMesh:
         return self._mesh
 
-    def sequence_mesh(self, seq):
+    def sequence_mesh(self, _seq):
         return self._changed
 
     def frame_names(self, seq):
@@ -78,5 +78,5 @@ class TinyDataset:
         for name in self.frame_names(seq)[::stride]:
             yield self.load_frame(seq, name)
 
-    def dynamic_colors(self, scene: str) -> np.ndarray:
+    def dynamic_colors(self, _scene: str) -> np.ndarray:
         return np.array([[200, 0, 0]], np.uint8)

@@ -7,9 +7,9 @@ import json
 
 import numpy as np
 
+from methods.views.confidence import FEATURES as VIEW_FEATURES
 from tools.eval.report import GROSS_M, flag_counts, flags_line
 from tools.eval.run import THRESHOLDS, _threshold_table, _two_fold_scores, calibrate
-from methods.views.confidence import FEATURES as VIEW_FEATURES
 
 
 def _records(n: int = 400, seed: int = 0) -> list[dict]:

@@ -4,12 +4,11 @@ import argparse
 import json
 
 import pytest
+from eval_fixtures import TinyDataset
 
 import scenes
 from tools.eval import run as eval_run
 from tools.eval.methods import OracleMethod
-
-from eval_fixtures import TinyDataset
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +24,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
 
 @pytest.mark.slow
 def test_eval_oracle_and_fpfh_report_plots_submission_resume(dataset, tmp_path, monkeypatch):
-    monkeypatch.setattr(scenes, "open_dataset", lambda path: dataset, raising=False)
+    monkeypatch.setattr(scenes, "open_dataset", lambda _path: dataset, raising=False)
     out = tmp_path / "report.json"
     argv = ["tiny", "--split", "test", "--held-out", "--methods", "oracle", "fpfh", "--max-frames", "3",
             "--oracle-noise", "0.01",
@@ -49,7 +48,7 @@ def test_eval_oracle_and_fpfh_report_plots_submission_resume(dataset, tmp_path, 
     assert len(cached) == 6
 
     # Resuming: every frame is cached, so no method runs again and the figures are the same.
-    monkeypatch.setattr(OracleMethod, "localize", lambda self, frame: pytest.fail("should come from the cache"))
+    monkeypatch.setattr(OracleMethod, "localize", lambda *_a, **_k: pytest.fail("should come from the cache"))
     again = eval_run.evaluate(parse(argv))
     assert again["pose_5cm_5deg"] == report["pose_5cm_5deg"]
     assert again["methods"]["fpfh"]["pose_5cm_5deg"] == report["methods"]["fpfh"]["pose_5cm_5deg"]
@@ -57,7 +56,7 @@ def test_eval_oracle_and_fpfh_report_plots_submission_resume(dataset, tmp_path, 
 
 def test_eval_without_model_runs_ours_and_skips_paper_unless_asked(dataset, tmp_path, monkeypatch):
     """'ours' (the views method) reads no network and runs without a model; 'paper' needs one."""
-    monkeypatch.setattr(scenes, "open_dataset", lambda path: dataset, raising=False)
+    monkeypatch.setattr(scenes, "open_dataset", lambda _path: dataset, raising=False)
     args = parse(["tiny", "--oracle", "--max-frames", "2", "--models-root", str(tmp_path / "none"),
                   "--preset", "sparse", "--out", str(tmp_path / "r.json")])
     report = eval_run.evaluate(args)
@@ -69,7 +68,7 @@ def test_eval_without_model_runs_ours_and_skips_paper_unless_asked(dataset, tmp_
 
 
 def test_nan_frames_count_in_every_fraction(dataset, tmp_path, monkeypatch):
-    monkeypatch.setattr(scenes, "open_dataset", lambda path: dataset, raising=False)
+    monkeypatch.setattr(scenes, "open_dataset", lambda _path: dataset, raising=False)
     original = OracleMethod.localize
 
     def every_other_fails(self, frame):
@@ -85,7 +84,7 @@ def test_nan_frames_count_in_every_fraction(dataset, tmp_path, monkeypatch):
 
 
 def test_min_confidence_turns_unsure_poses_into_nan(dataset, tmp_path, monkeypatch):
-    monkeypatch.setattr(scenes, "open_dataset", lambda path: dataset, raising=False)
+    monkeypatch.setattr(scenes, "open_dataset", lambda _path: dataset, raising=False)
     original = OracleMethod.localize
 
     def unsure_on_odd_frames(self, frame):
@@ -104,7 +103,7 @@ def test_min_confidence_turns_unsure_poses_into_nan(dataset, tmp_path, monkeypat
 def test_mesh_vertices_registers_a_decimated_mesh_cached_apart(dataset, tmp_path, monkeypatch):
     """--mesh-vertices N: every method sees the scene's mesh decimated to about N vertices, and
     those frames are cached under other signatures than the stored mesh's."""
-    monkeypatch.setattr(scenes, "open_dataset", lambda path: dataset, raising=False)
+    monkeypatch.setattr(scenes, "open_dataset", lambda _path: dataset, raising=False)
     from scenes import resample
 
     monkeypatch.setattr(resample, "cache_dir", lambda: tmp_path / "meshes")

@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from tools.eval.metrics import (dcre, parse_submission_line, pose_errors, submission_line, summarize,
-                                  write_submission)
 from core.geometry import Intrinsics
+from tools.eval.metrics import dcre, parse_submission_line, pose_errors, submission_line, summarize, write_submission
 
 # 4 x 3 image, diagonal 5 pixels; fx = 2 so a 0.5 m sideways shift at 1 m moves a pixel by 1.
 INTR = Intrinsics(2.0, 2.0, 2.0, 1.5, 4, 3)
@@ -114,7 +113,8 @@ def test_submission_lines_and_round_trip(tmp_path):
     assert parse_submission_line("seq01_02/frame-000011 nan nan nan nan nan nan nan")[1] is None
     path = tmp_path / "sub.txt"
     assert write_submission(str(path), [("a/frame-000000", np.eye(4)), ("a/frame-000001", None)]) == 2
-    assert path.read_text().splitlines() == ["a/frame-000000 1 0 0 0 0 0 0", "a/frame-000001 nan nan nan nan nan nan nan"]
+    assert path.read_text().splitlines() == ["a/frame-000000 1 0 0 0 0 0 0",
+                                             "a/frame-000001 nan nan nan nan nan nan nan"]
 
 
 def test_submission_bad_line():

@@ -1,11 +1,10 @@
 from __future__ import annotations
 
 import numpy as np
-
-from tools.eval.oracle import OracleConfig, oracle_correspondences
-from core.geometry import transform_points
-
 from eval_fixtures import TinyDataset
+
+from core.geometry import transform_points
+from tools.eval.oracle import OracleConfig, oracle_correspondences
 
 
 def frame_and_mesh():

@@ -4,14 +4,13 @@ import os
 
 import numpy as np
 import pytest
+from eval_fixtures import INTR, room
 
+from core.geometry import look_at
+from core.icp import IcpTarget
+from core.render import MeshRenderer
 from tools.eval.metrics import pose_errors
 from tools.eval.retrieval import RetrievalBaseline, RetrievalConfig, thumbnails
-from core.icp import IcpTarget
-from core.geometry import look_at
-from core.render import MeshRenderer
-
-from eval_fixtures import INTR, room
 
 SMALL = RetrievalConfig(positions=25, yaws=8, pitches_deg=(-20.0, 0.0))
 
@@ -40,7 +39,7 @@ def test_cache_is_reused(built, monkeypatch):
     mesh, target, cache, base = built
     assert len([f for f in os.listdir(cache) if f.startswith("retrieval-")]) == 1
     again = RetrievalBaseline(SMALL, cache_dir=cache)
-    monkeypatch.setattr("tools.eval.retrieval.virtual_poses", lambda *a, **k: pytest.fail("re-rendered"))
+    monkeypatch.setattr("tools.eval.retrieval.virtual_poses", lambda *_a, **_k: pytest.fail("re-rendered"))
     again.prepare(mesh.vertices, mesh.faces, mesh.colors, mesh.up, INTR, target)
     np.testing.assert_array_equal(again.poses, base.poses)
 
