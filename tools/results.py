@@ -136,30 +136,39 @@ def _ms(s: dict[str, Any] | None) -> str:
 
 def speed_rows(steps: dict[str, Step]) -> list[str]:
     out = ["| what | figure | command |", "| --- | --- | --- |"]
+    shown: set[str] = set()
+
+    def command(key: str) -> str:
+        """The step's command on its first row, 'same' on the rows after it."""
+        if key in shown:
+            return "same"
+        shown.add(key)
+        return f"`{steps[key].command()}`"
+
     for key, label in (("bench-stages", "one localisation in process, default method"),
                        ("bench-stages-paper", "one localisation in process, `paper`")):
         fig = _load(steps[key].out) if key in steps else None
         if fig:
             stages = ", ".join(f"{k} {v['median']:.1f}" for k, v in fig.get("stages_ms", {}).items())
             out.append(f"| {label} ({fig.get('frames')} frames) | {_ms(fig.get('total_ms'))}; stages (median ms): "
-                       f"{stages} | `{steps[key].command()}` |")
+                       f"{stages} | {command(key)} |")
     fig = _load(steps["bench-http"].out) if "bench-http" in steps else None
     for r in (fig or {}).get("runs", []):
         if "latency_ms" in r:
             out.append(f"| HTTP, {r['workers']} worker(s), concurrency {r['concurrency']} | {_ms(r['latency_ms'])}; "
                        f"{r['requests_per_s']:.1f} localisations/s, errors {sum((r.get('errors') or {}).values())} | "
-                       f"`{steps['bench-http'].command()}` |")
+                       f"{command('bench-http')} |")
     fig = _load(steps["bench-registration"].out) if "bench-registration" in steps else None
     for r in (fig or {}).get("sizes", []):
         held = r.get("rss_held_mb")
         out.append(f"| registration, {r['vertices']} vertices | {r['total_ms'] / 1000:.1f} s; a worker holds "
                    f"{_f(held, 0)} MB; {_f(r.get('record_arrays_mb'), 0)} MB in the store | "
-                   f"`{steps['bench-registration'].command()}` |")
+                   f"{command('bench-registration')} |")
     fig = _load(steps["bench-scenes"].out) if "bench-scenes" in steps else None
     for name, p in (fig or {}).get("phases", {}).items():
         out.append(f"| {fig['scenes']} scenes in Redis, {fig['workers']} workers, phase {name} | "
                    f"{_ms(p['latency_ms'])}; scene lookup {_ms(p.get('server_scene_ms'))}; cache misses "
-                   f"{p.get('cache_misses')} | `{steps['bench-scenes'].command()}` |")
+                   f"{p.get('cache_misses')} | {command('bench-scenes')} |")
     return out if len(out) > 2 else []
 
 
