@@ -99,6 +99,30 @@ def mesh_cache(request, monkeypatch) -> Path:
     return folder
 
 
+@pytest.fixture
+def open_client():
+    """open_client(settings, store=None, models=None) -> an entered TestClient of the app on
+    `store` (default a fresh memory store) with the loaded model bundles `models` (default
+    none: the default method reads none); server errors become 500s; closed after the test."""
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.store.memory import MemoryStore
+
+    clients = []
+
+    def open_(settings, store=None, models=None) -> TestClient:
+        client = TestClient(create_app(settings, store=store if store is not None else MemoryStore(),
+                                       bundles={} if models is None else models), raise_server_exceptions=False)
+        client.__enter__()
+        clients.append(client)
+        return client
+
+    yield open_
+    for c in clients:
+        c.__exit__(None, None, None)
+
+
 # (mesh digest, methods and their configs) -> (record, steps) of a registration run earlier
 _REGISTERED: dict[tuple, tuple] = {}
 

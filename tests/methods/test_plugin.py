@@ -15,9 +15,7 @@ from fastapi.testclient import TestClient
 import methods
 from core.timing import StageClock
 from methods.base import Artifacts, Frame, LoadedScene, Method, Outcome, Registration
-from service.app import create_app
 from service.settings import Settings
-from service.store import MemoryStore
 from service.store.redis import RedisStore
 
 TOKEN = "plugin-token"
@@ -59,25 +57,18 @@ def centroid(monkeypatch):
 
 
 @pytest.fixture
-def serve(centroid, fast_registration):
+def serve(centroid, fast_registration, open_client):
     """serve(scene_store=None, **settings) -> an entered TestClient of the service (the
     views method and 'centroid' unless the settings say otherwise)."""
     del centroid, fast_registration  # requested for their side effect
-    clients = []
 
-    def make(scene_store=None, **kw) -> TestClient:
+    def make(scene_store=None, **kw):
         if isinstance(scene_store, RedisStore):
             kw.setdefault("store", "redis")
         s = Settings(**{"sample_scene": False, "admin_token": TOKEN, "methods": "views,centroid", **kw})
-        client = TestClient(create_app(s, store=scene_store if scene_store is not None else MemoryStore(), bundles={}),
-                            raise_server_exceptions=False)
-        client.__enter__()
-        clients.append(client)
-        return client
+        return open_client(s, scene_store)
 
-    yield make
-    for c in clients:
-        c.__exit__(None, None, None)
+    return make
 
 
 def register(client: TestClient, room, scene_id: str = "room"):

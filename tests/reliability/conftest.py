@@ -8,10 +8,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from fastapi.testclient import TestClient
 
-from service.app import create_app
-from service.store import MemoryStore
 from tests.reliability.helpers import TALLY, Tally, settings
 
 
@@ -32,29 +29,19 @@ def tally(pytestconfig) -> Iterator[Tally]:
 
 
 @pytest.fixture
-def make_app(fast_registration):
+def make_app(fast_registration, open_client):
     """make_app(scene_store=None, models=None, **settings) -> an entered TestClient (server
     errors become 500s); models: the loaded model bundles (default none: the default method
     reads none). Registrations reuse the artifacts of an identical earlier one."""
     del fast_registration  # requested for its side effect
     from service.store.redis import RedisStore
 
-    clients = []
-
-    def make(scene_store=None, models=None, **kw) -> TestClient:
+    def make(scene_store=None, models=None, **kw):
         if isinstance(scene_store, RedisStore):
             kw.setdefault("store", "redis")
-        s = settings(**kw)
-        client = TestClient(create_app(s, store=scene_store if scene_store is not None else MemoryStore(),
-                                       bundles={} if models is None else models),
-                            raise_server_exceptions=False)
-        client.__enter__()
-        clients.append(client)
-        return client
+        return open_client(settings(**kw), scene_store, models)
 
-    yield make
-    for c in clients:
-        c.__exit__(None, None, None)
+    return make
 
 
 # ---------------------------------------------------------------------- Redis of our own

@@ -8,10 +8,8 @@ import io
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 from PIL import Image
 
-from service.app import create_app
 from service.settings import Settings
 from service.store import MemoryStore
 from service.store.redis import RedisStore
@@ -37,25 +35,18 @@ def store_kind(request):
 
 
 @pytest.fixture
-def make_client(request, store_kind):
+def make_client(request, store_kind, open_client):
     """make_client(models=None, **settings) -> a TestClient on a fresh app and store of the
     parametrised kind; models: the loaded model bundles (default none: the default method
     reads none)."""
-    clients = []
 
     def make(store=None, models=None, **kw):
         if store is None:
             store = MemoryStore() if store_kind == "memory" else \
                 RedisStore(request.getfixturevalue("redis_url"), prefix=request.getfixturevalue("redis_prefix"))
-        app = create_app(settings(store=store_kind, **kw), store=store, bundles={} if models is None else models)
-        client = TestClient(app, raise_server_exceptions=False)
-        client.__enter__()
-        clients.append(client)
-        return client
+        return open_client(settings(store=store_kind, **kw), store, models)
 
-    yield make
-    for c in clients:
-        c.__exit__(None, None, None)
+    return make
 
 
 def register(client, room, scene_id="room", **data):
