@@ -172,7 +172,60 @@ def speed_rows(steps: dict[str, Step]) -> list[str]:
     return out if len(out) > 2 else []
 
 
-def page(steps: list[Step], machine: str) -> str:
+ACCURACY_PNG, STAGES_PNG = "results-accuracy.png", "results-stages.png"
+
+
+def plots(steps: list[Step], folder: Path) -> list[str]:
+    """Draw what reads better as a picture beside the page: Pose(5 cm, 5 deg) per set and
+    method, and where a localisation's time goes per method. Returns the files drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_key = {s.key: s for s in steps}
+    drawn = []
+    bars = [(key.removeprefix("eval-"), name, s["pose_5cm_5deg"])
+            for key, step in by_key.items() if key.startswith("eval-") and (report := _load(step.out))
+            for name, s in report["methods"].items()]
+    if bars:
+        fig, ax = plt.subplots(figsize=(8, 0.35 * len(bars) + 1.2))
+        ax.barh([f"{data}: {name}" for data, name, _ in bars], [v for *_, v in bars], color="#4477aa")
+        for i, (*_, v) in enumerate(bars):
+            ax.text(min(v, 0.9) + 0.01, i, f"{v:.3f}", va="center")
+        ax.set_xlim(0, 1)
+        ax.invert_yaxis()
+        ax.set_xlabel("Pose(5 cm, 5 deg)")
+        fig.tight_layout()
+        fig.savefig(folder / ACCURACY_PNG, dpi=100)
+        plt.close(fig)
+        drawn.append(ACCURACY_PNG)
+    stages = [(key.removeprefix("bench-stages").strip("-") or "views", fig_["stages_ms"])
+              for key in ("bench-stages", "bench-stages-paper") if key in by_key
+              and (fig_ := _load(by_key[key].out))]
+    if stages:
+        fig, ax = plt.subplots(figsize=(8, 0.6 * len(stages) + 1.5))
+        names = list(dict.fromkeys(stage for _, ms in stages for stage in ms if "." not in stage))
+        color = {stage: plt.get_cmap("tab20")(i % 20) for i, stage in enumerate(names)}
+        for row, (_, ms) in enumerate(stages):
+            left = 0.0
+            for stage, v in ms.items():
+                if "." in stage:   # a part of a stage already counted (routing's levels)
+                    continue
+                ax.barh(row, v["median"], left=left, color=color[stage])
+                if v["median"] > 2.0:
+                    ax.text(left + v["median"] / 2, row, stage, ha="center", va="center", fontsize=7)
+                left += v["median"]
+        ax.set_yticks(range(len(stages)), [name for name, _ in stages])
+        ax.set_xlabel("median ms per stage, one localisation in process")
+        fig.tight_layout()
+        fig.savefig(folder / STAGES_PNG, dpi=100)
+        plt.close(fig)
+        drawn.append(STAGES_PNG)
+    return drawn
+
+
+def page(steps: list[Step], machine: str, pictures: list[str] | None = None) -> str:
     by_key = {s.key: s for s in steps}
     labels = [("48 unseen rooms, `calib48` val, changed configuration", "eval-calib48"),
               ("unseen rooms, `heldout` test, every 3rd frame", "eval-heldout"),
@@ -192,10 +245,15 @@ def page(steps: list[Step], machine: str) -> str:
              "used for neither training nor fitting. Pose(5 cm, 5 deg) is the share of frames within both; "
              "`flagged` counts the answers that are `limited`.", "",
              "## Accuracy", "", *accuracy_table(rows), ""]
+    pictures = pictures or []
+    if ACCURACY_PNG in pictures:
+        lines += [f"![Pose(5 cm, 5 deg) per set and method]({ACCURACY_PNG})", ""]
     speed = speed_rows(by_key)
     if speed:
         lines += ["## Speed and scale", "", "640x480 RGB-D frames (JPEG + 16-bit PNG), the held-out room seq02 "
                   "resampled to 60k vertices.", "", *speed, ""]
+    if STAGES_PNG in pictures:
+        lines += [f"![where a localisation's time goes]({STAGES_PNG})", ""]
     return "\n".join(lines)
 
 
@@ -253,7 +311,8 @@ def run(args: argparse.Namespace) -> int:
         elif step.done_when:
             Path(step.done_when).touch()
         progress.update()
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(page(steps, _machine()))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(page(steps, _machine(), plots(steps, out.parent)))
     print(f"wrote {args.out}" + (f"; failed: {', '.join(failed)}" if failed else ""))
     return 1 if failed else 0
