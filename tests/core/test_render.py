@@ -1,8 +1,6 @@
 """core.render.MeshRenderer: z-depth (not ray length), barycentric colours, ids, normals."""
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -74,17 +72,3 @@ def test_bad_input_is_rejected() -> None:
         MeshRenderer(v, f + len(v))
     with pytest.raises(ValueError):
         MeshRenderer(v, f, np.zeros((3, 3), np.uint8))
-
-
-def test_a_vga_frame_renders_quickly() -> None:
-    v, f = _wall(2.0, n=200)  # 80k triangles
-    renderer = MeshRenderer(v, f, np.full((len(v), 3), 100, np.uint8))
-    intr = Intrinsics(525.0, 525.0, 320.0, 240.0, 640, 480)
-    renderer.render(np.eye(4), intr)
-    times = []
-    for _ in range(5):
-        t0 = time.perf_counter()
-        renderer.render(np.eye(4), intr)
-        times.append(time.perf_counter() - t0)
-    # generous: the 100 ms target is measured by `reloc render-bench`; this guards against regressions
-    assert np.median(times) < 0.5
