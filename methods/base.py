@@ -123,7 +123,6 @@ class LoadedScene:
         self.scene_id, self.version, self.mesh, self.model = scene_id, version, mesh, model
         self.artifacts = artifacts
         self.states: dict[str, Any] = {}
-        self.built_ms = 0.0
         self._shared: dict[str, Any] = {}
         self._lock = threading.Lock()
 

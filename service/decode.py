@@ -39,10 +39,6 @@ class DecodedFrame:
     intrinsics: Intrinsics
     depth_size: tuple[int, int]
 
-    @property
-    def valid_depth_fraction(self) -> float:
-        return float(np.count_nonzero(self.depth > 0)) / max(self.depth.size, 1)
-
 
 def _png_header(data: bytes, what: str) -> tuple[int, int, int, int]:
     """(width, height, bit depth, colour type) from a PNG's IHDR chunk."""

@@ -23,8 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     # One BLAS thread per worker (before numpy loads, so uvicorn's workers inherit it): the
     # routing and RANSAC products are small, and BLAS threads on top of onnxruntime's only
-    # fight over the cores. Measured (reloc bench http --blas-threads, 2 loaded cores, 60k
-    # vertices, 2 workers, concurrency 4): 1.7-2.6 req/s with 2 BLAS threads, 3.5-4.1 with 1.
+    # fight over the cores (`reloc bench http --blas-threads` measures the difference).
     for name in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(name, "1")
     import uvicorn

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import time
 from datetime import UTC, datetime
 from typing import Any
 
@@ -38,7 +37,6 @@ def load_record(record: SceneRecord, methods: list[Method[Any, Any]]) -> LoadedS
     record has, in the format this code writes, and whose requirements loaded; a method that
     cannot run here (its model is not installed, or its artifacts are of another format: the
     scene needs registering again) is left out and answers as unavailable."""
-    t0 = time.perf_counter()
     scene = LoadedScene(record.scene_id, record.version, record.mesh, record.artifacts, record.model)
     for method in methods:
         if method.name not in record.artifacts or any(r not in scene.states for r in method.requires):
@@ -52,5 +50,4 @@ def load_record(record: SceneRecord, methods: list[Method[Any, Any]]) -> LoadedS
             scene.states[method.name] = method.load(scene)
         except MethodUnavailable:
             continue
-    scene.built_ms = (time.perf_counter() - t0) * 1000.0
     return scene

@@ -187,8 +187,8 @@ def test_match_is_nearest_with_its_point_and_normal(grid):
 
 
 def test_target_builds_its_kdtree_once_on_first_use():
-    """The k-d tree is built when an exact query first needs it (a scene-cache miss no longer
-    pays for the tree of a target only the grid answers for), once even when threads ask at
+    """The k-d tree is built when an exact query first needs it (a scene-cache miss does not
+    pay for the tree of a target only the grid answers for), once even when threads ask at
     the same time, and it answers as scipy's own tree does."""
     from concurrent.futures import ThreadPoolExecutor
 

@@ -292,9 +292,9 @@ def test_reloc_serve_killed_while_registering(persistent_redis, model_root, room
     env = serve_env(model_root, RELOC_STORE="redis", RELOC_REDIS_URL=persistent_redis.url, RELOC_REDIS_PREFIX=prefix,
                     RELOC_MAX_VERTICES="1000000", RELOC_METHODS="views,paper")
     store = RedisStore(persistent_redis.url, prefix=prefix)
-    # A room, not a flat grid: a flat grid has no views to render, and its 160000 vertices registered in about a
-    # second (CI once saw that registration land in the store before the kill). 268292 vertices with views to render
-    # and embeddings to compute take several seconds, killed after one.
+    # A room, not a flat grid: a flat grid has no views to render and registers too quickly for the kill to
+    # land mid-way. 268292 vertices with views to render and embeddings to compute take several seconds,
+    # killed after one.
     big_room = room_factory(max_edge=0.03)
     big = big_room.mesh_ply
     a = ServeProcess(env, tmp_path / "a.log")

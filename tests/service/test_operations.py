@@ -233,9 +233,9 @@ def test_runtime_overrides_are_merged_over_the_preset():
         Runtime(Settings(sample_scene=False), MemoryStore(), {}, overrides={"views": {"positions": 24}})
 
 
-def test_removed_settings_are_ignored_not_applied(monkeypatch):
-    """Settings that became method presets or constants are no longer read: an old
-    environment still starts the service (extra='ignore') with the defaults."""
+def test_variables_that_are_not_settings_are_ignored(monkeypatch):
+    """Algorithm knobs are method presets, not variables: an environment that sets them as
+    RELOC_* still starts the service (extra='ignore'), with the defaults."""
     monkeypatch.setenv("RELOC_VIEW_POSITIONS", "7")
     monkeypatch.setenv("RELOC_LOCALIZE_METHOD", "paper")
     s = Settings()

@@ -72,8 +72,7 @@ def test_redis_get_reads_only_the_methods_named(store, record):
 def test_stored_icp_grid_is_read_back_and_used(store, record, views, monkeypatch):
     """Registration stores the packed nearest-vertex tables (of the static surfaces and of the
     whole mesh); a worker that reads the record back uses them instead of running the distance
-    transform again, and rebuilds one when the stored one does not fit or is missing (a record
-    stored before the whole mesh's table existed)."""
+    transform again, and rebuilds one when the stored one does not fit or is missing."""
     from core import icp
 
     art = record.artifacts["views"]
