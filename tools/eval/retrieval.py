@@ -24,7 +24,8 @@ from core.geometry import Intrinsics
 from core.icp import COARSE_ICP, IcpTarget, icp_source_points, refine_icp
 from core.progress import Progress
 from core.render import MeshRenderer
-from methods.views.index import virtual_poses
+from methods.views.index import COLOR_SCALE, virtual_poses
+from methods.views.retrieve import RetrieveConfig, view_cost
 
 
 @dataclass
@@ -155,21 +156,13 @@ class RetrievalBaseline:
     def _cost(self, colors: np.ndarray, depths: np.ndarray, qc: np.ndarray, qd: np.ndarray,
               use_color: bool) -> np.ndarray:
         """Distance of the query (qc (P*3,), qd (P,)) to views (colors (D, P*3), depths (D, P)):
-        clipped squared depth error over pixels valid in both, plus a penalty for pixels seen
-        by only one of the two, plus the normalised colour error."""
-        cfg = self.cfg
-        mq = qd > 0
-        mdb = depths > 0
-        both = mdb & mq[None]
-        n_both = np.maximum(both.sum(axis=1), 1)
-        ddiff = np.minimum(np.abs(depths - qd[None]), 1.0) * both
-        cost = (ddiff ** 2).sum(axis=1) / n_both / cfg.depth_sigma ** 2
-        # A pixel seen by only one of the two views costs as much as a 1 m depth error.
-        cost += (mdb ^ mq[None]).sum(axis=1) / mq.size / cfg.depth_sigma ** 2
-        if use_color:
-            cdiff = (colors - qc[None]).reshape(len(colors), -1, 3)
-            cost += ((cdiff ** 2).sum(axis=2) * both).sum(axis=1) / n_both / 3.0
-        return cost
+        the views method's `view_cost` over every pixel (this baseline's thumbnails are in the
+        query's own camera, so all of them are known), its colours on that method's scale and,
+        as there, 0 where a view sees no surface."""
+        known = np.ones(len(qd), bool)
+        db_color = colors.reshape(len(colors), -1, 3) * ((depths > 0) * COLOR_SCALE)[..., None] if use_color else None
+        q_color = qc.reshape(-1, 3) * COLOR_SCALE if use_color else None
+        return view_cost(depths, db_color, qd, q_color, known, RetrieveConfig(depth_sigma=self.cfg.depth_sigma))
 
     def nearest(self, color: np.ndarray | None, depth: np.ndarray, k: int) -> np.ndarray:
         """Indices of the k database views nearest to the query (best first): a first pass on
