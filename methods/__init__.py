@@ -13,9 +13,9 @@ from typing import Any
 
 from methods.base import Method, Resources, merge
 
-# name -> "module:class"; imported when first used, so a deployment imports only what it runs
 log = logging.getLogger("reloc.methods")
 
+# name -> "module:class"; imported when first used, so a deployment imports only what it runs
 REGISTRY: dict[str, str] = {
     "views": "methods.views:Views",
     "paper": "methods.paper:Paper",

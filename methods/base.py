@@ -217,14 +217,6 @@ def merge(conf: T, overrides: dict[str, Any]) -> T:
 
 
 def describe(conf: Any) -> dict[str, Any]:
-    """A JSON-able dict of a config (evaluation signatures record it)."""
-    out: dict[str, Any] = _jsonable(dataclasses.asdict(conf))
+    """A JSON-able dict of a config, nested configs as dicts (evaluation signatures record it)."""
+    out: dict[str, Any] = dataclasses.asdict(conf)
     return out
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    return value

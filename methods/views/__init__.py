@@ -24,6 +24,7 @@ from methods.base import (
     Registration,
     clipped,
     failed,
+    status_of,
 )
 from methods.views import confidence
 from methods.views.index import ViewIndex, ViewIndexConfig, build_view_index, concatenate, keyframe_index
@@ -126,7 +127,6 @@ class Views(Method[ViewsConfig, ViewsState]):
         if ambiguous:
             conf = min(conf, confidence.AMBIGUOUS_CONFIDENCE)
         clock.lap("confidence")
-        status, reason = ("ok", None) if conf >= cfg.confidence_threshold else \
-            ("limited", "ambiguous" if ambiguous else "low_confidence")
+        status, reason = status_of(conf, cfg.confidence_threshold, "ambiguous" if ambiguous else "low_confidence")
         return Outcome(out.world_from_camera, conf, status, reason, out.inliers, clock.times, correspondences,
                        out.fitness, feats.tolist(), confidence.FEATURES)

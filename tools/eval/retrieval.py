@@ -87,6 +87,7 @@ class RetrievalBaseline:
 
     def __init__(self, config: RetrievalConfig | None = None, cache_dir: str | None = "data/cache") -> None:
         self.cfg = config or RetrievalConfig()
+        self.view_cost_cfg = RetrieveConfig(depth_sigma=self.cfg.depth_sigma)   # what `_cost` weighs
         self.cache_dir = cache_dir
         self.poses: np.ndarray | None = None
         self.colors: np.ndarray | None = None   # (P, h*w*3) float32
@@ -162,7 +163,7 @@ class RetrievalBaseline:
         known = np.ones(len(qd), bool)
         db_color = colors.reshape(len(colors), -1, 3) * ((depths > 0) * COLOR_SCALE)[..., None] if use_color else None
         q_color = qc.reshape(-1, 3) * COLOR_SCALE if use_color else None
-        return view_cost(depths, db_color, qd, q_color, known, RetrieveConfig(depth_sigma=self.cfg.depth_sigma))
+        return view_cost(depths, db_color, qd, q_color, known, self.view_cost_cfg)
 
     def nearest(self, color: np.ndarray | None, depth: np.ndarray, k: int) -> np.ndarray:
         """Indices of the k database views nearest to the query (best first): a first pass on
