@@ -170,7 +170,7 @@ def cell_of_pixel(uv: np.ndarray, level: int, width: int = NET_WIDTH, height: in
     rows, cols = LEVEL_SHAPES[level]
     col = np.clip(np.floor(uv[:, 0] * cols / width), 0, cols - 1).astype(np.int64)
     row = np.clip(np.floor(uv[:, 1] * rows / height), 0, rows - 1).astype(np.int64)
-    return row * cols + col
+    return np.asarray(row * cols + col)
 
 
 def cell_offset(uv: np.ndarray, width: int = NET_WIDTH, height: int = NET_HEIGHT) -> np.ndarray:
@@ -179,7 +179,7 @@ def cell_offset(uv: np.ndarray, width: int = NET_WIDTH, height: int = NET_HEIGHT
     gx = uv[:, 0] * cols / width
     gy = uv[:, 1] * rows / height
     off = np.stack([gx - np.floor(gx), gy - np.floor(gy)], axis=1)
-    return np.clip(off, 0.0, 1.0 - 1e-6)
+    return np.asarray(np.clip(off, 0.0, 1.0 - 1e-6))
 
 
 def pixel_of_cell(cell: np.ndarray, offset: np.ndarray, level: int = NUM_LEVELS - 1,

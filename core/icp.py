@@ -104,7 +104,7 @@ class IcpResult:
 
 def luminance(rgb: np.ndarray) -> np.ndarray:
     """(..., 3) colours -> (...,) Rec. 601 luma, same units."""
-    return rgb @ np.array([0.299, 0.587, 0.114], np.float32)
+    return np.asarray(rgb @ np.array([0.299, 0.587, 0.114], np.float32))
 
 
 def photometric_agreement(world_from_camera: np.ndarray, camera_points: np.ndarray, point_luma: np.ndarray,

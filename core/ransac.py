@@ -134,7 +134,7 @@ class TripletSampler:
         idx[one] += cdf[idx[one]] <= flat[one]
         many = np.flatnonzero(width > 1)
         idx[many] = np.searchsorted(cdf, flat[many], side="right")
-        return idx.reshape(u.shape)
+        return np.asarray(idx.reshape(u.shape))
 
 
 _FIRST, _SECOND = [0, 0, 1], [1, 2, 2]  # the three point pairs of a triplet
@@ -247,7 +247,7 @@ def score_hypotheses(r2: np.ndarray, cfg: RansacConfig) -> np.ndarray:
         scores = (1.0 - np.minimum(r2, tau2) / tau2).sum(axis=1)
     else:
         raise ValueError(f"unknown RANSAC score {cfg.score!r}; expected one of {SCORES}")
-    return scores
+    return np.asarray(scores)
 
 
 def refine_on_inliers(world_from_camera: np.ndarray, pairs: PointPairs,

@@ -333,7 +333,7 @@ class Scorer:
         if self.full is None:
             return static
         whole = batch_score(poses, source, luma, self.full, threshold, cfg.icp.search_radius, cfg.photometric)
-        return (1.0 - cfg.movable_weight) * static + cfg.movable_weight * whole
+        return np.asarray((1.0 - cfg.movable_weight) * static + cfg.movable_weight * whole)
 
     def refined(self, res: IcpResult, source: np.ndarray, luma: np.ndarray | None) -> float:
         """The score of the pose refine_icp gave (against `fit`, cfg.icp). When that is the one
