@@ -23,6 +23,35 @@ REGISTRY: dict[str, str] = {
 }
 
 
+def add_plugins(spec: str) -> list[str]:
+    """Add methods that live outside this package: 'name=module:Class,...' (RELOC_PLUGINS);
+    returns the names added. A name of the registry's own methods cannot be taken over."""
+    added = []
+    for part in (p.strip() for p in spec.split(",")):
+        if not part:
+            continue
+        name, _, target = part.partition("=")
+        name, target = name.strip(), target.strip()
+        if not name or ":" not in target:
+            raise ValueError(f"plugin {part!r} must be name=module:Class")
+        if REGISTRY.get(name, target) != target:
+            raise ValueError(f"plugin name {name!r} is taken by {REGISTRY[name]}")
+        REGISTRY[name] = target
+        added.append(name)
+    return added
+
+
+def learned(names: list[str] | tuple[str, ...]) -> list[str]:
+    """Those of `names` prepared by the learn job: methods that learn, and compositions of
+    any of them."""
+    out: list[str] = []
+    for name in with_requirements(names):
+        cls = method_class(name)
+        if cls.learns or any(req in out for req in cls.requires):
+            out.append(name)
+    return [n for n in out if n in names]
+
+
 def load_models(models_dir: str | os.PathLike[str], threads: int) -> dict[str, Any]:
     """Every model installed under models_dir (one folder each), by folder name: the networks
     that methods with `needs_models` read. A broken one is logged and skipped, so that it

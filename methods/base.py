@@ -87,11 +87,14 @@ class Registration:
     """What a scene is registered from. mesh: the validated mesh; model: the installed model
     the scene is registered with (methods that read networks use it); keyframes: real frames of
     the scene with known poses, [(colour or None, depth, intrinsics, world_from_camera)], that
-    methods may learn from."""
+    methods may learn from; progress: called by a method's `prepare` with the fraction of its
+    own work done (0..1), as often as it likes: a job's progress and ETA come from it, and a
+    cancelled job stops there (the callback raises)."""
 
     mesh: MeshArrays
     model: str = ""
     keyframes: list[tuple[np.ndarray | None, np.ndarray, Intrinsics, np.ndarray]] = field(default_factory=list)
+    progress: Callable[[float], None] = field(default=lambda _fraction: None, repr=False)
 
 
 class MethodUnavailable(RuntimeError):
@@ -143,7 +146,11 @@ class Method(abc.ABC, Generic[C, S]):
     `prepare`, `load` and `answer`.
 
     requires: other methods whose artifacts and state this one reads (a composition);
-    needs_models: whether it reads the installed ONNX models (`Resources.models`).
+    needs_models: whether it reads the installed ONNX models (`Resources.models`);
+    learns: whether its `prepare` is per-scene learning (minutes of network work over the
+    mesh) that runs as a `learn` job after the registration, instead of inside it: the scene
+    answers with the other methods meanwhile. A composition of a method that learns is
+    prepared with it (`methods.learned`).
     """
 
     name: ClassVar[str]
@@ -151,6 +158,7 @@ class Method(abc.ABC, Generic[C, S]):
     presets: ClassVar[dict[str, dict[str, Any]]] = {"default": {}}
     requires: ClassVar[tuple[str, ...]] = ()
     needs_models: ClassVar[bool] = False
+    learns: ClassVar[bool] = False
     format: ClassVar[int] = 1
 
     def __init__(self, config: C, resources: Resources | None = None) -> None:

@@ -1,4 +1,4 @@
-"""`reloc serve | openapi | config | synth | eval | results | train | export | bench | render-bench`
+"""`reloc serve | worker | register | openapi | config | synth | eval | results | train | export | bench | render-bench`
 
 Each subcommand lives in its own module exposing `add_arguments(parser)` and `run(args)`;
 this file only wires them, importing a module when its command runs so that `reloc serve`
@@ -12,6 +12,8 @@ import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("service.serve", "run the HTTP service"),
+    "worker": ("service.worker", "run registration and learning jobs from the queue (RELOC_STORE=redis)"),
+    "register": ("service.register_cmd", "register a scene with a running service, with a progress bar"),
     "openapi": ("service.openapi_cmd", "write the OpenAPI file generated from the app"),
     "config": ("service.config_cmd", "write the README's configuration reference generated from the settings"),
     "synth": ("scenes.synth.cli", "generate a synthetic RGB-D dataset of changing rooms"),

@@ -26,3 +26,12 @@ class Saturated(RuntimeError):
 
 class MethodNotAvailable(ValueError):
     """A localisation named a method this scene or deployment does not answer with (422)."""
+
+
+class JobFailed(RuntimeError):
+    """A registration that was waited for failed: the job's error, with the status it maps to
+    (422 for an unreadable upload, 409 when cancelled or superseded, 5xx else)."""
+
+    def __init__(self, detail: str, status_code: int) -> None:
+        super().__init__(detail)
+        self.status_code = status_code

@@ -99,6 +99,8 @@ class Metrics:
         self.rejected = Counter("reloc_localize_rejected_total", "localisations refused with 429 (queue full)")
         self.registrations = Counter("reloc_registrations_total", "scene registrations by result", ("result",))
         self.gauges: list[Gauge] = []
+        # more lines rendered at each scrape (the job queue's, read from where the jobs are)
+        self.sources: list[Callable[[], list[str]]] = []
 
     def gauge(self, name: str, help_text: str, read: Callable[[], float]) -> None:
         self.gauges.append(Gauge(name, help_text, read))
@@ -109,4 +111,9 @@ class Metrics:
             lines.extend(m.render())
         for g in self.gauges:
             lines.extend(g.render())
+        for source in self.sources:
+            try:
+                lines.extend(source())
+            except Exception:  # a scrape must not fail because one source cannot answer now
+                continue
         return "\n".join(lines) + "\n"

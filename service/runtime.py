@@ -1,8 +1,11 @@
 """What one worker process holds while it serves: settings, the store, the loaded models, the
-scene cache, the thread pools and bounded queues; and the two operations the routes call.
+scene cache, the job queue, the thread pools and bounded queues; and the operations the routes
+call.
 
-The routes only parse uploads and shape answers; registration and localisation run here, in
-thread pools off the event loop, each behind a bounded queue that answers 429 when full.
+The routes only parse uploads and shape answers. Localisation runs here, in a thread pool off
+the event loop behind a bounded queue that answers 429 when full; registration and per-scene
+learning are jobs (`service.jobs`): submitted here, run by `reloc worker` processes, or by a
+low-priority thread of this process in the embedded setup.
 """
 from __future__ import annotations
 
@@ -11,8 +14,6 @@ import contextvars
 import functools
 import json
 import logging
-import os
-import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -22,13 +23,14 @@ from typing import Any, TypeVar
 import numpy as np
 
 import methods as registry
-from methods.base import DEFAULT_MODEL, Frame, LoadedScene, Method, MethodUnavailable, Resources
+from methods.base import Frame, LoadedScene, Method, MethodUnavailable, Resources
 from service.admission import Admission
 from service.decode import decode_frame
-from service.errors import MethodNotAvailable, NotReady, Saturated, SceneNotFound, UnknownModel
+from service.errors import JobFailed, MethodNotAvailable, NotReady, Saturated, SceneNotFound
+from service.jobs import JobNotFound, Registrar, Tracker, Upload, accepted, open_jobs, submit_learning
+from service.jobs.work import default_model
 from service.metrics import Metrics
-from service.scene.load import load_scene_mesh
-from service.scene.registration import load_record, prepare_record
+from service.scene.registration import load_record
 from service.settings import REPO_ROOT, Settings
 from service.store.base import SceneStore, StoreUnavailable, VersionConflict
 from service.store.cache import SceneCache
@@ -37,25 +39,20 @@ log = logging.getLogger("reloc.runtime")
 T = TypeVar("T")
 
 
-def lower_priority(nice: int) -> None:
-    """Add `nice` to the calling thread's niceness (Linux schedules threads one by one; threads
-    it starts inherit it). Registration runs in such a thread: under load, a re-registration
-    then delays localisations less. Where the OS refuses, the thread keeps its priority."""
-    if nice <= 0 or not hasattr(os, "setpriority"):
-        return
-    try:
-        tid = threading.get_native_id()
-        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
-    except OSError as exc:
-        log.warning("registration priority unchanged", extra={"error": str(exc)})
-
-
-# niceness added to the registration thread: a registration (seconds of CPU) yields the
-# cores to localisations
-REGISTER_NICE = 10
 RETRY_AFTER_S = 1
 SAMPLE_SCENE_DIR = REPO_ROOT / "scenes" / "sample"
 SAMPLE_SCENE_ID = "sample"
+
+
+def directory_upload(scene_id: str, directory: Path) -> Upload:
+    """The registration of a scene folder laid out like scenes/sample (mesh.ply, semantic.ply,
+    scene.json), registered only where the scene does not exist."""
+    meta = json.loads((directory / "scene.json").read_text()) if (directory / "scene.json").exists() else {}
+    semantic = directory / "semantic.ply"
+    return Upload(scene_id, (directory / "mesh.ply").read_bytes(), "mesh.ply",
+                  semantic.read_bytes() if semantic.exists() else None, "semantic.ply",
+                  json.dumps(meta.get("dynamic_classes", [])), None, json.dumps(meta.get("up", [0, 0, 1])),
+                  if_absent=True)
 
 
 class Runtime:
@@ -66,21 +63,21 @@ class Runtime:
                  metrics: Metrics | None = None, overrides: dict[str, dict[str, Any]] | None = None) -> None:
         self.settings, self.store, self.bundles = settings, store, bundles
         self.metrics = metrics or Metrics()
-        self.resources = Resources(bundles, self.default_model)
+        self.resources = Resources(bundles, default_model(bundles))
         presets = settings.presets
         self.methods: dict[str, Method[Any, Any]] = {
             name: registry.build(name, presets, self.resources, (overrides or {}).get(name))
             for name in settings.method_names}
+        self.registrar = Registrar(settings, store, self.methods, bundles)
         self.cache: SceneCache[LoadedScene] = SceneCache(
             store, functools.partial(load_record, methods=list(self.methods.values())), settings.cache_scenes,
             methods=tuple(self.methods))
         self.localize_pool = ThreadPoolExecutor(settings.localize_threads, thread_name_prefix="localize")
         # each localisation decodes its colour image here while its own thread decodes the depth
         self.decode_pool = ThreadPoolExecutor(settings.localize_threads, thread_name_prefix="decode")
-        self.register_pool = ThreadPoolExecutor(1, thread_name_prefix="register", initializer=lower_priority,
-                                                initargs=(REGISTER_NICE,))
         self.localize_queue = Admission(settings.queue_size, "localisations", RETRY_AFTER_S)
-        self.register_queue = Admission(2, "registrations", RETRY_AFTER_S)
+        self.jobs = open_jobs(settings, store, self.registrar, on_done=self._after_job)
+        self.metrics.sources.append(self.jobs.metrics_lines)
         self.metrics.gauge("reloc_localize_queue_depth", "localisations pending or running in this worker",
                            lambda: self.localize_queue.inside)
         self.metrics.gauge("reloc_scene_cache_entries", "prepared scenes cached by this worker",
@@ -91,24 +88,11 @@ class Runtime:
     # ------------------------------------------------------------------ models
     @property
     def default_model(self) -> str:
-        if DEFAULT_MODEL in self.bundles or not self.bundles:
-            return DEFAULT_MODEL
-        return sorted(self.bundles)[0]
+        return self.registrar.default_model
 
     @property
     def needs_models(self) -> bool:
-        return any(m.needs_models for m in self.methods.values())
-
-    def model_name(self, name: str | None) -> str:
-        """The model a registration names (default: the default one); UnknownModel when a
-        method this deployment runs reads models and it is not installed."""
-        name = name or self.default_model
-        if self.needs_models:
-            if not self.bundles:
-                raise NotReady(f"no model is installed under {self.settings.models_dir}")
-            if name not in self.bundles:
-                raise UnknownModel(f"model {name!r} is not installed; installed: {', '.join(sorted(self.bundles))}")
-        return name
+        return self.registrar.needs_models
 
     def readiness_problem(self) -> str | None:
         if self.needs_models and not self.bundles:
@@ -138,61 +122,72 @@ class Runtime:
         future.add_done_callback(queue.release)
         return await asyncio.wrap_future(future)
 
-    # ------------------------------------------------------------------ registration
-    async def register(self, scene_id: str, mesh: bytes, mesh_name: str | None, semantic: bytes | None,
-                       semantic_name: str | None, dynamic_classes: str | None, model: str | None,
-                       up: str | None) -> tuple[dict, bool]:
-        try:
-            out = await self._run(self.register_pool, self.register_queue, self.register_sync, scene_id, mesh,
-                                  mesh_name, semantic, semantic_name, dynamic_classes, model, up)
-        except Exception as exc:
-            self.metrics.registrations.inc(type(exc).__name__)
-            raise
-        self.metrics.registrations.inc("replaced" if out[1] else "created")
-        return out
+    # ------------------------------------------------------------------ registration and jobs
+    async def register(self, upload: Upload, wait: bool) -> tuple[int, dict[str, Any]]:
+        """Submit the registration job; (HTTP status, body): 202 and the job at once, or with
+        wait, 201 / 200 and the SceneInfo once the scene can be localised (202 and the job when
+        that takes longer than register_wait_s). A failed job raises JobFailed."""
+        loop = asyncio.get_running_loop()
+        job = await loop.run_in_executor(None, self.jobs.submit, "register", upload.scene_id, {}, upload.dumps())
+        if wait:
+            job = await self.jobs.wait(job["job_id"], self.settings.register_wait_s)
+        status = job["status"]
+        if status == "failed":
+            failure = await loop.run_in_executor(None, self.jobs.failure, job["job_id"])
+            self.metrics.registrations.inc("failed")
+            raise JobFailed(failure.error if failure else "registration failed",
+                            failure.status_code if failure else 500)
+        if status == "cancelled":
+            self.metrics.registrations.inc("cancelled")
+            raise JobFailed(f"registration job {job['job_id']} was cancelled", 409)
+        if status != "done":
+            return 202, accepted(job)
+        info = dict(job["result"])
+        replaced = bool(info.pop("replaced", False))
+        self.metrics.registrations.inc("replaced" if replaced else "created")
+        # this worker's first localisation in the new version should not pay for loading it
+        await loop.run_in_executor(None, self._warm, upload.scene_id)
+        return (200 if replaced else 201), info
 
-    def register_sync(self, scene_id: str, mesh: bytes, mesh_name: str | None, semantic: bytes | None,
-                      semantic_name: str | None, dynamic_classes: str | None, model: str | None,
-                      up: str | None, if_absent: bool = False) -> tuple[dict, bool]:
-        """Validate, prepare every method's artifacts and store; nothing is written unless
-        every step succeeded."""
-        t0 = time.perf_counter()
-        model_name = self.model_name(model)
-        scene_mesh = load_scene_mesh(mesh, mesh_name, semantic, semantic_name, dynamic_classes, up,
-                                     self.settings.max_vertices)
-        t_load = time.perf_counter()
-        steps: dict[str, float] = {}
-        try:
-            record = prepare_record(scene_mesh, list(self.methods.values()), scene_id, model_name, timing_ms=steps)
-        except MethodUnavailable as exc:
-            raise NotReady(str(exc)) from exc
-        version, replaced = self.store.put(record, if_absent=if_absent)
-        t_stored = time.perf_counter()
-        # This worker's first localisation in the new version should not pay for loading it:
-        # load it now, while registration is waiting anyway.
-        self._warm(scene_id)
-        log.info("scene registered", extra={
-            "scene_id": scene_id, "version": version, "replaced": replaced, "vertices": len(record.mesh),
-            "load_ms": round((t_load - t0) * 1000, 1), "steps_ms": steps,
-            "warm_ms": round((time.perf_counter() - t_stored) * 1000, 1),
-            "total_ms": round((time.perf_counter() - t0) * 1000, 1)})
-        return record.info(), replaced
+    def _after_job(self, job: dict[str, Any]) -> None:
+        """In the embedded setup: load the methods a learn job added while nobody waits."""
+        if job["status"] == "done" and job["kind"] == "learn":
+            self._warm(job["scene_id"])
 
     def _warm(self, scene_id: str) -> None:
         try:
             self.cache.get(scene_id)
-        except StoreUnavailable as exc:  # registration succeeded; the first localisation builds it then
+        except (StoreUnavailable, MethodUnavailable) as exc:  # the first localisation builds it then
             log.warning("scene not warmed", extra={"scene_id": scene_id, "error": str(exc)})
 
+    def scene_info(self, info: dict[str, Any]) -> dict[str, Any]:
+        """SceneInfo with `learning`: the learn job of this version, while its record lasts."""
+        job_id = self.jobs.learning(info["scene_id"])
+        if job_id is None:
+            return info
+        try:
+            job = self.jobs.get(job_id)
+        except JobNotFound:
+            return info
+        return {**info, "learning": job} if job.get("version") == info["version"] else info
+
+    def job(self, job_id: str) -> dict[str, Any]:
+        job = self.jobs.get(job_id)
+        if job["status"] == "done" and isinstance(job.get("result"), dict):
+            job["result"] = {k: v for k, v in job["result"].items() if k != "replaced"}
+        return job
+
+    def cancel_job(self, job_id: str) -> dict[str, Any]:
+        return self.jobs.cancel(job_id)
+
     def register_directory(self, scene_id: str, directory: Path) -> tuple[dict, bool]:
-        """Register a scene folder laid out like scenes/sample (mesh.ply, semantic.ply, scene.json)."""
-        meta = json.loads((directory / "scene.json").read_text()) if (directory / "scene.json").exists() else {}
-        semantic = directory / "semantic.ply"
-        return self.register_sync(
-            scene_id, (directory / "mesh.ply").read_bytes(), "mesh.ply",
-            semantic.read_bytes() if semantic.exists() else None, "semantic.ply",
-            json.dumps(meta.get("dynamic_classes", [])), None, json.dumps(meta.get("up", [0, 0, 1])),
-            if_absent=True)
+        """Register a scene folder laid out like scenes/sample (mesh.ply, semantic.ply,
+        scene.json) in this process, and queue its learning."""
+        info, replaced = self.registrar.register(directory_upload(scene_id, directory), Tracker(lambda _p, _e: None))
+        if self.registrar.learned:
+            info = {**info, "learning": submit_learning(self.jobs, scene_id, int(info["version"]))}
+        self._warm(scene_id)
+        return info, replaced
 
     def delete(self, scene_id: str) -> bool:
         removed = self.store.delete(scene_id)
@@ -271,6 +266,12 @@ class Runtime:
         try:
             if self.store.head(scene_id) is not None:
                 return
+            if self.settings.job_backend == "queue":
+                # one replica of those starting together queues it; a worker registers it
+                if self.store.claim("autoload:sample", "queued", 600) == "queued":
+                    job = self.jobs.submit("register", scene_id, {}, directory_upload(scene_id, directory).dumps())
+                    log.info("sample scene queued", extra={"scene_id": scene_id, "job_id": job["job_id"]})
+                return
             info, _ = self.register_directory(scene_id, directory)
             log.info("sample scene registered", extra={"scene_id": scene_id, "version": info["version"]})
         except VersionConflict:
@@ -282,5 +283,5 @@ class Runtime:
         # Let running localisations finish (graceful shutdown), then release the store.
         self.localize_pool.shutdown(wait=True, cancel_futures=True)
         self.decode_pool.shutdown(wait=True)
-        self.register_pool.shutdown(wait=True, cancel_futures=True)
+        self.jobs.close()
         self.store.close()

@@ -26,6 +26,36 @@ class Readiness(BaseModel):
     scenes_cached: int = Field(..., description="prepared scenes held by the worker that answered")
 
 
+class Job(BaseModel):
+    """A background job: a registration or a scene version's per-scene learning."""
+
+    model_config = ConfigDict(extra="allow", json_schema_extra={"example": {
+        "job_id": "5f0c7e1d2b3a4c5d6e7f8a9b0c1d2e3f", "kind": "learn", "scene_id": "office", "status": "running",
+        "progress": 0.42, "eta_s": 31.5, "error": None, "result": None, "version": 3, "attempts": 1}})
+
+    job_id: str
+    kind: Literal["register", "learn"]
+    scene_id: str
+    status: Literal["queued", "running", "done", "failed", "cancelled"]
+    progress: float = Field(..., ge=0.0, le=1.0, description="share of the job's work done")
+    eta_s: float | None = Field(None, description="seconds left at the rate so far; null before it runs")
+    error: str | None = Field(None, description="why it failed or was cancelled; while it is retried, why the last "
+                                                "attempt failed")
+    result: dict[str, Any] | None = Field(None, description="SceneInfo once done")
+    version: int | None = Field(None, description="the scene version a learn job learns for")
+    attempts: int | None = Field(None, description="runs started so far (a crashed run is retried)")
+    worker: str | None = Field(None, description="the worker that runs or ran it (queue backend)")
+
+
+class JobAccepted(BaseModel):
+    """The answer of a registration submitted with wait=false (202)."""
+
+    job_id: str
+    status_url: str = Field(..., description="GET it for the job's state")
+    scene_id: str
+    job: Job | None = None
+
+
 class SceneInfo(BaseModel):
     model_config = ConfigDict(json_schema_extra={"example": {
         "scene_id": "office", "version": 3, "vertices": 61234, "faces": 120003, "static_vertices": 55012,
@@ -43,8 +73,8 @@ class SceneInfo(BaseModel):
     up: list[float] | None = Field(None, min_length=3, max_length=3, description="the mesh's up direction")
     methods: list[str] = Field(default_factory=list, description="localisation methods this version can answer "
                                                                  "with now")
-    learning: dict[str, Any] | None = Field(None, description="the Job of the per-scene learning that runs after "
-                                                             "registration, or null")
+    learning: Job | None = Field(None, description="the Job of this version's per-scene learning, or null when "
+                                                  "none runs for it")
 
 
 class SceneList(BaseModel):

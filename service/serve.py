@@ -43,6 +43,12 @@ def run(args: argparse.Namespace) -> int:
               "set RELOC_STORE=redis (and RELOC_REDIS_URL). With the in-memory store each worker "
               "would see only the scenes registered through itself.", file=sys.stderr)
         return 2
+    if settings.workers > 1 and settings.job_backend == "inline":
+        print(f"reloc serve: RELOC_WORKERS={settings.workers} with RELOC_JOBS=inline would keep each job's record "
+              "in the one worker process that took it, so polling it through another would not find it: "
+              "use the job queue (RELOC_JOBS=queue, or auto with RELOC_STORE=redis) and `reloc worker`.",
+              file=sys.stderr)
+        return 2
     setup_logging(settings.log_level, settings.log_json)
     uvicorn.run("service.app:create_app", factory=True, host=settings.host, port=settings.port,
                 workers=settings.workers, log_config=uvicorn_log_config(settings.log_level, settings.log_json),

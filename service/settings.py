@@ -14,7 +14,7 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from methods import parse_presets, with_requirements
+from methods import add_plugins, parse_presets, with_requirements
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 MiB = 1024 * 1024
@@ -55,6 +55,21 @@ class Settings(BaseSettings):
     preset: str = Field("", description="the methods' algorithm presets: a name (for every method that has it), "
                         "or method=preset,...; empty: each method's default")
 
+    plugins: str = Field("", description="methods from outside this package: name=module:Class,...")
+
+    jobs: Literal["auto", "inline", "queue"] = Field(
+        "auto", description="where registrations and learning run: inline (a thread of the API process), queue "
+        "(`reloc worker` processes over Redis); auto: inline with store=memory, queue with store=redis")
+    job_ttl_s: int = Field(86400, ge=60, description="how long a job's record, result and upload are kept")
+    job_retries: int = Field(2, ge=0, le=10, description="runs of a job after a crash or lost worker")
+    job_timeout_s: int = Field(1800, ge=10, description="longest a job may run before its worker stops it")
+    job_heartbeat_s: int = Field(5, ge=1, description="a worker's heartbeat interval; a dead worker's job is "
+                                 "retried or failed about 60 s after it")
+    max_queued_jobs: int = Field(20, ge=1, description="jobs waiting per kind before a registration gets 429 "
+                                 "(each waiting registration keeps its upload in Redis, or in memory when inline)")
+    register_wait_s: float = Field(600.0, gt=0, description="longest PUT with wait=true waits; then it answers 202")
+    worker_nice: int = Field(10, ge=0, le=19, description="niceness added to job threads and `reloc worker`")
+
     models_dir: Path = Field(REPO_ROOT / "models", description="installed models, one folder each")
     sample_scene: bool = Field(True, description="register scenes/sample as 'sample' at start when absent")
 
@@ -69,8 +84,17 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _methods_known(self) -> Settings:
+        add_plugins(self.plugins)
         _ = self.presets  # read for its check only: raises ValueError for an unknown method or preset
+        if self.jobs == "queue" and self.store != "redis":
+            raise ValueError("jobs=queue needs store=redis: workers and the API share the queue and the scenes there")
         return self
+
+    @property
+    def job_backend(self) -> Literal["inline", "queue"]:
+        if self.jobs == "auto":
+            return "queue" if self.store == "redis" else "inline"
+        return self.jobs
 
     @property
     def api_key_list(self) -> list[str]:

@@ -129,7 +129,7 @@ _REGISTERED: dict[tuple, tuple] = {}
 
 @pytest.fixture
 def fast_registration(monkeypatch):
-    """Registrations through the service (`service.runtime.prepare_record`) of a mesh registered
+    """Registrations through the service (`service.jobs.work.prepare_record`) of a mesh registered
     before under the same methods and configs reuse that registration's artifacts instead of
     computing them again (the API tests register the same room hundreds of times; what
     registration computes is tested on its own, tests/methods). Everything else of a
@@ -138,14 +138,14 @@ def fast_registration(monkeypatch):
     import hashlib
     from datetime import datetime
 
-    import service.runtime
+    import service.jobs.work
     from methods.base import describe
 
-    real = service.runtime.prepare_record
+    real = service.jobs.work.prepare_record
 
-    def prepare_record(mesh, methods, scene_id="scene", model="", keyframes=None, timing_ms=None):
+    def prepare_record(mesh, methods, scene_id="scene", model="", keyframes=None, timing_ms=None, progress=None):
         if keyframes:
-            return real(mesh, methods, scene_id, model, keyframes, timing_ms)
+            return real(mesh, methods, scene_id, model, keyframes, timing_ms, progress)
         digest = hashlib.sha1()
         for arr in (mesh.vertices, mesh.faces, mesh.colors, mesh.semantic_colors, mesh.movable, mesh.up):
             a = np.ascontiguousarray(arr) if arr is not None else np.zeros(0)
@@ -154,7 +154,7 @@ def fast_registration(monkeypatch):
         key = (digest.hexdigest(), model, tuple((m.name, repr(describe(m.config))) for m in methods))
         if key not in _REGISTERED:
             steps: dict[str, float] = {}
-            _REGISTERED[key] = (real(mesh, methods, scene_id, model, None, steps), steps)
+            _REGISTERED[key] = (real(mesh, methods, scene_id, model, None, steps, progress), steps)
         record, steps = _REGISTERED[key]
         if timing_ms is not None:
             timing_ms.update(steps)
@@ -162,7 +162,7 @@ def fast_registration(monkeypatch):
         return dataclasses.replace(record, scene_id=scene_id, artifacts=dict(record.artifacts), registered_at=now,
                                    version=0)
 
-    monkeypatch.setattr(service.runtime, "prepare_record", prepare_record)
+    monkeypatch.setattr(service.jobs.work, "prepare_record", prepare_record)
 
 
 @dataclass

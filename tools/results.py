@@ -76,6 +76,7 @@ def full_plan(work: str, data: str) -> list[Step]:
              f"{w}/bench-registration.json"),
         Step("bench-scenes", ["bench", "scenes", *bench_scene, "--out", f"{w}/bench-scenes.json"],
              f"{w}/bench-scenes.json"),
+        Step("bench-jobs", ["bench", "jobs", *bench_scene, "--out", f"{w}/bench-jobs.json"], f"{w}/bench-jobs.json"),
     ]
 
 
@@ -169,6 +170,16 @@ def speed_rows(steps: dict[str, Step]) -> list[str]:
         out.append(f"| {fig['scenes']} scenes in Redis, {fig['workers']} workers, phase {name} | "
                    f"{_ms(p['latency_ms'])}; scene lookup {_ms(p.get('server_scene_ms'))}; cache misses "
                    f"{p.get('cache_misses')} | {command('bench-scenes')} |")
+    fig = _load(steps["bench-jobs"].out) if "bench-jobs" in steps else None
+    for name, p in (fig or {}).get("phases", {}).items():
+        regs = p.get("registrations_completed")
+        during = f"; {regs} registrations ended during it, {p['registration_run_s_mean']:.1f} s each" if regs else ""
+        out.append(f"| HTTP, {fig['api_workers']} API workers, concurrency {fig['concurrency']}, a registration "
+                   f"worker on the same machine: phase {name} | {_ms(p['latency_ms'])}{during} | "
+                   f"{command('bench-jobs')} |")
+    if fig:
+        out.append(f"| p95 while a registration runs / idle | {fig['p95_ratio']:.2f}x "
+                   f"({'PASS' if fig['pass'] else 'FAIL'} at most {1 + fig['max_p95_rise']:.2f}x) | same |")
     return out if len(out) > 2 else []
 
 

@@ -62,6 +62,8 @@ class Paper(Method[PaperConfig, PaperState]):
     Config = PaperConfig
     presets = {"default": {}, "no-icp": {"icp": False}}
     needs_models = True
+    # the graph network over the whole mesh runs in the learn job, after the registration
+    learns = True
     format = 1
 
     def bundle(self, model: str) -> ModelBundle:
@@ -76,9 +78,11 @@ class Paper(Method[PaperConfig, PaperState]):
         center, scale = normalisation(mesh.vertices)
         neighbours = neighbour_lists(mesh.faces, len(mesh), bundle.neighbours)
         clock.lap("neighbours")
+        registration.progress(0.2)
         features = vertex_features(mesh.vertices, mesh.normals, mesh.colors, mesh.semantic_colors, center, scale)
         embeddings = np.ascontiguousarray(bundle.embed_mesh(features, neighbours), dtype=np.float16)
         clock.lap("mesh_encoder")
+        registration.progress(1.0)
         meta = {"model": bundle.name, "model_version": str(bundle.meta.get("version", "")),
                 "neighbours": int(bundle.neighbours), "center": [float(x) for x in center], "scale": float(scale)}
         return Artifacts({"embeddings": embeddings}, meta, self.format)

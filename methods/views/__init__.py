@@ -74,7 +74,9 @@ class Views(Method[ViewsConfig, ViewsState]):
 
     def prepare(self, registration: Registration, clock: StageClock) -> Artifacts:
         mesh = registration.mesh
-        index = build_view_index(mesh.vertices, mesh.faces, mesh.colors, mesh.up, self.config.index)
+        # rendering the views is most of the work; the nearest-point tables the rest
+        index = build_view_index(mesh.vertices, mesh.faces, mesh.colors, mesh.up, self.config.index,
+                                 progress=lambda f: registration.progress(0.8 * f))
         if registration.keyframes:
             index = concatenate(index, keyframe_index(registration.keyframes))
         coarse_depth, coarse_color = coarse_thumbnails(index)
@@ -83,6 +85,7 @@ class Views(Method[ViewsConfig, ViewsState]):
         all_grid, all_meta = (NO_GRID, None) if mesh.static.all() else \
             packed_grid(mesh.vertices, mesh.faces, mesh.normals, None)
         clock.lap("icp_grid")
+        registration.progress(1.0)
         arrays = {**index.arrays(), "coarse_depth": coarse_depth, "coarse_color": coarse_color,
                   "icp_grid": grid, "icp_grid_all": all_grid}
         return Artifacts(arrays, {"icp_grid": grid_meta, "icp_grid_all": all_meta, "views": len(index)}, self.format)

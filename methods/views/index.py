@@ -14,6 +14,7 @@ a few thousand views cheap enough to render at registration.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import overload
 
@@ -139,10 +140,12 @@ def _pool_matrix(factor: int, height: int, width: int) -> np.ndarray:
     return pool
 
 
-def render_views(renderer: MeshRenderer, poses: np.ndarray, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
+def render_views(renderer: MeshRenderer, poses: np.ndarray, batch: int = 256,
+                 progress: Callable[[float], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(V, P) float32 z-depth (0 = miss) and (V, P, 3) float32 colour thumbnails of `poses`
     (V, 4, 4) world_from_camera in the canonical view camera, cast `batch` views at a time.
-    Each thumbnail pixel is one ray through its centre."""
+    Each thumbnail pixel is one ray through its centre. progress: called with the fraction of
+    views cast after each batch."""
     rays_cam = pixel_rays(VIEW_INTRINSICS).reshape(-1, 3)            # z = 1
     depths, colors = [], []
     for start in range(0, len(poses), batch):
@@ -153,6 +156,8 @@ def render_views(renderer: MeshRenderer, poses: np.ndarray, batch: int = 256) ->
         dd, cc = box_down(d, c, 1, THUMB_HEIGHT, THUMB_WIDTH)   # factor 1: 0 colour where no depth
         depths.append(dd)
         colors.append(cc)
+        if progress is not None:
+            progress((start + len(chunk)) / len(poses))
     p = THUMB_WIDTH * THUMB_HEIGHT
     if not depths:
         return np.zeros((0, p), np.float32), np.zeros((0, p, 3), np.float32)
@@ -221,15 +226,17 @@ def virtual_poses(vertices: np.ndarray, up: np.ndarray, renderer: MeshRenderer, 
 
 
 def build_view_index(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None, up: np.ndarray,
-                     config: ViewIndexConfig | None = None, renderer: MeshRenderer | None = None) -> ViewIndex:
-    """Render the view index of a mesh (world frame, metres; up (3,) against gravity)."""
+                     config: ViewIndexConfig | None = None, renderer: MeshRenderer | None = None,
+                     progress: Callable[[float], None] | None = None) -> ViewIndex:
+    """Render the view index of a mesh (world frame, metres; up (3,) against gravity);
+    progress: as render_views'."""
     cfg = config or ViewIndexConfig()
     renderer = renderer or MeshRenderer(vertices, faces, colors)
     poses = virtual_poses(vertices, up, renderer, cfg.positions, cfg.yaws, cfg.pitches_deg, cfg.height_range,
                           min_clearance=cfg.min_clearance, seed=cfg.seed)
     if len(poses) == 0:
         return ViewIndex.empty()
-    depth, color = render_views(renderer, poses, cfg.batch_views)
+    depth, color = render_views(renderer, poses, cfg.batch_views, progress)
     valid = depth > 0
     keep = valid.mean(axis=1) >= cfg.min_valid
     depth, color, valid, poses = depth[keep], color[keep], valid[keep], poses[keep]

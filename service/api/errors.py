@@ -8,9 +8,10 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.api.middleware import template_regex
+from service.api.middleware import INTERNAL_ERROR, template_regex
 from service.decode import DecodeError
-from service.errors import MethodNotAvailable, NotReady, Saturated, SceneNotFound, UnknownModel
+from service.errors import JobFailed, MethodNotAvailable, NotReady, Saturated, SceneNotFound, UnknownModel
+from service.jobs import JobFinished, JobNotFound
 from service.scene.load import MeshError
 from service.store.base import StoreUnavailable, VersionConflict
 
@@ -68,6 +69,15 @@ def install_error_handlers(app: FastAPI) -> None:
     for exc_type, status in ((DecodeError, 422), (MeshError, 422), (UnknownModel, 422), (MethodNotAvailable, 422),
                              (SceneNotFound, 404), (VersionConflict, 409)):
         app.add_exception_handler(exc_type, _plain_handler(status))
+
+    for exc_type, status in ((JobNotFound, 404), (JobFinished, 409)):
+        app.add_exception_handler(exc_type, _plain_handler(status))
+
+    @app.exception_handler(JobFailed)
+    async def job_failed(_request: Request, exc: JobFailed) -> JSONResponse:
+        if exc.status_code == 500:  # a crash: its message stays in the log
+            return _detail(500, INTERNAL_ERROR)
+        return _detail(exc.status_code, str(exc), {"Retry-After": "5"} if exc.status_code == 503 else None)
 
     @app.exception_handler(Saturated)
     async def saturated(_request: Request, exc: Saturated) -> JSONResponse:

@@ -16,6 +16,7 @@ from service.api.logs import request_id_var
 from service.metrics import Metrics
 
 log = logging.getLogger("reloc.access")
+INTERNAL_ERROR = "internal error; quote the X-Request-ID when reporting it"
 _REQUEST_ID_RE = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
 _LOCALIZE_RE = re.compile(r"^/scenes/[^/]+/localize$")
 
@@ -72,7 +73,7 @@ class RequestContextMiddleware:
         except Exception:
             log.exception("unhandled error", extra={"path": scope.get("path")})
             if not status["started"]:
-                await send_json(send_wrapper, 500, "internal error; quote the X-Request-ID when reporting it")
+                await send_json(send_wrapper, 500, INTERNAL_ERROR)
         finally:
             elapsed = time.perf_counter() - t0
             route = scope.get("route")

@@ -16,7 +16,7 @@ router = APIRouter(tags=["scenes"])
 @router.get("/scenes", operation_id="list_scenes", response_model=SceneList, summary="list registered scenes",
             responses=error_responses(503))
 def list_scenes(runtime: RuntimeDep) -> SceneList:
-    return SceneList(scenes=[SceneInfo(**info) for info in runtime.store.list()])
+    return SceneList(scenes=[SceneInfo(**runtime.scene_info(info)) for info in runtime.store.list()])
 
 
 @router.get("/scenes/{scene_id}", operation_id="get_scene", response_model=SceneInfo, summary="one scene",
@@ -25,7 +25,7 @@ def get_scene(scene_id: SceneId, runtime: RuntimeDep) -> SceneInfo:
     info = runtime.store.head(scene_id)
     if info is None:
         raise SceneNotFound(scene_id)
-    return SceneInfo(**info)
+    return SceneInfo(**runtime.scene_info(info))
 
 
 @router.post("/scenes/{scene_id}/localize", operation_id="localize", response_model=LocalizeResult,

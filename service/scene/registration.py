@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from collections.abc import Callable
 from datetime import UTC, datetime
 from typing import Any
+
+import numpy as np
 
 from core.mesh import MeshArrays, SceneMesh
 from core.timing import StageClock
@@ -17,17 +20,24 @@ log = logging.getLogger("reloc.registration")
 
 
 def prepare_record(mesh: SceneMesh, methods: list[Method[Any, Any]], scene_id: str = "scene", model: str = "",
-                   keyframes: list[Any] | None = None, timing_ms: dict[str, float] | None = None) -> SceneRecord:
-    """Everything the store keeps of one scene version: the mesh with its normals and static
-    mask, and the artifacts of each of `methods` (in order: a composition after its parts).
-    timing_ms, when given, receives the time per step."""
+                   keyframes: list[Any] | None = None, timing_ms: dict[str, float] | None = None,
+                   progress: Callable[[float], None] | None = None) -> SceneRecord:
+    """Everything the store keeps of one scene version: the mesh with its normals, static mask
+    and semantic colours, and the artifacts of each of `methods` (in order: a composition after
+    its parts). timing_ms, when given, receives the time per step; progress, the fraction of
+    the whole done (each method an equal share)."""
     clock = StageClock(timing_ms)
     arrays = MeshArrays.of(mesh)
+    if arrays.semantic_colors is not None:
+        arrays = dataclasses.replace(arrays, semantic_colors=np.ascontiguousarray(arrays.semantic_colors, np.uint8))
     clock.lap("normals")
-    registration = Registration(arrays, model, list(keyframes or []))
-    artifacts = {m.name: m.prepare(registration, clock) for m in methods}
-    record = SceneRecord(scene_id, model, dataclasses.replace(arrays, semantic_colors=None),
-                         datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ"), artifacts)
+    report = progress or (lambda _f: None)
+    artifacts = {}
+    for i, method in enumerate(methods):
+        def step(f: float, i: int = i) -> None:
+            report((i + min(max(f, 0.0), 1.0)) / len(methods))
+        artifacts[method.name] = method.prepare(Registration(arrays, model, list(keyframes or []), step), clock)
+    record = SceneRecord(scene_id, model, arrays, datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ"), artifacts)
     record.check()
     return record
 

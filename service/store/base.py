@@ -2,8 +2,15 @@
 
 A record is the mesh plus one opaque artifact map per method (`methods.base.Artifacts`): the
 store holds plain arrays and JSON metadata and knows nothing of methods, models or HTTP. A
-scene is written once per version and never modified: a replacement writes a new version and
-flips the scene's pointer to it, so a reader sees one whole version or another, never a mix.
+scene is written once per version: a replacement writes a new version and flips the scene's
+pointer to it, so a reader sees one whole version or another, never a mix. The one change a
+version takes is more methods (`add_artifacts`, the learn job's result): their arrays are
+written before the manifest that names them, so a reader sees the version with or without
+them, and what it already read stays valid.
+
+Jobs commit through claims: a write may carry a claim key that it sets to 'committed' in the
+same atomic step, and a cancellation sets the same key to 'cancelled' first (`claim`), so a
+job's result lands whole or a cancelled job leaves the scene as it was, never both.
 """
 from __future__ import annotations
 
@@ -31,7 +38,13 @@ MESH_SPECS: dict[str, tuple[str, tuple[int, ...]]] = {
     "colors": ("uint8", (3,)),
     "static": ("bool", ()),
 }
+# mesh arrays a record has when the registration had them (semantic classes: the methods that
+# learn after the registration read them)
+OPTIONAL_MESH_SPECS: dict[str, tuple[str, tuple[int, ...]]] = {"semantic_colors": ("uint8", (3,))}
 _NAME_RE = re.compile(r"^[A-Za-z0-9_]+$")
+COMMITTED, CANCELLED = "committed", "cancelled"
+# how long a committed claim is remembered: longer than a job's retries can run
+CLAIM_TTL_S = 7 * 24 * 3600
 
 
 def artifact_key(method: str, name: str) -> str:
@@ -47,6 +60,15 @@ class VersionConflict(RuntimeError):
     """A newer registration of the same scene committed first; this one was discarded."""
 
 
+class ClaimTaken(RuntimeError):
+    """The write's claim was set already: `value` is 'cancelled' (the job was cancelled; nothing
+    was written) or 'committed' (an earlier run of the same job wrote its result)."""
+
+    def __init__(self, key: str, value: str) -> None:
+        super().__init__(f"claim {key!r} is {value!r}")
+        self.value = value
+
+
 def valid_scene_id(scene_id: str) -> bool:
     return bool(_SCENE_ID_RE.match(scene_id))
 
@@ -55,7 +77,7 @@ def valid_scene_id(scene_id: str) -> bool:
 class SceneRecord:
     """Everything kept of one version of a registered scene.
 
-    mesh: the registered mesh (`core.mesh.MeshArrays`, without semantic colours); model: the
+    mesh: the registered mesh (`core.mesh.MeshArrays`); model: the
     installed model named at registration; artifacts: method name -> that method's artifacts
     (a method whose artifacts were not read back has an entry with no arrays);
     registered_at: ISO 8601 UTC; version is 0 until the store assigns one.
@@ -71,8 +93,10 @@ class SceneRecord:
     def arrays(self) -> dict[str, np.ndarray]:
         """Every array by its store name: the mesh's, then each method's."""
         out = {name: getattr(self.mesh, name) for name in MESH_SPECS}
+        out.update({name: getattr(self.mesh, name) for name in OPTIONAL_MESH_SPECS
+                    if getattr(self.mesh, name) is not None})
         for method, art in self.artifacts.items():
-            out.update({artifact_key(method, name): arr for name, arr in art.arrays.items()})
+            out.update(artifact_arrays(method, art))
         return out
 
     def info(self) -> dict[str, Any]:
@@ -93,14 +117,14 @@ class SceneRecord:
     def meta(self) -> dict[str, Any]:
         """JSON-able metadata: the info plus what rebuilding the record needs."""
         return {**self.info(), "format": RECORD_FORMAT,
-                "artifacts": {m: {"format": a.format, "meta": a.meta, "arrays": sorted(a.arrays)}
-                              for m, a in self.artifacts.items()}}
+                "artifacts": {m: artifact_meta(a) for m, a in self.artifacts.items()}}
 
     @classmethod
     def from_parts(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> SceneRecord:
         """The record of `meta` and the arrays read back (artifact arrays not read back are
         left out of their method's entry)."""
-        mesh = MeshArrays(*(arrays[name] for name in MESH_SPECS), up=np.asarray(meta["up"], np.float64))
+        mesh = MeshArrays(*(arrays[name] for name in MESH_SPECS), up=np.asarray(meta["up"], np.float64),
+                          semantic_colors=arrays.get("semantic_colors"))
         artifacts: dict[str, Artifacts] = {}
         if meta.get("format") == RECORD_FORMAT:
             for method, spec in meta.get("artifacts", {}).items():
@@ -112,31 +136,64 @@ class SceneRecord:
         """Raise ValueError when the mesh arrays disagree with MESH_SPECS or with each other,
         or an artifact's name cannot be a store key."""
         n = len(self.mesh.vertices)
-        for name, (dtype, tail) in MESH_SPECS.items():
+        for name, (dtype, tail) in {**MESH_SPECS, **OPTIONAL_MESH_SPECS}.items():
             arr = getattr(self.mesh, name)
+            if arr is None and name in OPTIONAL_MESH_SPECS:
+                continue
             if arr.dtype != np.dtype(dtype):
                 raise ValueError(f"{name} must be {dtype}, got {arr.dtype}")
             if arr.shape[1:] != tail:
                 raise ValueError(f"{name} must have trailing shape {tail}, got {arr.shape}")
             if name != "faces" and len(arr) != n:
                 raise ValueError(f"{name} has {len(arr)} rows, vertices {n}")
-        for method, art in self.artifacts.items():
-            for name in (method, *art.arrays):
-                if not _NAME_RE.match(name):
-                    raise ValueError(f"artifact name {name!r} must be letters, digits and '_'")
+        check_artifacts(self.artifacts)
+
+
+def check_artifacts(artifacts: dict[str, Artifacts]) -> None:
+    for method, art in artifacts.items():
+        for name in (method, *art.arrays):
+            if not _NAME_RE.match(name):
+                raise ValueError(f"artifact name {name!r} must be letters, digits and '_'")
+
+
+def artifact_arrays(method: str, art: Artifacts) -> dict[str, np.ndarray]:
+    """The arrays of one method's artifacts by their store names."""
+    return {artifact_key(method, name): arr for name, arr in art.arrays.items()}
+
+
+def artifact_meta(art: Artifacts) -> dict[str, Any]:
+    return {"format": art.format, "meta": art.meta, "arrays": sorted(art.arrays)}
 
 
 class SceneStore(abc.ABC):
     """Versioned scenes by id. Methods block (Redis I/O); call them off the event loop."""
 
     @abc.abstractmethod
-    def put(self, record: SceneRecord, if_absent: bool = False) -> tuple[int, bool]:
+    def put(self, record: SceneRecord, if_absent: bool = False, claim: str | None = None) -> tuple[int, bool]:
         """Store `record` as the scene's next version and make it current atomically.
 
         Sets record.version; returns (version, replaced) where replaced tells whether an older
         version was current. Raises VersionConflict when a newer version committed first, or
-        with if_absent when the scene exists (several workers registering the sample at once).
+        with if_absent when the scene exists (several workers registering the sample at once);
+        ClaimTaken, writing nothing, when `claim` is set already (else it is set to 'committed'
+        with the write).
         """
+
+    @abc.abstractmethod
+    def add_artifacts(self, scene_id: str, version: int, artifacts: dict[str, Artifacts],
+                      claim: str | None = None) -> dict[str, Any]:
+        """Add methods' artifacts to `version` while it is the scene's current version;
+        returns its new SceneInfo. VersionConflict (nothing written) when the scene is gone or
+        another version is current; ClaimTaken as in put."""
+
+    @abc.abstractmethod
+    def claim(self, key: str, value: str, ttl_s: int) -> str:
+        """Set `key` to `value` unless it is set; the value it has now (`value` when this call
+        set it). Claims expire after ttl_s."""
+
+    @abc.abstractmethod
+    def claimed(self, key: str) -> str | None:
+        """The value of claim `key`, None when unset."""
 
     @abc.abstractmethod
     def head(self, scene_id: str) -> dict[str, Any] | None:

@@ -1,7 +1,8 @@
-"""Per-worker bounded LRU of prepared scenes keyed by (scene id, version).
+"""Per-worker bounded LRU of prepared scenes keyed by (scene id, version, methods).
 
 Every request asks the store for the scene's current version (one small read) and uses the
-cached prepared scene of exactly that version, so a replacement made through any worker is
+cached prepared scene of exactly that version and set of methods (a learn job adds methods to
+a version), so a replacement made through any worker is
 seen by every worker on its next request, and a request never mixes two versions.
 """
 from __future__ import annotations
@@ -31,8 +32,8 @@ class SceneCache(Generic[T]):
         self.store, self.build, self.capacity = store, build, max(1, int(capacity))
         self.methods = methods
         self._lock = threading.Lock()
-        self._items: OrderedDict[tuple[str, int], T] = OrderedDict()
-        self._building: dict[tuple[str, int], threading.Lock] = {}
+        self._items: OrderedDict[tuple[str, int, tuple[str, ...]], T] = OrderedDict()
+        self._building: dict[tuple[str, int, tuple[str, ...]], threading.Lock] = {}
         self.hits = 0
         self.misses = 0
 
@@ -52,7 +53,7 @@ class SceneCache(Generic[T]):
         if info is None:
             self.forget(scene_id)
             return None
-        key = (scene_id, int(info["version"]))
+        key = (scene_id, int(info["version"]), tuple(info.get("methods", ())))
         with self._lock:
             if key in self._items:
                 self._items.move_to_end(key)
@@ -70,9 +71,9 @@ class SceneCache(Generic[T]):
                 if record is None:
                     return None
                 prepared = self.build(record)
-                got = (scene_id, record.version)
+                got = (scene_id, record.version, tuple(sorted(record.artifacts)))
                 with self._lock:
-                    for old in [k for k in self._items if k[0] == scene_id and k[1] < got[1]]:
+                    for old in [k for k in self._items if k[0] == scene_id and k != got and k[1] <= got[1]]:
                         del self._items[old]
                     self._items[got] = prepared
                     self._items.move_to_end(got)

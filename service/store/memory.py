@@ -1,12 +1,23 @@
 """The embedded store: scenes in this process's memory (one worker only)."""
 from __future__ import annotations
 
+import dataclasses
 import threading
+import time
 from typing import Any
 
 from typing_extensions import override
 
-from service.store.base import SceneRecord, SceneStore, VersionConflict
+from methods.base import Artifacts
+from service.store.base import (
+    CLAIM_TTL_S,
+    COMMITTED,
+    ClaimTaken,
+    SceneRecord,
+    SceneStore,
+    VersionConflict,
+    check_artifacts,
+)
 
 
 class MemoryStore(SceneStore):
@@ -18,6 +29,8 @@ class MemoryStore(SceneStore):
         # Versions keep growing across deletes so that a cache keyed by (scene, version)
         # can never confuse a re-registered scene with the deleted one.
         self._last_version: dict[str, int] = {}
+        # claim key -> (value, monotonic expiry)
+        self._claims: dict[str, tuple[str, float]] = {}
 
     def next_version(self, scene_id: str) -> int:
         with self._lock:
@@ -25,7 +38,7 @@ class MemoryStore(SceneStore):
             self._last_version[scene_id] = v
             return v
 
-    def put(self, record: SceneRecord, if_absent: bool = False) -> tuple[int, bool]:
+    def put(self, record: SceneRecord, if_absent: bool = False, claim: str | None = None) -> tuple[int, bool]:
         record.check()
         for arr in record.arrays().values():
             arr.flags.writeable = False  # a stored version is never modified, only replaced
@@ -37,8 +50,52 @@ class MemoryStore(SceneStore):
                 raise VersionConflict(f"scene {record.scene_id!r} exists already")
             if current is not None and current.version > version:
                 raise VersionConflict(f"scene {record.scene_id!r} version {current.version} committed first")
+            self._take(claim)
             self._scenes[record.scene_id] = record
         return version, current is not None
+
+    def add_artifacts(self, scene_id: str, version: int, artifacts: dict[str, Artifacts],
+                      claim: str | None = None) -> dict[str, Any]:
+        check_artifacts(artifacts)
+        for art in artifacts.values():
+            for arr in art.arrays.values():
+                arr.flags.writeable = False
+        with self._lock:
+            current = self._scenes.get(scene_id)
+            if current is None or current.version != version:
+                raise VersionConflict(f"scene {scene_id!r} version {version} is no longer current")
+            self._take(claim)
+            # a new record object: a reader holding the old one keeps a consistent version
+            self._scenes[scene_id] = dataclasses.replace(current, artifacts={**current.artifacts, **artifacts})
+            return self._scenes[scene_id].info()
+
+    def claim(self, key: str, value: str, ttl_s: int) -> str:
+        with self._lock:
+            held = self._held(key)
+            if held is None:
+                self._claims[key] = (value, time.monotonic() + ttl_s)
+                return value
+            return held
+
+    def claimed(self, key: str) -> str | None:
+        with self._lock:
+            return self._held(key)
+
+    def _held(self, key: str) -> str | None:
+        got = self._claims.get(key)
+        if got is None or got[1] < time.monotonic():
+            self._claims.pop(key, None)
+            return None
+        return got[0]
+
+    def _take(self, claim: str | None) -> None:
+        """Under the lock: set the claim to 'committed' or raise ClaimTaken."""
+        if claim is None:
+            return
+        held = self._held(claim)
+        if held is not None:
+            raise ClaimTaken(claim, held)
+        self._claims[claim] = (COMMITTED, time.monotonic() + CLAIM_TTL_S)
 
     def head(self, scene_id: str) -> dict[str, Any] | None:
         rec = self._scenes.get(scene_id)

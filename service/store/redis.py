@@ -8,6 +8,7 @@ inject ':' or glob characters into the key space):
     P ptr:<id>               JSON SceneInfo of the current version: the pointer, flipped last
     P v:<id>:<ver>:meta      JSON metadata + manifest {array: {dtype, shape, chunks}}
     P v:<id>:<ver>:a:<name>:<i>   chunk i of an array's bytes
+    P claim:<key>            a job's claim: 'committed' or 'cancelled'
 
 A registration writes its version's keys with a TTL (an unfinished one, e.g. a worker killed
 mid-way, expires by itself), then one Lua script makes them permanent and flips the pointer.
@@ -22,7 +23,22 @@ from typing import Any
 import numpy as np
 import redis
 
-from service.store.base import MESH_SPECS, SceneRecord, SceneStore, StoreUnavailable, VersionConflict, valid_scene_id
+from methods.base import Artifacts
+from service.store.base import (
+    CLAIM_TTL_S,
+    COMMITTED,
+    MESH_SPECS,
+    OPTIONAL_MESH_SPECS,
+    ClaimTaken,
+    SceneRecord,
+    SceneStore,
+    StoreUnavailable,
+    VersionConflict,
+    artifact_arrays,
+    artifact_meta,
+    check_artifacts,
+    valid_scene_id,
+)
 
 # Lua helpers shared by both scripts: the keys of one version, from its manifest.
 _VERSION_KEYS = """
@@ -44,13 +60,18 @@ end
 """
 
 # KEYS: ptr, ids, new version keys...; ARGV: version, pointer json, scene id, grace, version
-# prefix, "1" to commit only when the scene does not exist
+# prefix, "1" to commit only when the scene does not exist, claim key ('' for none), its ttl
 _COMMIT = _VERSION_KEYS + """
 local cur = redis.call('GET', KEYS[1])
 local curv = 0
 if cur then curv = tonumber(cjson.decode(cur)['version']) end
 if cur and ARGV[6] == '1' then return -2 end
 if curv >= tonumber(ARGV[1]) then return -1 end
+if ARGV[7] ~= '' then
+  local held = redis.call('GET', ARGV[7])
+  if held then return {'claimed', held} end
+  redis.call('SET', ARGV[7], 'committed', 'EX', tonumber(ARGV[8]))
+end
 for i = 3, #KEYS do redis.call('PERSIST', KEYS[i]) end
 redis.call('SET', KEYS[1], ARGV[2])
 redis.call('SADD', KEYS[2], ARGV[3])
@@ -94,43 +115,105 @@ class RedisStore(SceneStore):
     def _ids(self) -> str:
         return f"{self.prefix}ids"
 
+    def _claim(self, key: str) -> str:
+        return f"{self.prefix}claim:{key}"
+
     def _base(self, scene_id: str, version: int) -> str:
         return f"{self.prefix}v:{scene_id}:{version}:"
 
     # ------------------------------------------------------------------ API
-    def put(self, record: SceneRecord, if_absent: bool = False) -> tuple[int, bool]:
+    def _write_pending(self, base: str, arrays: dict[str, np.ndarray]) -> tuple[dict[str, dict[str, Any]], list[str]]:
+        """Write arrays' chunks under a version's key base with the pending TTL; returns their
+        manifest entries and keys."""
+        manifest: dict[str, dict[str, Any]] = {}
+        keys: list[str] = []
+        pipe = self._r.pipeline(transaction=False)
+        for name, arr in arrays.items():
+            data = np.ascontiguousarray(arr).tobytes()
+            chunks = [data[i:i + self.chunk_bytes] for i in range(0, len(data), self.chunk_bytes)] or [b""]
+            manifest[name] = {"dtype": str(arr.dtype), "shape": list(arr.shape), "chunks": len(chunks)}
+            for i, chunk in enumerate(chunks):
+                key = f"{base}a:{name}:{i}"
+                pipe.set(key, chunk, ex=self.pending_ttl_s)
+                keys.append(key)
+            if len(pipe) >= 8:
+                pipe.execute()
+        pipe.execute()
+        return manifest, keys
+
+    def put(self, record: SceneRecord, if_absent: bool = False, claim: str | None = None) -> tuple[int, bool]:
         record.check()
         self._ptr(record.scene_id)
         with _unavailable_as_error():
             version = int(self._r.incr(f"{self.prefix}seq:{record.scene_id}"))
             record.version = version
             base = self._base(record.scene_id, version)
-            manifest: dict[str, dict[str, Any]] = {}
-            keys: list[str] = []
-            pipe = self._r.pipeline(transaction=False)
-            for name, arr in record.arrays().items():
-                data = np.ascontiguousarray(arr).tobytes()
-                chunks = [data[i:i + self.chunk_bytes] for i in range(0, len(data), self.chunk_bytes)] or [b""]
-                manifest[name] = {"dtype": str(arr.dtype), "shape": list(arr.shape), "chunks": len(chunks)}
-                for i, chunk in enumerate(chunks):
-                    key = f"{base}a:{name}:{i}"
-                    pipe.set(key, chunk, ex=self.pending_ttl_s)
-                    keys.append(key)
-                if len(pipe) >= 8:
-                    pipe.execute()
+            manifest, keys = self._write_pending(base, record.arrays())
             meta = {**record.meta(), "manifest": manifest}
-            pipe.set(f"{base}meta", json.dumps(meta), ex=self.pending_ttl_s)
-            pipe.execute()
+            self._r.set(f"{base}meta", json.dumps(meta), ex=self.pending_ttl_s)
             keys.append(f"{base}meta")
-            previous = int(self._commit(
+            previous = self._commit(
                 keys=[self._ptr(record.scene_id), self._ids(), *keys],
                 args=[version, json.dumps(record.info()), record.scene_id, self.grace_s,
-                      f"{self.prefix}v:{record.scene_id}:", "1" if if_absent else "0"]))
+                      f"{self.prefix}v:{record.scene_id}:", "1" if if_absent else "0",
+                      self._claim(claim) if claim else "", CLAIM_TTL_S])
+        if isinstance(previous, list):
+            raise ClaimTaken(claim or "", previous[1].decode())
+        previous = int(previous)
         if previous == -2:
             raise VersionConflict(f"scene {record.scene_id!r} exists already")
         if previous < 0:
             raise VersionConflict(f"a newer registration of scene {record.scene_id!r} committed first")
         return version, previous > 0
+
+    def add_artifacts(self, scene_id: str, version: int, artifacts: dict[str, Artifacts],
+                      claim: str | None = None) -> dict[str, Any]:
+        check_artifacts(artifacts)
+        ptr, base = self._ptr(scene_id), self._base(scene_id, version)
+        arrays = {k: v for method, art in artifacts.items() for k, v in artifact_arrays(method, art).items()}
+        with _unavailable_as_error():
+            manifest, keys = self._write_pending(base, arrays)
+            # an optimistic transaction: the pointer, the manifest and the claim unchanged from
+            # the read to the write, or read again
+            with self._r.pipeline() as pipe:
+                while True:
+                    try:
+                        claim_key = self._claim(claim) if claim else None
+                        pipe.watch(ptr, f"{base}meta", *([claim_key] if claim_key else []))
+                        current = pipe.get(ptr)
+                        if current is None or int(json.loads(current)["version"]) != version:
+                            raise VersionConflict(f"scene {scene_id!r} version {version} is no longer current")
+                        held = pipe.get(claim_key) if claim_key else None
+                        if held is not None:
+                            raise ClaimTaken(claim or "", held.decode())
+                        meta = json.loads(pipe.get(f"{base}meta"))
+                        meta["manifest"].update(manifest)
+                        meta["artifacts"].update({m: artifact_meta(a) for m, a in artifacts.items()})
+                        meta["methods"] = sorted(meta["artifacts"])
+                        info = {**json.loads(current), "methods": meta["methods"]}
+                        pipe.multi()
+                        for key in keys:
+                            pipe.persist(key)
+                        pipe.set(f"{base}meta", json.dumps(meta))
+                        pipe.set(ptr, json.dumps(info))
+                        if claim_key:
+                            pipe.set(claim_key, COMMITTED, ex=CLAIM_TTL_S)
+                        pipe.execute()
+                        return info
+                    except redis.WatchError:
+                        continue
+
+    def claim(self, key: str, value: str, ttl_s: int) -> str:
+        with _unavailable_as_error():
+            if self._r.set(self._claim(key), value, nx=True, ex=max(1, int(ttl_s))):
+                return value
+            held = self._r.get(self._claim(key))
+        return value if held is None else held.decode()
+
+    def claimed(self, key: str) -> str | None:
+        with _unavailable_as_error():
+            held = self._r.get(self._claim(key))
+        return None if held is None else held.decode()
 
     def head(self, scene_id: str) -> dict[str, Any] | None:
         with _unavailable_as_error():
@@ -165,7 +248,7 @@ class RedisStore(SceneStore):
             arrays: dict[str, np.ndarray] = {}
             for name, spec in meta["manifest"].items():
                 method = name.partition(".")[0] if "." in name else None
-                if method is None and name not in MESH_SPECS:
+                if method is None and name not in MESH_SPECS and name not in OPTIONAL_MESH_SPECS:
                     continue
                 if method is not None and methods is not None and method not in methods:
                     continue

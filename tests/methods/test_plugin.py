@@ -17,6 +17,7 @@ from core.timing import StageClock
 from methods.base import Artifacts, Frame, LoadedScene, Method, Outcome, Registration
 from service.settings import Settings
 from service.store.redis import RedisStore
+from tests.support import settled
 
 TOKEN = "plugin-token"
 ADMIN = {"Authorization": f"Bearer {TOKEN}"}
@@ -65,6 +66,7 @@ def serve(centroid, fast_registration, open_client):
     def make(scene_store=None, **kw):
         if isinstance(scene_store, RedisStore):
             kw.setdefault("store", "redis")
+            kw.setdefault("jobs", "inline")
         s = Settings(**{"sample_scene": False, "admin_token": TOKEN, "methods": "views,centroid", **kw})
         return open_client(s, scene_store)
 
@@ -73,8 +75,8 @@ def serve(centroid, fast_registration, open_client):
 
 def register(client: TestClient, room, scene_id: str = "room"):
     files = {"mesh": ("mesh.ply", room.mesh_ply), "semantic_mesh": ("semantic.ply", room.semantic_ply)}
-    return client.put(f"/admin/scenes/{scene_id}", headers=ADMIN, files=files,
-                      data={"dynamic_classes": "[[200, 30, 30]]"})
+    return settled(client, client.put(f"/admin/scenes/{scene_id}", headers=ADMIN, files=files,
+                                      data={"dynamic_classes": "[[200, 30, 30]]"}), ADMIN)
 
 
 def localize(client: TestClient, frame, scene_id: str = "room", **form):

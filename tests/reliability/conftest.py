@@ -39,6 +39,7 @@ def make_app(fast_registration, open_client):
     def make(scene_store=None, models=None, **kw):
         if isinstance(scene_store, RedisStore):
             kw.setdefault("store", "redis")
+            kw.setdefault("jobs", "inline")  # these tests are of the API and the store, not of workers
         return open_client(settings(**kw), scene_store, models)
 
     return make

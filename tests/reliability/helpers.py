@@ -16,6 +16,7 @@ from fastapi.testclient import TestClient
 
 from service.settings import Settings
 from tests.conftest import RedisServer, free_port
+from tests.support import settled
 
 TOKEN = "reliability-admin-token"
 ADMIN = {"Authorization": f"Bearer {TOKEN}"}
@@ -80,7 +81,7 @@ def register(client: TestClient, room, scene_id: str = "room", semantic: bool = 
     if semantic:
         files["semantic_mesh"] = ("semantic.ply", room.semantic_ply, "application/octet-stream")
         data.setdefault("dynamic_classes", "[[200, 30, 30]]")
-    return client.put(f"/admin/scenes/{scene_id}", headers=ADMIN, files=files, data=data)
+    return settled(client, client.put(f"/admin/scenes/{scene_id}", headers=ADMIN, files=files, data=data), ADMIN)
 
 
 def snapshot(client: TestClient, scene_id: str) -> tuple[dict, dict[str, np.ndarray], dict]:

@@ -34,7 +34,7 @@ def test_parallel_localize_during_replacements(kind, room_factory, frame, reques
     prefix = f"conc-{uuid.uuid4().hex[:8]}:"
     stores = [MemoryStore()] if kind == "memory" else \
         [RedisStore(request.getfixturevalue("private_redis").url, prefix=prefix) for _ in range(2)]
-    apps = [create_app(settings(store=kind, queue_size=64, localize_threads=2), store=s, bundles={})
+    apps = [create_app(settings(store=kind, jobs="inline", queue_size=64, localize_threads=2), store=s, bundles={})
             for s in stores]
     answers: list[tuple[int, int, float, dict | str]] = []  # (caller, status, t, body)
     vertices_of: dict[int, int] = {}

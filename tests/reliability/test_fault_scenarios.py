@@ -79,7 +79,8 @@ def _localize(url: str, frame, scene_id: str, timeout: float = 30.0) -> httpx.Re
 def test_redis_stops_and_freezes_under_load(persistent_redis, room, frame, tally):
     prefix = f"fault-{uuid.uuid4().hex[:8]}:"
     store = RedisStore(persistent_redis.url, prefix=prefix, timeout_s=REDIS_TIMEOUT_S)
-    app = create_app(settings(store="redis", queue_size=64, redis_timeout_s=REDIS_TIMEOUT_S), store=store,
+    app = create_app(settings(store="redis", jobs="inline", queue_size=64, redis_timeout_s=REDIS_TIMEOUT_S),
+                     store=store,
                      bundles={})
     log: list[tuple[str, str, int, float, dict]] = []
     phase = {"name": "up"}
@@ -245,7 +246,7 @@ def test_worker_killed_mid_registration_keeps_previous_version(persistent_redis,
 
     prefix = f"kill-{uuid.uuid4().hex[:8]}:"
     store = RedisStore(persistent_redis.url, prefix=prefix, chunk_bytes=64 * 1024)
-    client = TestClient(create_app(settings(store="redis"), store=store, bundles={}))
+    client = TestClient(create_app(settings(store="redis", jobs="inline"), store=store, bundles={}))
     with client:
         assert client.put("/admin/scenes/k", headers=ADMIN, files={"mesh": ("m.ply", room.mesh_ply)}).status_code == 201
         before = store.get("k")
@@ -289,7 +290,8 @@ def test_reloc_serve_killed_while_registering(persistent_redis, model_root, room
     prefix = f"killsrv-{uuid.uuid4().hex[:8]}:"
     # RELOC_METHODS with the paper method: the mesh encoder (the shipped model) runs too, so the kill lands in
     # seconds of work, and the stored embeddings the test compares are not empty
-    env = serve_env(model_root, RELOC_STORE="redis", RELOC_REDIS_URL=persistent_redis.url, RELOC_REDIS_PREFIX=prefix,
+    env = serve_env(model_root, RELOC_STORE="redis", RELOC_JOBS="inline",
+                    RELOC_REDIS_URL=persistent_redis.url, RELOC_REDIS_PREFIX=prefix,
                     RELOC_MAX_VERTICES="1000000", RELOC_METHODS="views,paper")
     store = RedisStore(persistent_redis.url, prefix=prefix)
     # A room, not a flat grid: a flat grid has no views to render and registers too quickly for the kill to
@@ -343,7 +345,8 @@ def test_reloc_serve_killed_while_registering(persistent_redis, model_root, room
 def test_restarted_service_and_redis_serve_same_scenes(persistent_redis, model_root, room, room_factory, frame,
                                                        tmp_path, tally):
     prefix = f"restart-{uuid.uuid4().hex[:8]}:"
-    env = serve_env(model_root, RELOC_STORE="redis", RELOC_REDIS_URL=persistent_redis.url, RELOC_REDIS_PREFIX=prefix)
+    env = serve_env(model_root, RELOC_STORE="redis", RELOC_JOBS="inline",
+                    RELOC_REDIS_URL=persistent_redis.url, RELOC_REDIS_PREFIX=prefix)
     store = RedisStore(persistent_redis.url, prefix=prefix)
     a = ServeProcess(env, tmp_path / "a.log")
     try:

@@ -101,7 +101,7 @@ ESCAPES = ["...", "..%2F..%2Fetc%2Fpasswd", "%2e%2e", "%2e%2e%2f%2e%2e", "..%5C.
            "v:x:1:meta",
            "%252e%252e", "a%7Cb", "a;b", "a'b", "a%22b", "{x}", "a$b", "~x", "a,b", "a+b", "a=b", "@", "%", "a\\b"]
 # array keys: a:<mesh array>:<chunk> or a:<method>.<array>:<chunk>
-LAYOUT = re.compile(r"^(ids|seq:(?P<a>[^:]+)|ptr:(?P<b>[^:]+)"
+LAYOUT = re.compile(r"^(ids|seq:(?P<a>[^:]+)|ptr:(?P<b>[^:]+)|claim:job:[0-9a-f]{32}"
                     r"|v:(?P<c>[^:]+):\d+:(meta|a:[a-z_]+(\.[A-Za-z0-9_]+)?:\d+))$")
 
 
@@ -193,7 +193,7 @@ def test_no_stack_traces_in_answers(make_app, room, frame, monkeypatch, tally):
 
     tries = [
         (runtime, "localize_sync", lambda: c.post("/scenes/room/localize", files=frame.files(), data=frame.form())),
-        (runtime, "register_sync", lambda: c.put("/admin/scenes/room", headers=ADMIN,
+        (runtime.registrar, "register", lambda: c.put("/admin/scenes/room", headers=ADMIN,
                                                   files={"mesh": ("m.ply", room.mesh_ply)})),
         (runtime.store, "list", lambda: c.get("/scenes")),
         (runtime.store, "head", lambda: c.get("/scenes/room")),

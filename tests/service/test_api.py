@@ -13,6 +13,7 @@ from PIL import Image
 from service.settings import Settings
 from service.store import MemoryStore
 from service.store.redis import RedisStore
+from tests.support import settled
 
 TOKEN = "s3cret-admin-token"
 ADMIN = {"Authorization": f"Bearer {TOKEN}"}
@@ -44,7 +45,8 @@ def make_client(request, store_kind, open_client):
         if store is None:
             store = MemoryStore() if store_kind == "memory" else \
                 RedisStore(request.getfixturevalue("redis_url"), prefix=request.getfixturevalue("redis_prefix"))
-        return open_client(settings(store=store_kind, **kw), store, models)
+        # the API on either store; jobs run in this process (tests/service/test_workers.py: on workers)
+        return open_client(settings(store=store_kind, jobs="inline", **kw), store, models)
 
     return make
 
@@ -53,7 +55,7 @@ def register(client, room, scene_id="room", **data):
     files = {"mesh": ("mesh.ply", room.mesh_ply, "application/octet-stream"),
              "semantic_mesh": ("semantic.ply", room.semantic_ply, "application/octet-stream")}
     form = {"dynamic_classes": "[[200, 30, 30]]", **data}
-    return client.put(f"/admin/scenes/{scene_id}", headers=ADMIN, files=files, data=form)
+    return settled(client, client.put(f"/admin/scenes/{scene_id}", headers=ADMIN, files=files, data=form), ADMIN)
 
 
 def localize(client, frame, scene_id="room", rgb=None, depth=None, headers=None, **form):
@@ -430,6 +432,7 @@ def test_a_scene_without_a_methods_artifacts_says_so(make_client, room, frame, b
     assert both.get("/scenes/room").json()["methods"] == ["views"]
     assert localize(both, frame).json()["method"] == "views"
     assert_error(localize(both, frame, method="paper"), 422, "no 'paper' artifacts")
-    r = register(both, room)
-    assert r.status_code == 200 and r.json()["methods"] == ["paper", "views"]
+    r = register(both, room)  # the paper method's embeddings come with the learn job that follows
+    assert r.status_code == 200 and r.json()["methods"] == ["views"] and r.json()["learning"]["kind"] == "learn"
+    assert both.get("/scenes/room").json()["methods"] == ["paper", "views"]
     assert localize(both, frame, method="paper").json()["method"] == "paper"

@@ -154,25 +154,23 @@ def test_queue_place_held_until_work_ends_even_if_client_leaves():
         runtime.close()
 
 
-def test_registration_thread_runs_at_lower_priority(monkeypatch):
-    """Registrations take seconds of CPU; their thread is niced so that localisations of the
-    same worker and of the others get the cores first. Localisation threads keep theirs."""
+def test_job_thread_runs_at_lower_priority():
+    """Registrations and learning take seconds to minutes of CPU; in the embedded setup their
+    thread is niced so that localisations get the cores first. Localisation threads keep theirs."""
     import os
 
-    import service.runtime
     from service.runtime import Runtime
     from service.store import MemoryStore
 
-    monkeypatch.setattr(service.runtime, "REGISTER_NICE", 7)
-    runtime = Runtime(Settings(sample_scene=False), MemoryStore(), {})
+    runtime = Runtime(Settings(sample_scene=False, worker_nice=7), MemoryStore(), {})
     try:
         def niceness() -> int:
             return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
 
         base = niceness()
-        reg = runtime.register_pool.submit(niceness).result()
+        job = runtime.jobs._pools["register"].submit(niceness).result()
         loc = runtime.localize_pool.submit(niceness).result()
-        assert reg == min(19, base + 7)
+        assert job == min(19, base + 7)
         assert loc == base
     finally:
         runtime.close()

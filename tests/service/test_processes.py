@@ -76,7 +76,8 @@ def two_servers(model_root, redis_url, tmp_path_factory):
     from service.store.redis import RedisStore
 
     prefix = f"reloc-proc-{os.getpid()}-{time.monotonic_ns()}:"
-    env = serve_env(model_root, RELOC_STORE="redis", RELOC_REDIS_URL=redis_url, RELOC_REDIS_PREFIX=prefix)
+    env = serve_env(model_root, RELOC_STORE="redis", RELOC_JOBS="inline", RELOC_REDIS_URL=redis_url,
+                    RELOC_REDIS_PREFIX=prefix)
     logs = tmp_path_factory.mktemp("serve")
     servers = [Server(env, logs / "a.log"), Server(env, logs / "b.log")]
     try:

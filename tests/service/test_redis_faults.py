@@ -19,7 +19,8 @@ pytestmark = pytest.mark.usefixtures("fast_registration")
 
 def app_on(url: str) -> TestClient:
     store = RedisStore(url, prefix="fault:", timeout_s=0.5)
-    return TestClient(create_app(Settings(sample_scene=False, admin_token="t", store="redis"), store=store,
+    return TestClient(create_app(Settings(sample_scene=False, admin_token="t", store="redis", jobs="inline"),
+                                 store=store,
                                  bundles={}), raise_server_exceptions=False)
 
 
@@ -53,7 +54,8 @@ def test_redis_down_then_back(own_redis, room, frame):
 def test_restarted_service_serves_same_scenes(redis_url, redis_prefix, room):
     def client():
         store = RedisStore(redis_url, prefix=redis_prefix)
-        return TestClient(create_app(Settings(sample_scene=False, admin_token="t", store="redis"), store=store,
+        return TestClient(create_app(Settings(sample_scene=False, admin_token="t", store="redis", jobs="inline"),
+                                 store=store,
                                      bundles={})), store
 
     c1, s1 = client()

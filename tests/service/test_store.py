@@ -298,3 +298,77 @@ def test_put_if_absent(store):
         store.put(make_record(seed=2), if_absent=True)
     assert store.head("office")["version"] == 1
     np.testing.assert_array_equal(store.get("office").mesh.vertices, make_record(seed=1).mesh.vertices)
+
+
+# ---------------------------------------------------------------------- learned artifacts and claims
+
+
+def learned(seed: int = 5) -> dict[str, Artifacts]:
+    rng = np.random.default_rng(seed)
+    return {"learned": Artifacts({"table": rng.normal(size=(500, 8)).astype(np.float16)}, {"steps": 3}, 2)}
+
+
+def test_add_artifacts_grows_the_current_version_only(store):
+    rec = make_record()
+    store.put(rec)
+    before = store.get("office")
+    info = store.add_artifacts("office", 1, learned())
+    assert info["version"] == 1 and info["methods"] == ["learned", "paper", "views"]
+    assert store.head("office")["methods"] == info["methods"]
+    got = store.get("office")
+    assert got.version == 1 and got.artifacts["learned"].meta == {"steps": 3} and got.artifacts["learned"].format == 2
+    np.testing.assert_array_equal(got.artifacts["learned"].arrays["table"], learned()["learned"].arrays["table"])
+    np.testing.assert_array_equal(embeddings(got), embeddings(rec))
+    assert sorted(before.artifacts) == ["paper", "views"]  # what a reader holds stays as it read it
+    store.put(make_record(seed=1))
+    with pytest.raises(VersionConflict):
+        store.add_artifacts("office", 1, learned())
+    assert store.head("office")["version"] == 2 and "learned" not in store.head("office")["methods"]
+    store.delete("office")
+    with pytest.raises(VersionConflict):
+        store.add_artifacts("office", 2, learned())
+
+
+def test_claims_decide_between_a_commit_and_a_cancel(store):
+    from service.store.base import CANCELLED, COMMITTED, ClaimTaken
+
+    assert store.claimed("job:a") is None
+    assert store.claim("job:a", CANCELLED, 60) == CANCELLED
+    assert store.claim("job:a", COMMITTED, 60) == CANCELLED  # the first value stays
+    with pytest.raises(ClaimTaken) as taken:
+        store.put(make_record(), claim="job:a")
+    assert taken.value.value == CANCELLED and store.head("office") is None
+    version, _ = store.put(make_record(), claim="job:b")
+    assert store.claimed("job:b") == COMMITTED and store.claim("job:b", CANCELLED, 60) == COMMITTED
+    with pytest.raises(ClaimTaken) as again:  # a job run again after its commit writes nothing more
+        store.put(make_record(seed=2), claim="job:b")
+    assert again.value.value == COMMITTED and store.head("office")["version"] == version
+    store.claim("job:c", CANCELLED, 60)
+    with pytest.raises(ClaimTaken):
+        store.add_artifacts("office", version, learned(), claim="job:c")
+    assert "learned" not in store.head("office")["methods"]
+    store.add_artifacts("office", version, learned(), claim="job:d")
+    assert store.claimed("job:d") == COMMITTED and "learned" in store.head("office")["methods"]
+
+
+def test_semantic_colours_are_kept_for_the_methods_that_learn_later(store):
+    import dataclasses
+
+    rec = make_record()
+    semantic = np.random.default_rng(3).integers(0, 255, (500, 3)).astype(np.uint8)
+    rec = dataclasses.replace(rec, mesh=dataclasses.replace(rec.mesh, semantic_colors=semantic))
+    store.put(rec)
+    np.testing.assert_array_equal(store.get("office").mesh.semantic_colors, semantic)
+    store.put(make_record(seed=4))
+    assert store.get("office").mesh.semantic_colors is None
+
+
+def test_cache_loads_a_version_again_when_it_gains_methods(store):
+    store.put(make_record())
+    builds = []
+    cache = SceneCache(store, lambda r: builds.append(sorted(r.artifacts)) or sorted(r.artifacts))
+    assert cache.get("office")[0] == ["paper", "views"]
+    assert cache.get("office")[0] == ["paper", "views"] and len(builds) == 1
+    store.add_artifacts("office", 1, learned())
+    got, version, _ = cache.get("office")
+    assert got == ["learned", "paper", "views"] and version == 1 and len(builds) == 2 and len(cache) == 1

@@ -16,6 +16,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "registration": ("tools.bench.registration", "registration time and resident memory vs vertex count"),
     "scenes": ("tools.bench.scenes", "many scenes in Redis, bounded worker cache: latency on hit vs miss"),
     "quantize": ("tools.bench.quantize", "int8 encoders (onnxruntime's quantiser) against float32: speed, fidelity"),
+    "jobs": ("tools.bench.jobs", "localisation p50/p95 with and without a registration worker beside the API"),
 }
 
 

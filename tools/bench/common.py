@@ -163,6 +163,41 @@ def add_method_arguments(p: argparse.ArgumentParser) -> None:
                         "method=preset,...; default each one's default)")
 
 
+def add_server_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags of the `reloc serve` (and `reloc worker`) processes a bench starts."""
+    p.add_argument("--ort-threads", type=int, default=0, help="RELOC_ORT_THREADS of the server (0 = cores / workers)")
+    p.add_argument("--redis-url", help="Redis for the servers (default: 127.0.0.1:6379 under a key prefix of this "
+                                       "run, or a redis-server of our own)")
+    p.add_argument("--blas-threads", type=int, default=0,
+                   help="OPENBLAS/MKL_NUM_THREADS of the server processes (0 = the server's default, 1)")
+    p.add_argument("--log", help="server log file (default: a temporary file)")
+
+
+def server_env(args: argparse.Namespace, workers: int, concurrency: int) -> dict[str, str]:
+    """RELOC_* (and BLAS) variables of a `reloc serve` with `workers` workers for the flags of
+    add_server_arguments and add_method_arguments, queueing up to `concurrency` requests."""
+    env = {"RELOC_WORKERS": str(workers), "RELOC_MODELS_DIR": args.models_dir,
+           "RELOC_QUEUE_SIZE": str(max(8, concurrency)), **method_env(args)}
+    if args.ort_threads:
+        env["RELOC_ORT_THREADS"] = str(args.ort_threads)
+    if args.blas_threads:
+        for name in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            env[name] = str(args.blas_threads)
+    return env
+
+
+def log_path(args: argparse.Namespace, bench: str) -> str:
+    """--log, else a file of this run in the temporary folder."""
+    import tempfile
+
+    return args.log or os.path.join(tempfile.gettempdir(), f"reloc-bench-{bench}-{os.getpid()}.log")
+
+
+def worker_log_path(log: str) -> str:
+    """The log of the `reloc worker` started beside the server that logs to `log`."""
+    return os.path.splitext(log)[0] + "-worker.log"
+
+
 def method_settings(args: argparse.Namespace, **fields):
     """The service Settings of the deployment the method flags describe (other fields: `fields`)."""
     from pydantic import ValidationError
@@ -261,6 +296,29 @@ def frame_bytes(frame: Frame, jpeg_quality: int = 90) -> tuple[bytes, bytes]:
     return rgb.getvalue(), depth.getvalue()
 
 
+def bench_uploads(bench: BenchScene, count: int) -> tuple[list[Frame], list[tuple[bytes, bytes, dict]]]:
+    """The first `count` frames and what a client uploads for each (closed_loop's uploads);
+    prints the scene line of the report."""
+    frames = bench.frames[:count]
+    uploads = [(*frame_bytes(f), localize_form(f)) for f in frames]
+    print(f"scene: {bench.source} -> {len(bench.mesh.vertices)} vertices; {len(frames)} frames "
+          f"{frames[0].color.shape[1]}x{frames[0].color.shape[0]} (JPEG + 16-bit PNG, "
+          f"{np.mean([len(u[0]) + len(u[1]) for u in uploads]) / 1024:.0f} KiB per request)")
+    return frames, uploads
+
+
+def served_bench(args: argparse.Namespace):
+    """What a bench of served methods starts from: (model folder, Settings of the method flags,
+    BenchScene, frames, uploads); prints the scene and methods lines of the report."""
+    path = model_dir(args)
+    settings = method_settings(args)
+    bench = load_bench_scene(args.data, args.scene, args.vertices, max_frames=args.frames)
+    frames, uploads = bench_uploads(bench, args.frames)
+    print(f"methods: {', '.join(settings.method_names)}, localising with {args.method} "
+          f"(presets: {presets_line(settings)})")
+    return path, settings, bench, frames, uploads
+
+
 def mesh_ply_bytes(mesh: SceneMesh, semantic: bool = False) -> bytes:
     """Binary PLY of the mesh with appearance (or semantic) vertex colours."""
     import trimesh
@@ -340,8 +398,8 @@ def redis_answers(url: str) -> bool:
 
 class BenchRedis:
     """A Redis for one benchmark run: 127.0.0.1:6379 when it answers (every key under a prefix
-    of this run, deleted at the end; never a FLUSHALL), else a redis-server of our own on a
-    free loopback port without persistence."""
+    of this run deleted at the end, and RQ's keys of the job queues under that prefix; never a
+    FLUSHALL), else a redis-server of our own on a free loopback port without persistence."""
 
     def __init__(self, url: str | None = None) -> None:
         import uuid
@@ -375,16 +433,60 @@ class BenchRedis:
             raise SystemExit(f"Redis at {self.url} does not answer")
         return self
 
+    def env(self) -> dict[str, str]:
+        """RELOC_* variables of a server or worker on this Redis, under this run's prefix."""
+        return {"RELOC_STORE": "redis", "RELOC_REDIS_URL": self.url, "RELOC_REDIS_PREFIX": self.prefix}
+
     def store(self):
         from service.store.redis import RedisStore
 
         return RedisStore(self.url, prefix=self.prefix)
+
+    def purge_queues(self) -> int:
+        """Delete RQ's keys of the job queues named under this run's prefix (the queues, their
+        registries, their jobs and results); the store's purge leaves RQ's `rq:*` keys."""
+        import redis
+        from rq import Queue
+        from rq.job import Job
+        from rq.registry import (
+            CanceledJobRegistry,
+            DeferredJobRegistry,
+            FailedJobRegistry,
+            FinishedJobRegistry,
+            ScheduledJobRegistry,
+            StartedJobRegistry,
+        )
+
+        r = redis.Redis.from_url(self.url)
+        n = 0
+        names = {m.decode() for m in r.smembers("rq:queues")}
+        for key in names:
+            name = key.removeprefix(Queue.redis_queue_namespace_prefix)
+            if not name.startswith(self.prefix):
+                continue
+            queue = Queue(name, connection=r)
+            ids = set(queue.get_job_ids())
+            for registry in (StartedJobRegistry, FinishedJobRegistry, FailedJobRegistry, DeferredJobRegistry,
+                             ScheduledJobRegistry, CanceledJobRegistry):
+                ids.update(registry(queue=queue).get_job_ids())
+            for job_id in ids:
+                try:
+                    Job.fetch(job_id, connection=r).delete(remove_from_queue=False, delete_dependents=True)
+                    n += 1
+                except Exception:  # expired meanwhile
+                    pass
+            queue.delete(delete_jobs=True)
+        for key in r.scan_iter(match=f"rq:*{_glob_escape(self.prefix)}*", count=500):
+            n += int(r.delete(key))
+        r.close()
+        return n
 
     def __exit__(self, *exc) -> None:
         import shutil
 
         try:
             if redis_answers(self.url):
+                self.purge_queues()
                 self.store().purge()
         finally:
             if self.proc is not None:
@@ -394,65 +496,35 @@ class BenchRedis:
                 shutil.rmtree(self._tmp, ignore_errors=True)
 
 
-class ServerProcess:
-    """`reloc serve` on a free loopback port in its own process group, ready when /readyz
-    answers 200; stopped with SIGTERM (then SIGKILL) on exit. env: RELOC_* overrides."""
+def _glob_escape(s: str) -> str:
+    return "".join(f"\\{c}" if c in "*?[]\\" else c for c in s)
 
-    def __init__(self, env: dict[str, str], log_path: str | None = None, ready_timeout_s: float = 180.0) -> None:
-        import secrets
 
-        self.port = free_port()
-        self.admin_token = secrets.token_hex(8)
-        self.env = {**os.environ, "RELOC_HOST": "127.0.0.1", "RELOC_PORT": str(self.port),
-                    "RELOC_ADMIN_TOKEN": self.admin_token, "RELOC_SAMPLE_SCENE": "false",
-                    "RELOC_LOG_LEVEL": "WARNING", **env}
-        self.log_path, self.ready_timeout_s, self.proc = log_path, ready_timeout_s, None
+class ChildProcess:
+    """A `reloc` subcommand started by a bench in its own process group, its output appended to
+    log_path; stopped with SIGTERM to the group (then SIGKILL) on exit. env: the whole
+    environment of the process. own_session: in a session of its own (else in the bench's).
+
+    Where the kernel groups processes by session for scheduling (autogroup, Linux's default
+    on desktops and many VMs) each session gets an equal share of a busy CPU, whatever its
+    processes' niceness: nice orders processes within one session only."""
+
+    def __init__(self, env: dict[str, str], log_path: str | None = None, own_session: bool = True) -> None:
+        self.env, self.log_path, self.proc = env, log_path, None
+        self.own_session = own_session
         self._log = None
 
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    def __enter__(self) -> ServerProcess:
+    def start(self, *argv: str) -> None:
         import subprocess
         import sys
 
-        import httpx
-
         self._log = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL
-        self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], cwd=str(REPO_ROOT), env=self.env,
-                                     stdout=self._log, stderr=self._log, start_new_session=True)
-        deadline = time.monotonic() + self.ready_timeout_s
-        while True:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"reloc serve exited with {self.proc.returncode} (log: {self.log_path})")
-            try:
-                if httpx.get(self.url + "/readyz", timeout=2.0).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                self.__exit__()
-                raise RuntimeError(f"reloc serve not ready after {self.ready_timeout_s:.0f} s")
-            time.sleep(0.25)
+        group = {"start_new_session": True} if self.own_session else {"process_group": 0}
+        self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", *argv], cwd=str(REPO_ROOT), env=self.env,
+                                     stdout=self._log, stderr=self._log, **group)
 
-    def register(self, scene_id: str, mesh: SceneMesh, mesh_ply: bytes | None = None,
-                 semantic_ply: bytes | None = None, timeout_s: float = 300.0,
-                 model: str | None = None) -> tuple[int, float, dict]:
-        """PUT /admin/scenes/{scene_id} (model: the installed model to register with, default the
-        server's): (status code, seconds, JSON body)."""
-        import httpx
-
-        files = {"mesh": ("mesh.ply", mesh_ply or mesh_ply_bytes(mesh), "application/octet-stream"),
-                 "semantic_mesh": ("semantic.ply", semantic_ply or mesh_ply_bytes(mesh, semantic=True),
-                                   "application/octet-stream")}
-        data = {"dynamic_classes": json.dumps(dynamic_classes(mesh)), "up": json.dumps(np.asarray(mesh.up).tolist())}
-        if model:
-            data["model"] = model
-        t = time.perf_counter()
-        r = httpx.put(f"{self.url}/admin/scenes/{scene_id}", files=files, data=data,
-                      headers={"Authorization": f"Bearer {self.admin_token}"}, timeout=timeout_s)
-        return r.status_code, time.perf_counter() - t, r.json()
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
 
     def __exit__(self, *exc) -> None:
         import signal
@@ -469,6 +541,153 @@ class ServerProcess:
                 self.proc.wait(10)
         if self._log not in (None,) and hasattr(self._log, "close"):
             self._log.close()
+
+
+class ServerProcess(ChildProcess):
+    """`reloc serve` on a free loopback port, ready when /readyz answers 200. env: RELOC_*
+    overrides of this process's environment."""
+
+    def __init__(self, env: dict[str, str], log_path: str | None = None, ready_timeout_s: float = 180.0,
+                 own_session: bool = True) -> None:
+        import secrets
+
+        self.port = free_port()
+        self.admin_token = secrets.token_hex(8)
+        super().__init__({**os.environ, "RELOC_HOST": "127.0.0.1", "RELOC_PORT": str(self.port),
+                          "RELOC_ADMIN_TOKEN": self.admin_token, "RELOC_SAMPLE_SCENE": "false",
+                          "RELOC_LOG_LEVEL": "WARNING", **env}, log_path, own_session)
+        self.ready_timeout_s = ready_timeout_s
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def __enter__(self) -> ServerProcess:
+        import httpx
+
+        self.start("serve")
+        deadline = time.monotonic() + self.ready_timeout_s
+        while True:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"reloc serve exited with {self.proc.returncode} (log: {self.log_path})")
+            try:
+                if httpx.get(self.url + "/readyz", timeout=2.0).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                self.__exit__()
+                raise RuntimeError(f"reloc serve not ready after {self.ready_timeout_s:.0f} s")
+            time.sleep(0.25)
+
+    def register(self, scene_id: str, mesh: SceneMesh, mesh_ply: bytes | None = None,
+                 semantic_ply: bytes | None = None, timeout_s: float = 300.0,
+                 model: str | None = None, wait: bool = True) -> tuple[int, float, dict]:
+        """PUT /admin/scenes/{scene_id} (model: the installed model to register with, default the
+        server's; wait=False: answered 202 with the job at once): (status code, seconds, JSON body)."""
+        import httpx
+
+        files = {"mesh": ("mesh.ply", mesh_ply or mesh_ply_bytes(mesh), "application/octet-stream"),
+                 "semantic_mesh": ("semantic.ply", semantic_ply or mesh_ply_bytes(mesh, semantic=True),
+                                   "application/octet-stream")}
+        data = {"dynamic_classes": json.dumps(dynamic_classes(mesh)), "up": json.dumps(np.asarray(mesh.up).tolist())}
+        if model:
+            data["model"] = model
+        if not wait:
+            data["wait"] = "false"
+        t = time.perf_counter()
+        r = httpx.put(f"{self.url}/admin/scenes/{scene_id}", files=files, data=data,
+                      headers={"Authorization": f"Bearer {self.admin_token}"}, timeout=timeout_s)
+        return r.status_code, time.perf_counter() - t, r.json()
+
+    def job(self, job_id: str) -> dict:
+        """GET /admin/jobs/{job_id}; RuntimeError unless it answers 200."""
+        import httpx
+
+        r = httpx.get(f"{self.url}/admin/jobs/{job_id}", headers={"Authorization": f"Bearer {self.admin_token}"},
+                      timeout=30.0)
+        if r.status_code != 200:
+            raise RuntimeError(f"GET /admin/jobs/{job_id} answered {r.status_code}: {r.text[:300]}")
+        return r.json()
+
+    def follow(self, job_id: str, timeout_s: float = 600.0, poll_s: float = 0.2, alive=None,
+               on_record=None) -> dict:
+        """Poll the job until it has ended (done, failed, cancelled); its last record.
+        RuntimeError after timeout_s, or when alive() (the process that runs it) turns False.
+        on_record(record) sees every record read."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            job = self.job(job_id)
+            if on_record is not None:
+                on_record(job)
+            if job["status"] in ("done", "failed", "cancelled"):
+                return job
+            if alive is not None and not alive():
+                raise RuntimeError(f"job {job_id} is {job['status']} and the process that runs it has exited")
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"job {job_id} still {job['status']} after {timeout_s:.0f} s")
+            time.sleep(poll_s)
+
+
+class WorkerProcess(ChildProcess):
+    """`reloc worker` with `nice` added to its niceness, ready when it has announced itself in
+    the Redis of env's RELOC_REDIS_URL. env: the whole environment (a ServerProcess's env)."""
+
+    def __init__(self, env: dict[str, str], nice: int = 10, log_path: str | None = None,
+                 ready_timeout_s: float = 180.0, own_session: bool = True) -> None:
+        import uuid
+
+        super().__init__(env, log_path, own_session)
+        self.nice, self.ready_timeout_s = nice, ready_timeout_s
+        self.name = f"reloc-bench-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+
+    def __enter__(self) -> WorkerProcess:
+        import redis
+        from rq import Worker
+
+        self.start("worker", "--nice", str(self.nice), "--name", self.name)
+        r = redis.Redis.from_url(self.env["RELOC_REDIS_URL"])
+        deadline = time.monotonic() + self.ready_timeout_s
+        try:
+            while not r.exists(Worker.redis_worker_namespace_prefix + self.name):
+                if self.proc.poll() is not None:
+                    raise RuntimeError(f"reloc worker exited with {self.proc.returncode} (log: {self.log_path})")
+                if time.monotonic() > deadline:
+                    self.__exit__()
+                    raise RuntimeError(f"reloc worker not listening after {self.ready_timeout_s:.0f} s "
+                                       f"(log: {self.log_path})")
+                time.sleep(0.25)
+        finally:
+            r.close()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import redis
+        from rq import Worker
+
+        super().__exit__(*exc)
+        # RQ leaves a stopped worker's record for 60 s; this run's is of no use after it
+        try:
+            r = redis.Redis.from_url(self.env["RELOC_REDIS_URL"], socket_timeout=2.0)
+            r.delete(Worker.redis_worker_namespace_prefix + self.name)
+            r.close()
+        except redis.RedisError:
+            pass
+
+    def autogroup(self) -> str | None:
+        """The worker's scheduling group as /proc shows it ('/autogroup-N nice K'), if any."""
+        try:
+            with open(f"/proc/{self.proc.pid}/autogroup") as fh:
+                return fh.read().strip()
+        except OSError:
+            return None
+
+    def niceness(self) -> int | None:
+        """The worker's niceness above this process's, as the OS reports it."""
+        try:
+            return os.getpriority(os.PRIO_PROCESS, self.proc.pid) - os.getpriority(os.PRIO_PROCESS, 0)
+        except (OSError, AttributeError):
+            return None
 
 
 def localize_form(frame: Frame) -> dict[str, str]:
@@ -491,12 +710,19 @@ class LoadResult:
     def requests_per_s(self) -> float:
         return len(self.latencies_ms) / self.wall_s if self.wall_s > 0 else float("nan")
 
+    def figures(self) -> dict:
+        """Latency and server-total summaries, requests per second, errors, statuses, wall time."""
+        return {"latency_ms": summarise(self.latencies_ms), "server_total_ms": summarise(self.server_total_ms),
+                "requests_per_s": self.requests_per_s, "errors": self.errors, "statuses": self.statuses,
+                "wall_s": self.wall_s}
+
 
 def closed_loop(url: str, scene_ids: list[str], uploads: list[tuple[bytes, bytes, dict]], concurrency: int,
                 requests: int, progress_label: str | None = None, seed: int = 0,
-                pick: str = "random") -> LoadResult:
+                pick: str = "random", until=None) -> LoadResult:
     """`concurrency` clients, each sending its next localisation as soon as the last answered,
-    until `requests` have been sent. pick: 'random' scene per request, or 'cycle' in order."""
+    until `requests` have been sent (and, given until, past that while until() is False).
+    pick: 'random' scene per request, or 'cycle' in order."""
     import threading
     from concurrent.futures import ThreadPoolExecutor
 
@@ -505,12 +731,12 @@ def closed_loop(url: str, scene_ids: list[str], uploads: list[tuple[bytes, bytes
     from core.progress import Progress
 
     lock = threading.Lock()
-    counter = {"next": 0}
+    counter = {"next": 0, "answered": 0}
     lat, server, timings, errors, statuses = [], [], [], {}, {}
     prog = Progress(requests, progress_label) if progress_label else None
     rng = np.random.default_rng(seed)
     order = [(scene_ids[i % len(scene_ids)] if pick == "cycle" else scene_ids[int(rng.integers(len(scene_ids)))],
-              uploads[int(rng.integers(len(uploads)))]) for i in range(requests)]
+              uploads[int(rng.integers(len(uploads)))]) for i in range(max(requests, 1))]
 
     def client() -> None:
         with httpx.Client(base_url=url, timeout=120.0) as c:
@@ -518,9 +744,9 @@ def closed_loop(url: str, scene_ids: list[str], uploads: list[tuple[bytes, bytes
                 with lock:
                     i = counter["next"]
                     counter["next"] += 1
-                if i >= requests:
+                if i >= requests and (until is None or until()):
                     return
-                scene_id, (rgb, depth, form) = order[i]
+                scene_id, (rgb, depth, form) = order[i % len(order)]
                 t = time.perf_counter()
                 try:
                     r = c.post(f"/scenes/{scene_id}/localize", data=form,
@@ -539,7 +765,8 @@ def closed_loop(url: str, scene_ids: list[str], uploads: list[tuple[bytes, bytes
                         statuses[body["status"]] = statuses.get(body["status"], 0) + 1
                     else:
                         errors[cause] = errors.get(cause, 0) + 1
-                    if prog is not None:
+                    counter["answered"] += 1
+                    if prog is not None and counter["answered"] <= requests:
                         prog.update()
 
     t0 = time.perf_counter()
@@ -547,3 +774,30 @@ def closed_loop(url: str, scene_ids: list[str], uploads: list[tuple[bytes, bytes
         for f in [pool.submit(client) for _ in range(concurrency)]:
             f.result()
     return LoadResult(lat, server, timings, errors, statuses, time.perf_counter() - t0)
+
+
+# A scene lookup that finds the loaded scene in the worker's cache takes well under a
+# millisecond; one that reads it from Redis and loads it takes tens of milliseconds or more.
+HIT_MS = 10.0
+
+
+def missed(timing: dict) -> bool:
+    """Whether the request's scene lookup (its server timing) was a cache miss."""
+    return not float(timing.get("scene", np.nan)) < HIT_MS
+
+
+def warm(url: str, hot: list[str], uploads: list, workers: int, most: int = 30) -> int:
+    """Localise in the hot scenes until every worker holds them all; returns the passes run.
+
+    A client keeps its connection, and the kernel hands each new connection to a worker as it
+    likes, so one pass may leave a worker that never saw some scene, and a timed run would
+    then measure its misses. A pass is 2 new clients cycling over the hot scenes; warm means 3
+    passes per worker in a row without a miss."""
+    clean, passes = 0, 0
+    while clean < 3 * workers and passes < most:
+        res = closed_loop(url, hot, uploads, 2, 2 * len(hot), pick="cycle")
+        passes += 1
+        clean = clean + 1 if not any(map(missed, res.server_timing)) and not res.errors else 0
+    if clean < 3 * workers:
+        print(f"WARNING: the workers still missed hot scenes after {passes} warming passes")
+    return passes

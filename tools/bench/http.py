@@ -2,7 +2,8 @@
 
 Starts `reloc serve` on a free loopback port for each worker count (1 worker: the memory
 store; more: Redis, 127.0.0.1:6379 under a key prefix of this run or a redis-server of our
-own), running the methods `--method`, `--methods` and `--preset` name (its RELOC_METHOD,
+own, and one `reloc worker` that runs the registrations, idle while the clients run),
+running the methods `--method`, `--methods` and `--preset` name (its RELOC_METHOD,
 RELOC_METHODS and RELOC_PRESET); registers the benchmark scene through PUT /admin/scenes,
 warms every worker up, then runs closed-loop clients (each sends its next frame when the
 last one answered) at each concurrency: p50/p95/p99 of the client-side latency, requests per
@@ -28,11 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", default="1,2", help="comma list of worker-process counts")
     p.add_argument("--requests", type=int, default=60, help="timed requests per (workers, concurrency)")
     p.add_argument("--frames", type=int, default=20, help="distinct query frames to cycle through")
-    p.add_argument("--ort-threads", type=int, default=0, help="RELOC_ORT_THREADS of the server (0 = cores / workers)")
-    p.add_argument("--redis-url", help="Redis for more than one worker (default: 127.0.0.1:6379 or our own)")
-    p.add_argument("--blas-threads", type=int, default=0,
-                   help="OPENBLAS/MKL_NUM_THREADS of the server processes (0 = the server's default, 1)")
-    p.add_argument("--log", help="server log file (default: a temporary file)")
+    common.add_server_arguments(p)
     p.add_argument("--locust", type=float, default=0.0,
                    help="also run tests/load/locustfile.py this many seconds against the server with the most "
                         "workers (the acceptance run: 60)")
@@ -48,16 +45,7 @@ def run(args: argparse.Namespace) -> int:
     info = common.announce_machine()
     concurrency = [int(x) for x in args.concurrency.split(",") if x.strip()]
     workers = [int(x) for x in args.workers.split(",") if x.strip()]
-    path = common.model_dir(args)
-    settings = common.method_settings(args)
-    bench = common.load_bench_scene(args.data, args.scene, args.vertices, max_frames=args.frames)
-    frames = bench.frames[: args.frames]
-    uploads = [(*common.frame_bytes(f), common.localize_form(f)) for f in frames]
-    print(f"scene: {bench.source} -> {len(bench.mesh.vertices)} vertices; {len(frames)} frames "
-          f"{frames[0].color.shape[1]}x{frames[0].color.shape[0]} (JPEG + 16-bit PNG, "
-          f"{np.mean([len(u[0]) + len(u[1]) for u in uploads]) / 1024:.0f} KiB per request)")
-    print(f"methods: {', '.join(settings.method_names)}, localising with {args.method} "
-          f"(presets: {common.presets_line(settings)})")
+    path, settings, bench, frames, uploads = common.served_bench(args)
     # One worker's share of the cores, as the server's sessions get by default.
     base_threads = args.ort_threads or max(1, info["cores"] // max(workers))
     bundle = ModelBundle.load(path, threads=base_threads)
@@ -65,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     encoder = common.encoder_baseline(bundle, netframes, 30)
     del bundle, netframes
     print(f"baseline image encoder alone ({base_threads} threads): median {encoder['median']:.1f} ms")
-    log = args.log or os.path.join(tempfile.gettempdir(), f"reloc-bench-http-{os.getpid()}.log")
+    log = common.log_path(args, "http")
     mesh_ply, semantic_ply = common.mesh_ply_bytes(bench.mesh), common.mesh_ply_bytes(bench.mesh, semantic=True)
     runs = []
     for w in workers:
@@ -83,21 +71,18 @@ def run(args: argparse.Namespace) -> int:
 
 def _run_workers(args, w: int, concurrency: list[int], bench, uploads, mesh_ply: bytes, semantic_ply: bytes,
                  log: str) -> list[dict]:
-    env = {"RELOC_WORKERS": str(w), "RELOC_MODELS_DIR": args.models_dir,
-           "RELOC_QUEUE_SIZE": str(max(8, max(concurrency))), **common.method_env(args)}
-    if args.ort_threads:
-        env["RELOC_ORT_THREADS"] = str(args.ort_threads)
-    if args.blas_threads:
-        for name in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-            env[name] = str(args.blas_threads)
+    env = common.server_env(args, w, max(concurrency))
     out = []
     with contextlib.ExitStack() as stack:
         if w > 1:
+            # the deployment of several workers: Redis, and registrations queued for a `reloc worker`
             redis = stack.enter_context(common.BenchRedis(args.redis_url))
-            env.update(RELOC_STORE="redis", RELOC_REDIS_URL=redis.url, RELOC_REDIS_PREFIX=redis.prefix)
+            env.update(redis.env(), RELOC_JOBS="queue")
         else:
-            env["RELOC_STORE"] = "memory"
+            env.update(RELOC_STORE="memory", RELOC_JOBS="inline")
         with common.ServerProcess(env, log) as server:
+            if w > 1:
+                stack.enter_context(common.WorkerProcess(server.env, log_path=common.worker_log_path(log)))
             code, seconds, body = server.register("bench", bench.mesh, mesh_ply, semantic_ply, model=args.model)
             if code not in (200, 201):
                 raise SystemExit(f"registration failed: {code} {body}")
@@ -109,11 +94,7 @@ def _run_workers(args, w: int, concurrency: list[int], bench, uploads, mesh_ply:
                     break
                 res = common.closed_loop(server.url, ["bench"], uploads, c, args.requests,
                                          progress_label=f"http workers={w} concurrency={c}")
-                lat = common.summarise(res.latencies_ms)
-                out.append({"workers": w, "concurrency": c, "latency_ms": lat,
-                            "server_total_ms": common.summarise(res.server_total_ms),
-                            "requests_per_s": res.requests_per_s, "errors": res.errors, "statuses": res.statuses,
-                            "wall_s": res.wall_s, "registration_http_s": seconds})
+                out.append({"workers": w, "concurrency": c, **res.figures(), "registration_http_s": seconds})
             if args.locust > 0 and w == max(int(x) for x in args.workers.split(",") if x.strip()):
                 out.append(_locust(args, server, bench, mesh_ply, semantic_ply, w))
     return out

@@ -7,7 +7,7 @@ then `reloc serve` runs with `--workers` workers sharing that Redis, each keepin
 `--cache` loaded scenes, and running the methods `--method`, `--methods` and `--preset` name
 (RELOC_METHOD, RELOC_METHODS, RELOC_PRESET). Phases:
 - hit: requests spread over as many scenes as the cache holds, after every worker has them
-  (`_warm`);
+  (`common.warm`);
 - miss: requests cycle over all scenes in order, from the first one not cached, so the LRU
   never holds the next one (fetch from Redis + deserialise + ICP target per request);
 - spread: requests uniformly at random over all scenes at the given concurrency.
@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import tempfile
 
 import numpy as np
 
@@ -72,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
           + ", ".join(f"{name} {mb:.0f} MB" for name, mb in artifacts_mb.items())
           + f"); {args.scenes} scenes, {args.workers} workers x cache {args.cache}; methods "
           f"{', '.join(settings.method_names)} (presets: {common.presets_line(settings)})")
-    log = args.log or os.path.join(tempfile.gettempdir(), f"reloc-bench-scenes-{os.getpid()}.log")
+    log = common.log_path(args, "scenes")
     with common.BenchRedis(args.redis_url) as redis:
         store = redis.store()
         prog = Progress(len(ids), "writing scenes to Redis")
@@ -80,13 +79,12 @@ def run(args: argparse.Namespace) -> int:
             store.put(dataclasses.replace(record, scene_id=scene_id, version=0))
             prog.update()
         store.close()
-        env = {"RELOC_WORKERS": str(args.workers), "RELOC_STORE": "redis", "RELOC_REDIS_URL": redis.url,
-               "RELOC_REDIS_PREFIX": redis.prefix, "RELOC_CACHE_SCENES": str(args.cache),
+        env = {"RELOC_WORKERS": str(args.workers), **redis.env(), "RELOC_CACHE_SCENES": str(args.cache),
                "RELOC_MODELS_DIR": args.models_dir, "RELOC_QUEUE_SIZE": str(max(8, args.concurrency)),
                **common.method_env(args)}
         with common.ServerProcess(env, log) as server:
             hot = ids[: args.cache]
-            warm_passes = _warm(server.url, hot, uploads, args.workers)
+            warm_passes = common.warm(server.url, hot, uploads, args.workers)
             phases = {
                 "hit": common.closed_loop(server.url, hot, uploads, 1, args.requests, "phase hit", seed=1),
                 # from the first scene not cached: the hot ones come last, evicted by then
@@ -107,39 +105,12 @@ def run(args: argparse.Namespace) -> int:
                                    "server_scene_ms": common.summarise(scene_ms),
                                    "server_total_ms": common.summarise(res.server_total_ms),
                                    "requests_per_s": res.requests_per_s, "errors": res.errors,
-                                   "cache_misses": sum(map(_missed, res.server_timing)),
+                                   "cache_misses": sum(map(common.missed, res.server_timing)),
                                    "statuses": res.statuses,
                                    "concurrency": args.concurrency if name == "spread" else 1}
     _report(figures)
     common.write_json(args.out, figures)
     return 0 if all(not p["errors"] for p in figures["phases"].values()) else 1
-
-
-# A scene lookup that finds the loaded scene in the worker's cache takes well under a
-# millisecond; one that reads it from Redis and loads it takes tens of milliseconds or more.
-HIT_MS = 10.0
-
-
-def _missed(timing: dict) -> bool:
-    """Whether the request's scene lookup (its server timing) was a cache miss."""
-    return not float(timing.get("scene", np.nan)) < HIT_MS
-
-
-def _warm(url: str, hot: list[str], uploads: list, workers: int, most: int = 30) -> int:
-    """Localise in the hot scenes until every worker holds them all; returns the passes run.
-
-    A client keeps its connection, and the kernel hands each new connection to a worker as it
-    likes, so one pass may leave a worker that never saw some scene, and the hit phase would
-    then measure its misses. A pass is 2 new clients cycling over the hot scenes; warm means 3
-    passes per worker in a row without a miss."""
-    clean, passes = 0, 0
-    while clean < 3 * workers and passes < most:
-        res = common.closed_loop(url, hot, uploads, 2, 2 * len(hot), pick="cycle")
-        passes += 1
-        clean = clean + 1 if not any(map(_missed, res.server_timing)) and not res.errors else 0
-    if clean < 3 * workers:
-        print(f"WARNING: the workers still missed hot scenes after {passes} warming passes")
-    return passes
 
 
 def _report(figures: dict) -> None:
