@@ -30,8 +30,8 @@ class MeshArrays:
 
     vertices: (N, 3) float32 metres, world frame; faces: (M, 3) int32; normals: (N, 3)
     float32 unit; colors: (N, 3) uint8; static: (N,) bool, False for vertices of movable
-    classes; up: (3,) float64 unit, against gravity; semantic_colors: (N, 3) uint8 or None,
-    present while a scene is being registered (methods may read it in `prepare`), not stored.
+    classes; up: (3,) float64 unit, against gravity; semantic_colors: (N, 3) uint8 or None
+    (none uploaded), read by the methods' `prepare`, also in the learn job after registration.
     """
 
     vertices: np.ndarray

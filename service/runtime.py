@@ -27,9 +27,10 @@ from methods.base import Frame, LoadedScene, Method, MethodUnavailable, Resource
 from service.admission import Admission
 from service.decode import decode_frame
 from service.errors import JobFailed, MethodNotAvailable, NotReady, Saturated, SceneNotFound
-from service.jobs import JobNotFound, Registrar, Tracker, Upload, accepted, open_jobs, submit_learning
+from service.jobs import JobFinished, JobNotFound, Registrar, Tracker, Upload, accepted, open_jobs, submit_learning
 from service.jobs.work import default_model
 from service.metrics import Metrics
+from service.scene.load import check_upload
 from service.scene.registration import load_record
 from service.settings import REPO_ROOT, Settings
 from service.store.base import SceneStore, StoreUnavailable, VersionConflict
@@ -128,6 +129,10 @@ class Runtime:
         wait, 201 / 200 and the SceneInfo once the scene can be localised (202 and the job when
         that takes longer than register_wait_s). A failed job raises JobFailed."""
         loop = asyncio.get_running_loop()
+        # what is wrong with the upload at a glance is a 422 now, not a failed job later
+        self.registrar.model_name(upload.model)
+        check_upload(upload.mesh, upload.mesh_name, upload.semantic, upload.semantic_name, upload.dynamic_classes,
+                     upload.up, self.settings.max_vertices)
         job = await loop.run_in_executor(None, self.jobs.submit, "register", upload.scene_id, {}, upload.dumps())
         if wait:
             job = await self.jobs.wait(job["job_id"], self.settings.register_wait_s)
@@ -192,6 +197,12 @@ class Runtime:
     def delete(self, scene_id: str) -> bool:
         removed = self.store.delete(scene_id)
         self.cache.forget(scene_id)
+        learning = self.jobs.learning(scene_id) if removed else None
+        if learning is not None:  # nothing is left for it to add to
+            try:
+                self.jobs.cancel(learning)
+            except (JobFinished, JobNotFound):
+                pass
         return removed
 
     # ------------------------------------------------------------------ localisation

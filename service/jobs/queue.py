@@ -18,12 +18,14 @@ P learn):
 from __future__ import annotations
 
 import ctypes
+import functools
 import logging
 import signal
 import time
 import uuid
+from collections.abc import Callable
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, TypeVar
 
 import redis
 from rq import Queue, Retry, Worker, get_current_job
@@ -48,8 +50,21 @@ from service.jobs.stats import RedisStats, queue_lines
 from service.jobs.work import Registrar, claim_of, perform
 from service.settings import Settings
 from service.store.base import CANCELLED, COMMITTED, SceneStore
+from service.store.redis import unavailable_as_error
 
 log = logging.getLogger("reloc.jobs")
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _reachable(fn: F) -> F:
+    """Redis connection errors and timeouts of a queue call as StoreUnavailable (503)."""
+    @functools.wraps(fn)
+    def call(*args: Any, **kwargs: Any) -> Any:
+        with unavailable_as_error():
+            return fn(*args, **kwargs)
+    return call  # type: ignore[return-value]
+
 
 _STATUS = {JobStatus.QUEUED: "queued", JobStatus.DEFERRED: "queued", JobStatus.SCHEDULED: "queued",
            JobStatus.STARTED: "running", JobStatus.FINISHED: "done", JobStatus.FAILED: "failed",
@@ -77,6 +92,7 @@ class QueueJobs(JobQueue):
         return f"{self.prefix}learning:{scene_id}"
 
     # ------------------------------------------------------------------ API side
+    @_reachable
     def submit(self, kind: str, scene_id: str, params: dict[str, Any], blob: bytes | None = None) -> dict[str, Any]:
         queue = self.queues[kind]
         if queue.count >= self.settings.max_queued_jobs:
@@ -99,6 +115,7 @@ class QueueJobs(JobQueue):
         except NoSuchJobError:
             raise JobNotFound(job_id) from None
 
+    @_reachable
     def get(self, job_id: str) -> dict[str, Any]:
         job = self._fetch(job_id)
         status = job.get_status()
@@ -131,6 +148,7 @@ class QueueJobs(JobQueue):
                           started_at=_iso(job.started_at), ended_at=_iso(job.ended_at), worker=job.worker_name,
                           **_shown(meta))
 
+    @_reachable
     def failure(self, job_id: str) -> Failure | None:
         job = self._fetch(job_id)
         value = job.return_value() if job.get_status() == JobStatus.FINISHED else None
@@ -139,6 +157,7 @@ class QueueJobs(JobQueue):
         record = self.get(job_id)
         return Failure(record["error"] or "the job failed", 500) if record["status"] == "failed" else None
 
+    @_reachable
     def cancel(self, job_id: str) -> dict[str, Any]:
         record = self.get(job_id)
         if record["status"] in TERMINAL:
@@ -158,10 +177,12 @@ class QueueJobs(JobQueue):
         self.r.delete(self._key(job_id, "upload"))
         return self.get(job_id)
 
+    @_reachable
     def learning(self, scene_id: str) -> str | None:
         got = self.r.get(self._learning_key(scene_id))
         return None if got is None else got.decode()
 
+    @_reachable
     def counts(self) -> dict[str, dict[str, int]]:
         return {kind: {"queued": q.count, "running": StartedJobRegistry(queue=q).count}
                 for kind, q in self.queues.items()}

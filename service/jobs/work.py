@@ -21,7 +21,7 @@ from service.jobs.base import Cancelled, Failure, JobFinished, JobNotFound, JobQ
 from service.scene.load import MeshError, load_scene_mesh
 from service.scene.registration import prepare_record
 from service.settings import Settings
-from service.store.base import COMMITTED, ClaimTaken, SceneStore, VersionConflict
+from service.store.base import COMMITTED, ClaimTaken, SceneStore, StoreUnavailable, VersionConflict
 
 log = logging.getLogger("reloc.jobs")
 
@@ -145,12 +145,13 @@ class Registrar:
 
 
 def client_failure(exc: BaseException) -> Failure | None:
-    """The Failure of an error in what was submitted (no retry helps), None for any other."""
+    """The Failure of an error in what was submitted, or of a service that cannot do it now
+    (the store down, no model): said as it is, not retried; None for any other error."""
     if isinstance(exc, (MeshError, UnknownModel)):
         return Failure(str(exc), 422)
     if isinstance(exc, VersionConflict):
         return Failure(str(exc), 409)
-    if isinstance(exc, NotReady):
+    if isinstance(exc, (NotReady, StoreUnavailable)):
         return Failure(str(exc), 503)
     return None
 

@@ -143,13 +143,11 @@ def _read_trimesh(data: bytes, ftype: str) -> tuple[np.ndarray, np.ndarray, np.n
     return np.asarray(loaded.vertices), np.asarray(loaded.faces), _vertex_colors(loaded)
 
 
-def read_mesh(data: bytes, filename: str | None = None, max_vertices: int = 500_000,
-              what: str = "mesh") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mesh bytes -> vertices (N, 3) float32 metres, faces (M, 3) int32, colours (N, 3) uint8.
-
-    Raises MeshError for unreadable files, no faces, no colours, non-finite vertices, faces out
-    of range or more than max_vertices vertices.
-    """
+def check_header(data: bytes, filename: str | None = None, max_vertices: int = 500_000,
+                 what: str = "mesh") -> str:
+    """The checks of a mesh upload that read no more than its first bytes (the API makes them
+    before it queues a registration): not empty, a known type, not announcing more than
+    max_vertices vertices. Its type; MeshError."""
     if not data:
         raise MeshError(f"{what} is empty")
     try:
@@ -159,6 +157,28 @@ def read_mesh(data: bytes, filename: str | None = None, max_vertices: int = 500_
     declared = _declared_vertices(data, ftype)
     if declared is not None and declared > max_vertices:
         raise MeshError(f"{what} has {declared} vertices, more than the {max_vertices} allowed")
+    return ftype
+
+
+def check_upload(mesh: bytes, mesh_filename: str | None = None, semantic: bytes | None = None,
+                 semantic_filename: str | None = None, dynamic_classes: str | None = None,
+                 up: str | None = None, max_vertices: int = 500_000) -> None:
+    """What can be told of a registration upload without parsing its meshes; MeshError."""
+    parse_dynamic_classes(dynamic_classes)
+    parse_up(up)
+    check_header(mesh, mesh_filename, max_vertices, "mesh")
+    if semantic is not None and len(semantic):
+        check_header(semantic, semantic_filename, max_vertices, "semantic_mesh")
+
+
+def read_mesh(data: bytes, filename: str | None = None, max_vertices: int = 500_000,
+              what: str = "mesh") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mesh bytes -> vertices (N, 3) float32 metres, faces (M, 3) int32, colours (N, 3) uint8.
+
+    Raises MeshError for unreadable files, no faces, no colours, non-finite vertices, faces out
+    of range or more than max_vertices vertices.
+    """
+    ftype = check_header(data, filename, max_vertices, what)
     if ftype == "off":
         verts, faces, colors = read_off(data)
     else:

@@ -144,7 +144,7 @@ class RedisStore(SceneStore):
     def put(self, record: SceneRecord, if_absent: bool = False, claim: str | None = None) -> tuple[int, bool]:
         record.check()
         self._ptr(record.scene_id)
-        with _unavailable_as_error():
+        with unavailable_as_error():
             version = int(self._r.incr(f"{self.prefix}seq:{record.scene_id}"))
             record.version = version
             base = self._base(record.scene_id, version)
@@ -171,7 +171,7 @@ class RedisStore(SceneStore):
         check_artifacts(artifacts)
         ptr, base = self._ptr(scene_id), self._base(scene_id, version)
         arrays = {k: v for method, art in artifacts.items() for k, v in artifact_arrays(method, art).items()}
-        with _unavailable_as_error():
+        with unavailable_as_error():
             manifest, keys = self._write_pending(base, arrays)
             # an optimistic transaction: the pointer, the manifest and the claim unchanged from
             # the read to the write, or read again
@@ -204,19 +204,19 @@ class RedisStore(SceneStore):
                         continue
 
     def claim(self, key: str, value: str, ttl_s: int) -> str:
-        with _unavailable_as_error():
+        with unavailable_as_error():
             if self._r.set(self._claim(key), value, nx=True, ex=max(1, int(ttl_s))):
                 return value
             held = self._r.get(self._claim(key))
         return value if held is None else held.decode()
 
     def claimed(self, key: str) -> str | None:
-        with _unavailable_as_error():
+        with unavailable_as_error():
             held = self._r.get(self._claim(key))
         return None if held is None else held.decode()
 
     def head(self, scene_id: str) -> dict[str, Any] | None:
-        with _unavailable_as_error():
+        with unavailable_as_error():
             raw = self._r.get(self._ptr(scene_id))
         return None if raw is None else json.loads(raw)
 
@@ -240,7 +240,7 @@ class RedisStore(SceneStore):
                       methods: tuple[str, ...] | None = None) -> SceneRecord | None:
         self._ptr(scene_id)
         base = self._base(scene_id, version)
-        with _unavailable_as_error():
+        with unavailable_as_error():
             raw = self._r.get(f"{base}meta")
             if raw is None:
                 return None
@@ -276,18 +276,18 @@ class RedisStore(SceneStore):
         return out
 
     def list(self) -> list[dict[str, Any]]:
-        with _unavailable_as_error():
+        with unavailable_as_error():
             ids = sorted(x.decode() for x in self._r.smembers(self._ids()))
             raws = self._r.mget([self._ptr(i) for i in ids]) if ids else []
         return [json.loads(r) for r in raws if r is not None]
 
     def delete(self, scene_id: str) -> bool:
-        with _unavailable_as_error():
+        with unavailable_as_error():
             return bool(self._delete(keys=[self._ptr(scene_id), self._ids()],
                                      args=[scene_id, self.grace_s, f"{self.prefix}v:{scene_id}:"]))
 
     def ping(self) -> None:
-        with _unavailable_as_error():
+        with unavailable_as_error():
             self._r.ping()
 
     def close(self) -> None:
@@ -296,7 +296,7 @@ class RedisStore(SceneStore):
     def purge(self) -> int:
         """Delete every key under this store's prefix (tests and tear-down); returns the count."""
         n = 0
-        with _unavailable_as_error():
+        with unavailable_as_error():
             for key in self._r.scan_iter(match=f"{_glob_escape(self.prefix)}*", count=500):
                 n += int(self._r.delete(key))
         return n
@@ -306,7 +306,7 @@ def _glob_escape(s: str) -> str:
     return "".join(f"\\{c}" if c in "*?[]\\" else c for c in s)
 
 
-class _unavailable_as_error:
+class unavailable_as_error:
     """Context manager turning redis connection errors and timeouts into StoreUnavailable."""
 
     def __enter__(self) -> None:

@@ -61,7 +61,8 @@ def test_prepare_record(prepared, methods, room):
     assert record.info()["methods"] == ["hybrid", "paper", "views"] and scene.version == 1
     assert sorted(scene.states) == ["hybrid", "paper", "views"]
     np.testing.assert_array_equal(record.mesh.static, ~room.movable)
-    assert record.mesh.normals.shape == (n, 3) and record.mesh.semantic_colors is None   # not stored
+    assert record.mesh.normals.shape == (n, 3)
+    np.testing.assert_array_equal(record.mesh.semantic_colors, room.semantic)  # for the methods that learn later
     np.testing.assert_allclose(np.linalg.norm(record.mesh.normals, axis=1), 1.0, atol=1e-4)
     # the paper method's vertex embeddings, and the normalisation its features were made in
     paper = record.artifacts["paper"]

@@ -41,6 +41,7 @@ from tests.reliability.helpers import (
     serve_env,
     settings,
 )
+from tests.support import settled
 
 pytestmark = pytest.mark.slow   # every scenario runs for seconds (outages, kills, restarts)
 
@@ -302,7 +303,8 @@ def test_reloc_serve_killed_while_registering(persistent_redis, model_root, room
     a = ServeProcess(env, tmp_path / "a.log")
     try:
         a.wait_ready()
-        assert _put(a.url, room.mesh_ply, "s").status_code == 201
+        with httpx.Client(base_url=a.url, timeout=60) as client:  # the version whole, after its learn job
+            assert settled(client, _put(a.url, room.mesh_ply, "s"), ADMIN).status_code == 201
         before = store.get("s")
         result: dict = {}
 

@@ -122,3 +122,15 @@ def test_a_failed_registration_answers_its_status_and_keeps_the_scene(serve, roo
     job = until(c, queued.json()["job_id"], lambda j: j["status"] in TERMINAL)
     assert job["status"] == "failed" and "mesh" in job["error"]
     assert c.get("/scenes/room").json()["version"] == 1
+
+
+def test_an_upload_wrong_at_a_glance_is_refused_before_a_job_is_queued(serve, room):
+    c = serve()
+    for files, data in (({"mesh": ("mesh.pdf", b"%PDF-1.4")}, {}),
+                        ({"mesh": ("mesh.ply", room.mesh_ply)}, {"up": "{}"}),
+                        ({"mesh": ("mesh.ply", room.mesh_ply)}, {"dynamic_classes": "[[300, 0]]"}),
+                        ({"mesh": ("mesh.ply", b"")}, {})):
+        r = c.put("/admin/scenes/room", headers=ADMIN, files=files, data={"wait": "false", **data})
+        assert r.status_code == 422 and set(r.json()) == {"detail"}, r.text
+    assert 'reloc_jobs_total{kind="register"' not in c.get("/metrics").text  # no job was queued
+    assert c.get("/scenes/room").status_code == 404

@@ -11,6 +11,7 @@ queued jobs survive an API restart; two workers drain ten registrations, each ex
 """
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -330,3 +331,19 @@ def test_two_workers_drain_ten_registrations_each_exactly_once(deploy, room):
         info = d.scene(scene).json()
         assert info["version"] == 1, info
     assert d.metric("reloc_jobs_total", kind="register", outcome="done") == 10
+
+
+@pytest.mark.slow
+def test_reloc_register_follows_both_jobs_with_progress_bars(deploy, room, tmp_path):
+    d = deploy(register_s=1.0, learn_s=2.0)
+    mesh = tmp_path / "mesh.ply"
+    mesh.write_bytes(room.mesh_ply)
+    out = subprocess.run([RELOC, "register", "room", str(mesh), "--url", d.url, "--token", TOKEN, "--poll", "0.2"],
+                         capture_output=True, text=True, timeout=120, env=d.env)
+    assert out.returncode == 0, out.stderr
+    info = json.loads(out.stdout)
+    assert info["version"] == 1 and info["methods"] == ["slowlearn", "slowreg", "views"]
+    lines = out.stderr.splitlines()
+    assert any(line.startswith("register room [") and "100%" in line and "done" in line for line in lines), lines
+    assert any(line.startswith("learn    room [") and "100%" in line for line in lines), lines
+    assert any("ETA" in line for line in lines)
