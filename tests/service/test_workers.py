@@ -23,34 +23,20 @@ from pathlib import Path
 import httpx
 import pytest
 
+from tests.reliability.helpers import ADMIN, TOKEN, ServeProcess, serve_env
 from tests.service.slow_methods import PLUGINS
 
 REPO = Path(__file__).resolve().parents[2]
 RELOC = str(Path(sys.executable).parent / "reloc")
-TOKEN = "jobs-token"
-ADMIN = {"Authorization": f"Bearer {TOKEN}"}
 TERMINAL = ("done", "failed", "cancelled")
 
 
 def job_env(model_root: Path, redis_url: str, prefix: str, register_s: float, learn_s: float) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("RELOC_")}
-    env.update({"RELOC_MODELS_DIR": str(model_root), "RELOC_ADMIN_TOKEN": TOKEN, "RELOC_SAMPLE_SCENE": "false",
-                "RELOC_ORT_THREADS": "1", "RELOC_LOG_LEVEL": "INFO", "RELOC_LOG_JSON": "false",
-                "RELOC_PRESET": os.environ.get("RELOC_PRESET", "sparse"),
-                "RELOC_STORE": "redis", "RELOC_REDIS_URL": redis_url, "RELOC_REDIS_PREFIX": prefix,
-                "RELOC_PLUGINS": PLUGINS, "RELOC_METHODS": "views,slowreg,slowlearn",
-                "RELOC_JOB_HEARTBEAT_S": "1", "RELOC_JOB_TTL_S": "900", "RELOC_JOB_RETRIES": "2",
-                "RELOC_TEST_REGISTER_S": str(register_s), "RELOC_TEST_LEARN_S": str(learn_s),
-                "PYTHONPATH": str(REPO)})
-    return env
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return serve_env(model_root, RELOC_LOG_LEVEL="INFO", RELOC_LOG_JSON="false", RELOC_STORE="redis",
+                     RELOC_REDIS_URL=redis_url, RELOC_REDIS_PREFIX=prefix, RELOC_PLUGINS=PLUGINS,
+                     RELOC_METHODS="views,slowreg,slowlearn", RELOC_JOB_HEARTBEAT_S="1", RELOC_JOB_TTL_S="900",
+                     RELOC_JOB_RETRIES="2", RELOC_TEST_REGISTER_S=str(register_s), RELOC_TEST_LEARN_S=str(learn_s),
+                     PYTHONPATH=str(REPO))
 
 
 class Proc:
@@ -83,25 +69,14 @@ class Deployment:
 
     def __init__(self, env: dict[str, str], logs: Path) -> None:
         self.env, self.logs = env, logs
-        self.api: Proc | None = None
+        self.api: ServeProcess | None = None
         self.workers: list[Proc] = []
         self.url = ""
 
     def start_api(self) -> None:
-        port = free_port()
-        self.url = f"http://127.0.0.1:{port}"
-        self.api = Proc([RELOC, "serve", "--port", str(port)], self.env, self.logs / f"api-{port}.log")
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            if self.api.proc.poll() is not None:
-                raise RuntimeError(self.api.log_path.read_text())
-            try:
-                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        raise RuntimeError("API not ready")
+        self.api = ServeProcess(self.env, self.logs / f"api-{time.monotonic_ns()}.log")
+        self.url = self.api.url
+        self.api.wait_ready()
 
     def start_worker(self) -> Proc:
         import redis
@@ -122,7 +97,7 @@ class Deployment:
         for w in self.workers:
             w.stop()
         if self.api is not None:
-            self.api.stop()
+            self.api.kill(signal.SIGTERM)
 
     # ------------------------------------------------------------------ calls
     def put(self, scene_id: str, room, wait: bool = False) -> httpx.Response:
@@ -311,7 +286,7 @@ def test_queued_jobs_survive_an_api_restart(deploy, room):
     d = deploy(register_s=0.2, workers=0)
     ids = [d.put(f"s{i}", room).json()["job_id"] for i in range(3)]
     assert all(d.job(i)["status"] == "queued" for i in ids)
-    d.api.stop()
+    d.api.kill(signal.SIGTERM)
     d.start_api()
     assert all(d.job(i)["status"] == "queued" for i in ids)
     d.start_worker()
