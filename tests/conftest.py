@@ -327,12 +327,19 @@ def redis_url(request, tmp_path_factory):
 
 @pytest.fixture
 def redis_prefix(redis_url):
-    """A key prefix of its own per test; every key under it is deleted afterwards."""
+    """A key prefix of its own per test; every key under it, and RQ's keys of job queues named
+    under it, are deleted afterwards."""
+    import redis
+
+    from service.jobs.queue import purge_queues
     from service.store.redis import RedisStore
 
     prefix = f"reloc-test-{uuid.uuid4().hex[:12]}:"
     yield prefix
     RedisStore(redis_url, prefix=prefix).purge()
+    client = redis.Redis.from_url(redis_url)
+    purge_queues(client, prefix)  # RQ's keys of the test's job queues
+    client.close()
 
 
 @pytest.fixture

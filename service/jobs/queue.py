@@ -50,7 +50,7 @@ from service.jobs.stats import RedisStats, queue_lines
 from service.jobs.work import Registrar, claim_of, perform
 from service.settings import Settings
 from service.store.base import CANCELLED, COMMITTED, SceneStore
-from service.store.redis import unavailable_as_error
+from service.store.redis import glob_escape, unavailable_as_error
 
 log = logging.getLogger("reloc.jobs")
 
@@ -209,6 +209,39 @@ class QueueJobs(JobQueue):
 
     def close(self) -> None:
         self.r.close()
+
+
+def purge_queues(client: redis.Redis, prefix: str) -> int:
+    """Delete RQ's keys of the queues named under `prefix` (the queues, their registries, their
+    jobs and results: tests and benches on a shared Redis); how many keys went."""
+    from rq.registry import (
+        CanceledJobRegistry,
+        DeferredJobRegistry,
+        FailedJobRegistry,
+        FinishedJobRegistry,
+        ScheduledJobRegistry,
+    )
+
+    n = 0
+    for key in {m.decode() for m in client.smembers("rq:queues")}:
+        name = key.removeprefix(Queue.redis_queue_namespace_prefix)
+        if not name.startswith(prefix):
+            continue
+        queue = Queue(name, connection=client)
+        ids = set(queue.get_job_ids())
+        for registry in (StartedJobRegistry, FinishedJobRegistry, FailedJobRegistry, DeferredJobRegistry,
+                         ScheduledJobRegistry, CanceledJobRegistry):
+            ids.update(registry(queue=queue).get_job_ids())
+        for job_id in ids:
+            try:
+                Job.fetch(job_id, connection=client).delete(remove_from_queue=False, delete_dependents=True)
+                n += 1
+            except NoSuchJobError:  # expired meanwhile
+                pass
+        queue.delete(delete_jobs=True)
+    for key in client.scan_iter(match=f"rq:*{glob_escape(prefix)}*", count=500):
+        n += int(client.delete(key))
+    return n
 
 
 # ---------------------------------------------------------------------- worker side

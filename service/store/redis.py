@@ -297,12 +297,12 @@ class RedisStore(SceneStore):
         """Delete every key under this store's prefix (tests and tear-down); returns the count."""
         n = 0
         with unavailable_as_error():
-            for key in self._r.scan_iter(match=f"{_glob_escape(self.prefix)}*", count=500):
+            for key in self._r.scan_iter(match=f"{glob_escape(self.prefix)}*", count=500):
                 n += int(self._r.delete(key))
         return n
 
 
-def _glob_escape(s: str) -> str:
+def glob_escape(s: str) -> str:
     return "".join(f"\\{c}" if c in "*?[]\\" else c for c in s)
 
 

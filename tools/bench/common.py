@@ -443,43 +443,17 @@ class BenchRedis:
         return RedisStore(self.url, prefix=self.prefix)
 
     def purge_queues(self) -> int:
-        """Delete RQ's keys of the job queues named under this run's prefix (the queues, their
-        registries, their jobs and results); the store's purge leaves RQ's `rq:*` keys."""
+        """Delete RQ's keys of the job queues named under this run's prefix (the store's purge
+        leaves RQ's `rq:*` keys)."""
         import redis
-        from rq import Queue
-        from rq.job import Job
-        from rq.registry import (
-            CanceledJobRegistry,
-            DeferredJobRegistry,
-            FailedJobRegistry,
-            FinishedJobRegistry,
-            ScheduledJobRegistry,
-            StartedJobRegistry,
-        )
+
+        from service.jobs.queue import purge_queues
 
         r = redis.Redis.from_url(self.url)
-        n = 0
-        names = {m.decode() for m in r.smembers("rq:queues")}
-        for key in names:
-            name = key.removeprefix(Queue.redis_queue_namespace_prefix)
-            if not name.startswith(self.prefix):
-                continue
-            queue = Queue(name, connection=r)
-            ids = set(queue.get_job_ids())
-            for registry in (StartedJobRegistry, FinishedJobRegistry, FailedJobRegistry, DeferredJobRegistry,
-                             ScheduledJobRegistry, CanceledJobRegistry):
-                ids.update(registry(queue=queue).get_job_ids())
-            for job_id in ids:
-                try:
-                    Job.fetch(job_id, connection=r).delete(remove_from_queue=False, delete_dependents=True)
-                    n += 1
-                except Exception:  # expired meanwhile
-                    pass
-            queue.delete(delete_jobs=True)
-        for key in r.scan_iter(match=f"rq:*{_glob_escape(self.prefix)}*", count=500):
-            n += int(r.delete(key))
-        r.close()
-        return n
+        try:
+            return purge_queues(r, self.prefix)
+        finally:
+            r.close()
 
     def __exit__(self, *exc) -> None:
         import shutil
@@ -494,10 +468,6 @@ class BenchRedis:
                 self.proc.wait(10)
             if self._tmp:
                 shutil.rmtree(self._tmp, ignore_errors=True)
-
-
-def _glob_escape(s: str) -> str:
-    return "".join(f"\\{c}" if c in "*?[]\\" else c for c in s)
 
 
 class ChildProcess:
