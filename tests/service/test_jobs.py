@@ -80,6 +80,7 @@ def test_registration_answers_once_localisable_and_learning_follows(serve, room)
     assert 'reloc_job_duration_seconds_count{kind="learn"} 1' in text
 
 
+@pytest.mark.slow
 def test_accepted_registration_shows_progress_and_can_be_cancelled(serve, room):
     c = serve(register_s=3.0)
     assert put(c, room).status_code == 201
@@ -99,6 +100,7 @@ def test_accepted_registration_shows_progress_and_can_be_cancelled(serve, room):
     assert c.get(f"/admin/jobs/{job_id}").status_code == 401
 
 
+@pytest.mark.slow
 def test_a_replacement_cancels_the_learning_of_the_version_it_replaces(serve, room):
     c = serve(learn_s=4.0)
     first = put(c, room).json()

@@ -155,6 +155,7 @@ def deploy(model_root, redis_url, redis_prefix, tmp_path):
         d.stop()
 
 
+@pytest.mark.slow
 def test_accepted_job_polls_to_done_and_learning_adds_its_method(deploy, room, frame):
     d = deploy(register_s=0.5, learn_s=4.0)
     r = d.put("room", room)
