@@ -129,11 +129,7 @@ class Runtime:
         wait, 201 / 200 and the SceneInfo once the scene can be localised (202 and the job when
         that takes longer than register_wait_s). A failed job raises JobFailed."""
         loop = asyncio.get_running_loop()
-        # what is wrong with the upload at a glance is a 422 now, not a failed job later
-        self.registrar.model_name(upload.model)
-        check_upload(upload.mesh, upload.mesh_name, upload.semantic, upload.semantic_name, upload.dynamic_classes,
-                     upload.up, self.settings.max_vertices)
-        job = await loop.run_in_executor(None, self.jobs.submit, "register", upload.scene_id, {}, upload.dumps())
+        job = await loop.run_in_executor(None, self._submit, upload)
         if wait:
             job = await self.jobs.wait(job["job_id"], self.settings.register_wait_s)
         status = job["status"]
@@ -153,6 +149,14 @@ class Runtime:
         # this worker's first localisation in the new version should not pay for loading it
         await loop.run_in_executor(None, self._warm, upload.scene_id)
         return (200 if replaced else 201), info
+
+    def _submit(self, upload: Upload) -> dict[str, Any]:
+        """Queue the registration (off the event loop: the checks read the upload, pickling
+        copies it); what is wrong with it at a glance is a 422 now, not a failed job later."""
+        self.registrar.model_name(upload.model)
+        check_upload(upload.mesh, upload.mesh_name, upload.semantic, upload.semantic_name, upload.dynamic_classes,
+                     upload.up, self.settings.max_vertices)
+        return self.jobs.submit("register", upload.scene_id, {}, upload.dumps())
 
     def _after_job(self, job: dict[str, Any]) -> None:
         """In the embedded setup: load the methods a learn job added while nobody waits."""

@@ -50,6 +50,11 @@ def job_record(job_id: str, kind: str, scene_id: str, status: str, progress: flo
             "eta_s": None if eta_s is None else round(float(eta_s), 1), "error": error, "result": result, **extra}
 
 
+def shown(params: dict[str, Any]) -> dict[str, Any]:
+    """What of a job's params its record shows: a learn job's version."""
+    return {"version": params["version"]} if "version" in params else {}
+
+
 class Tracker:
     """Progress of one running job with its ETA, from the fraction of its work done.
 

@@ -27,6 +27,7 @@ from service.jobs.base import (
     JobQueue,
     Tracker,
     job_record,
+    shown,
 )
 from service.jobs.stats import LocalStats, queue_lines
 from service.jobs.work import Registrar, claim_of, perform
@@ -84,7 +85,7 @@ class InlineJobs(JobQueue):
             if sum(1 for j in self._jobs.values() if j.record["status"] == "queued" and j.record["kind"] == kind) \
                     >= self.max_queued:
                 raise Saturated(f"{kind} jobs", 5)
-            job = _Job(job_record(job_id, kind, scene_id, "queued", **_extra(params)), params, blob)
+            job = _Job(job_record(job_id, kind, scene_id, "queued", **shown(params)), params, blob)
             self._jobs[job_id] = job
             if kind == "learn":
                 self._learning[scene_id] = job_id
@@ -193,7 +194,3 @@ class InlineJobs(JobQueue):
         for pool in self._pools.values():
             pool.shutdown(wait=True, cancel_futures=True)
 
-
-def _extra(params: dict[str, Any]) -> dict[str, Any]:
-    """The params a Job record shows (a learn job's version)."""
-    return {"version": params["version"]} if "version" in params else {}

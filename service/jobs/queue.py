@@ -45,6 +45,7 @@ from service.jobs.base import (
     JobQueue,
     Tracker,
     job_record,
+    shown,
 )
 from service.jobs.stats import RedisStats, queue_lines
 from service.jobs.work import Registrar, claim_of, perform
@@ -107,7 +108,7 @@ class QueueJobs(JobQueue):
                       description=f"{kind} {scene_id}", meta={"kind": kind, "scene_id": scene_id, **params})
         if kind == "learn":
             self.r.set(self._learning_key(scene_id), job_id, ex=ttl)
-        return job_record(job_id, kind, scene_id, "queued", **_shown(params))
+        return job_record(job_id, kind, scene_id, "queued", **shown(params))
 
     def _fetch(self, job_id: str) -> Job:
         try:
@@ -146,7 +147,7 @@ class QueueJobs(JobQueue):
         return job_record(job_id, kind, scene_id, ours, progress, eta, error, result,
                           attempts=int(attempts or 0), created_at=_iso(job.created_at),
                           started_at=_iso(job.started_at), ended_at=_iso(job.ended_at), worker=job.worker_name,
-                          **_shown(meta))
+                          **shown(meta))
 
     @_reachable
     def failure(self, job_id: str) -> Failure | None:
@@ -338,6 +339,3 @@ def _iso(t: datetime | None) -> str | None:
         return None
     return (t if t.tzinfo is None else t.astimezone(UTC)).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
-
-def _shown(params: dict[str, Any]) -> dict[str, Any]:
-    return {"version": params["version"]} if "version" in params else {}

@@ -19,7 +19,7 @@ from methods.base import DEFAULT_MODEL, Method, MethodUnavailable, Registration
 from service.errors import NotReady, UnknownModel
 from service.jobs.base import Cancelled, Failure, JobFinished, JobNotFound, JobQueue, Tracker
 from service.scene.load import MeshError, load_scene_mesh
-from service.scene.registration import prepare_record
+from service.scene.registration import prepare_artifacts, prepare_record
 from service.settings import Settings
 from service.store.base import COMMITTED, ClaimTaken, SceneStore, StoreUnavailable, VersionConflict
 
@@ -128,15 +128,12 @@ class Registrar:
             raise VersionConflict(f"scene {scene_id!r} version {version} is no longer current")
         progress(0.02)
         steps: dict[str, float] = {}
-        clock = StageClock(steps)
-        methods = [self.methods[name] for name in self.learned]
-        artifacts = {}
-        for i, method in enumerate(methods):
-            step = progress.part(0.02 + 0.96 * i / len(methods), 0.02 + 0.96 * (i + 1) / len(methods))
-            try:
-                artifacts[method.name] = method.prepare(Registration(record.mesh, record.model, [], step), clock)
-            except MethodUnavailable as exc:
-                raise NotReady(str(exc)) from exc
+        try:
+            learning = [self.methods[name] for name in self.learned]
+            artifacts = prepare_artifacts(Registration(record.mesh, record.model), learning, StageClock(steps),
+                                          progress.part(0.02, 0.98))
+        except MethodUnavailable as exc:
+            raise NotReady(str(exc)) from exc
         info = self.store.add_artifacts(scene_id, version, artifacts, claim=claim)
         progress(1.0)
         log.info("scene learned", extra={"scene_id": scene_id, "version": version, "methods": sorted(artifacts),
@@ -202,10 +199,10 @@ def submit_learning(jobs: JobQueue, scene_id: str, version: int) -> dict[str, An
     previous = jobs.learning(scene_id)
     if previous is not None:
         try:
-            if jobs.get(previous).get("version") != version:
-                jobs.cancel(previous)
-            else:
-                return jobs.get(previous)
+            job = jobs.get(previous)
+            if job.get("version") == version:
+                return job
+            jobs.cancel(previous)
         except (JobFinished, JobNotFound):
             pass
     return jobs.submit("learn", scene_id, {"version": version})

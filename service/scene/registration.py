@@ -13,7 +13,7 @@ import numpy as np
 
 from core.mesh import MeshArrays, SceneMesh
 from core.timing import StageClock
-from methods.base import LoadedScene, Method, MethodUnavailable, Registration
+from methods.base import Artifacts, LoadedScene, Method, MethodUnavailable, Registration
 from service.store.base import SceneRecord
 
 log = logging.getLogger("reloc.registration")
@@ -31,15 +31,23 @@ def prepare_record(mesh: SceneMesh, methods: list[Method[Any, Any]], scene_id: s
     if arrays.semantic_colors is not None:
         arrays = dataclasses.replace(arrays, semantic_colors=np.ascontiguousarray(arrays.semantic_colors, np.uint8))
     clock.lap("normals")
+    artifacts = prepare_artifacts(Registration(arrays, model, list(keyframes or [])), methods, clock, progress)
+    record = SceneRecord(scene_id, model, arrays, datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ"), artifacts)
+    record.check()
+    return record
+
+
+def prepare_artifacts(registration: Registration, methods: list[Method[Any, Any]], clock: StageClock,
+                      progress: Callable[[float], None] | None = None) -> dict[str, Artifacts]:
+    """Each of `methods`' artifacts (in order: a composition after its parts) of one
+    registration; progress: the fraction of the whole done, each method an equal share."""
     report = progress or (lambda _f: None)
     artifacts = {}
     for i, method in enumerate(methods):
         def step(f: float, i: int = i) -> None:
             report((i + min(max(f, 0.0), 1.0)) / len(methods))
-        artifacts[method.name] = method.prepare(Registration(arrays, model, list(keyframes or []), step), clock)
-    record = SceneRecord(scene_id, model, arrays, datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ"), artifacts)
-    record.check()
-    return record
+        artifacts[method.name] = method.prepare(dataclasses.replace(registration, progress=step), clock)
+    return artifacts
 
 
 def load_record(record: SceneRecord, methods: list[Method[Any, Any]]) -> LoadedScene:

@@ -101,12 +101,8 @@ def run(args: argparse.Namespace) -> int:
                "server_log": log, "phases": {}}
     for name, res in phases.items():
         scene_ms = [float(t.get("scene", np.nan)) for t in res.server_timing]
-        figures["phases"][name] = {"latency_ms": common.summarise(res.latencies_ms),
-                                   "server_scene_ms": common.summarise(scene_ms),
-                                   "server_total_ms": common.summarise(res.server_total_ms),
-                                   "requests_per_s": res.requests_per_s, "errors": res.errors,
+        figures["phases"][name] = {**res.figures(), "server_scene_ms": common.summarise(scene_ms),
                                    "cache_misses": sum(map(common.missed, res.server_timing)),
-                                   "statuses": res.statuses,
                                    "concurrency": args.concurrency if name == "spread" else 1}
     _report(figures)
     common.write_json(args.out, figures)
