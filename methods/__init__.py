@@ -20,6 +20,7 @@ REGISTRY: dict[str, str] = {
     "views": "methods.views:Views",
     "paper": "methods.paper:Paper",
     "hybrid": "methods.hybrid:Hybrid",
+    "gatsloc": "methods.gatsloc:GatsLoc",
 }
 
 

@@ -192,10 +192,12 @@ class Method(abc.ABC, Generic[C, S]):
 
 @dataclass
 class Resources:
-    """What a worker has loaded once for every scene: the ONNX model bundles by name."""
+    """What a worker has loaded once for every scene: the ONNX model bundles by name, and the
+    models directory methods load their own networks from ('' = the repository's)."""
 
     models: dict[str, Any] = field(default_factory=dict)
     default_model: str = ""
+    models_dir: str = ""
 
     def model(self, name: str | None) -> Any:
         name = name or self.default_model

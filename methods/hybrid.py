@@ -1,7 +1,10 @@
-"""'hybrid': views' verification with the paper method's RANSAC pose as one more candidate.
+"""'hybrid': views' verification with the best RANSAC poses of 'gatsloc' as more candidates.
 
-A composition: it reads the artifacts and state of 'views' and 'paper' and stores nothing of
-its own; the answer's confidence and status are the views method's.
+A composition: it reads the artifacts and state of 'views' and 'gatsloc' and stores nothing of
+its own. The learned method's few best poses (distinct inlier sets) join the retrieved views
+in the same ICP verification, so a camera the view index never sampled (low, high, rolled,
+far from every rendered eye) can still be answered; the answer's confidence and status are
+the views method's.
 """
 from __future__ import annotations
 
@@ -11,7 +14,7 @@ from typing_extensions import override
 
 from core.timing import StageClock
 from methods.base import Artifacts, Frame, LoadedScene, Method, Outcome, Registration, Resources
-from methods.paper import Paper, PaperConfig
+from methods.gatsloc import GatsLoc, GatsLocConfig
 from methods.views import Views, ViewsConfig
 
 
@@ -20,7 +23,7 @@ class HybridConfig:
     """The two methods' configs; the answer's checks and status are the views method's."""
 
     views: ViewsConfig = field(default_factory=ViewsConfig)
-    paper: PaperConfig = field(default_factory=PaperConfig)
+    gatsloc: GatsLocConfig = field(default_factory=GatsLocConfig)
 
     @property
     def min_valid_depth(self) -> float:
@@ -30,14 +33,13 @@ class HybridConfig:
 class Hybrid(Method[HybridConfig, None]):
     name = "hybrid"
     Config = HybridConfig
-    presets = {"default": {}}
-    requires = ("views", "paper")
-    needs_models = True
+    presets = {"default": {}, "sparse": {"views": {"index": {"positions": 24}}, "gatsloc": {"learn": {"views": 96}}}}
+    requires = ("views", "gatsloc")
 
     def __init__(self, config: HybridConfig, resources: Resources | None = None) -> None:
         super().__init__(config, resources)
         self.views = Views(config.views, self.resources)
-        self.paper = Paper(config.paper, self.resources)
+        self.gatsloc = GatsLoc(config.gatsloc, self.resources)
 
     @override
     def prepare(self, registration: Registration, clock: StageClock) -> Artifacts:
@@ -48,6 +50,6 @@ class Hybrid(Method[HybridConfig, None]):
         return None
 
     def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
-        estimate, corr = self.paper.hypothesis(frame, scene, clock)
-        extra = None if estimate.world_from_camera is None else estimate.world_from_camera[None]
-        return self.views.verify(frame, scene.state(self.views.name), clock, extra, len(corr))
+        poses, correspondences = self.gatsloc.hypotheses(frame, scene, clock)
+        extra = poses if len(poses) else None
+        return self.views.verify(frame, scene.state(self.views.name), clock, extra, correspondences)

@@ -1,4 +1,5 @@
-"""`reloc serve | worker | register | openapi | config | synth | eval | results | train | export | bench | render-bench`
+"""`reloc serve | worker | register | openapi | config | synth | eval | routing | results | train | train-grid |
+export | bench | render-bench`
 
 Each subcommand lives in its own module exposing `add_arguments(parser)` and `run(args)`;
 this file only wires them, importing a module when its command runs so that `reloc serve`
@@ -20,7 +21,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "render-bench": ("scenes.synth.bench", "time the RGB-D renderer"),
     "results": ("tools.results", "run the evaluations and benchmarks and write docs/results.md"),
     "eval": ("tools.eval.run", "evaluate localisation on a dataset split (RIO10 metrics)"),
+    "routing": ("tools.eval.routing", "measure the 'gatsloc' routing level by level on frames with known poses"),
     "train": ("models.train.cli", "train the GATs-Loc networks (PyTorch)"),
+    "train-grid": ("models.train.grid_train", "train the generic grid encoder of 'gatsloc' (PyTorch)"),
     "export": ("models.train.export", "export trained networks to ONNX"),
     "bench": ("tools.bench.cli", "latency, throughput and scale benchmarks"),
 }

@@ -64,7 +64,7 @@ class Runtime:
                  metrics: Metrics | None = None, overrides: dict[str, dict[str, Any]] | None = None) -> None:
         self.settings, self.store, self.bundles = settings, store, bundles
         self.metrics = metrics or Metrics()
-        self.resources = Resources(bundles, default_model(bundles))
+        self.resources = Resources(bundles, default_model(bundles), models_dir=str(settings.models_dir))
         presets = settings.presets
         self.methods: dict[str, Method[Any, Any]] = {
             name: registry.build(name, presets, self.resources, (overrides or {}).get(name))

@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     needs = any(build(n, settings.presets).needs_models for n in names)
     # a worker has the machine's cores to itself but for the localisations it yields to
     bundles = load_models(settings.models_dir, max(1, len(os.sched_getaffinity(0)))) if needs else {}
-    resources = Resources(bundles, default_model(bundles))
+    resources = Resources(bundles, default_model(bundles), models_dir=str(settings.models_dir))
     methods = {n: build(n, settings.presets, resources) for n in names}
     registrar = Registrar(settings, store, methods, bundles)
     jobs = QueueJobs(settings, store)

@@ -56,19 +56,32 @@ def full_plan(work: str, data: str) -> list[Step]:
                                "--seed", "12", "--held-out", "47"], done_when=f"{d}/calib48/.complete"),
         Step("eval-calib48", [*ev, f"{d}/calib48", "--split", "val", "--methods", "ours", "--fresh",
                               "--out", f"{w}/eval-calib48.json"], f"{w}/eval-calib48.json"),
-        Step("eval-heldout", [*ev, f"{d}/heldout", "--split", "test", "--methods", "ours", "paper", "hybrid",
-                              "retrieval", "--stride", "3", "--fresh", "--out", f"{w}/eval-heldout.json"],
+        Step("eval-heldout", [*ev, f"{d}/heldout", "--split", "test", "--methods", "ours", "gatsloc", "hybrid",
+                              "paper", "retrieval", "--stride", "3", "--fresh", "--out", f"{w}/eval-heldout.json"],
              f"{w}/eval-heldout.json"),
+        # the paper's protocol: learning from configuration 01's frames as well as renders
+        Step("eval-heldout-paper-protocol", [*ev, f"{d}/heldout", "--split", "test", "--methods", "gatsloc",
+                                             "--keyframes", "train/2", "--stride", "3", "--fresh",
+                                             "--out", f"{w}/eval-heldout-paper-protocol.json"],
+             f"{w}/eval-heldout-paper-protocol.json"),
+        Step("routing-heldout", ["routing", f"{d}/heldout", "--split", "test", "--stride", "6",
+                                 "--out", f"{w}/routing-heldout.json", "--figure", f"{w}/routing-heldout.png"],
+             f"{w}/routing-heldout.json"),
         Step("eval-heldout-30k", [*ev, f"{d}/heldout", "--split", "test", "--methods", "ours", "--stride", "3",
                                   "--fresh", "--mesh-vertices", "30000", "--out", f"{w}/eval-heldout-30k.json"],
              f"{w}/eval-heldout-30k.json"),
         Step("eval-kitchen", [*ev, os.path.relpath(KITCHEN), "--split", "test", "--methods", "ours", "--stride", "1",
                               "--fresh", "--out", f"{w}/eval-kitchen.json"], f"{w}/eval-kitchen.json",
              needs=_kitchen_missing),
+        Step("eval-kitchen-learned", [*ev, os.path.relpath(KITCHEN), "--split", "test", "--methods", "gatsloc",
+                                      "hybrid", "--stride", "3", "--fresh", "--out", f"{w}/eval-kitchen-learned.json"],
+             f"{w}/eval-kitchen-learned.json", needs=_kitchen_missing),
         Step("bench-stages", ["bench", "stages", *bench_scene, "--out", f"{w}/bench-stages.json"],
              f"{w}/bench-stages.json"),
         Step("bench-stages-paper", ["bench", "stages", *bench_scene, "--fpfh-runs", "0", "--method", "paper",
                                     "--out", f"{w}/bench-stages-paper.json"], f"{w}/bench-stages-paper.json"),
+        Step("bench-stages-gatsloc", ["bench", "stages", *bench_scene, "--fpfh-runs", "0", "--method", "gatsloc",
+                                      "--out", f"{w}/bench-stages-gatsloc.json"], f"{w}/bench-stages-gatsloc.json"),
         Step("bench-http", ["bench", "http", *bench_scene, "--concurrency", "1,2,4,8", "--workers", "1,2",
                             "--requests", "60", "--out", f"{w}/bench-http.json"], f"{w}/bench-http.json"),
         Step("bench-registration", ["bench", "registration", *bench_scene, "--sizes", "25000,50000,100000,200000",
@@ -147,6 +160,7 @@ def speed_rows(steps: dict[str, Step]) -> list[str]:
         return f"`{steps[key].command()}`"
 
     for key, label in (("bench-stages", "one localisation in process, default method"),
+                       ("bench-stages-gatsloc", "one localisation in process, `gatsloc`"),
                        ("bench-stages-paper", "one localisation in process, `paper`")):
         fig = _load(steps[key].out) if key in steps else None
         if fig:
@@ -240,8 +254,11 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None) -> 
     by_key = {s.key: s for s in steps}
     labels = [("48 unseen rooms, `calib48` val, changed configuration", "eval-calib48"),
               ("unseen rooms, `heldout` test, every 3rd frame", "eval-heldout"),
+              ("the same, learning also from configuration 01's frames (the paper's protocol)",
+               "eval-heldout-paper-protocol"),
               ("the same rooms decimated to 30k vertices", "eval-heldout-30k"),
               ("7-Scenes redkitchen, real Kinect frames, test half", "eval-kitchen"),
+              ("the same, every 3rd frame, learned methods", "eval-kitchen-learned"),
               ("tiny synthetic set", "eval-tiny")]
     rows = [(label, by_key[key]) for label, key in labels if key in by_key]
     recipes = [s for s in steps if s.argv[0] == "synth"]

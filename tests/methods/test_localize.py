@@ -36,8 +36,10 @@ def resources(bundles) -> Resources:
 
 @pytest.fixture(scope="module")
 def methods(resources):
-    """The three methods of the registry with their default configs, one resources object."""
-    return {name: build(name, resources=resources) for name in ("views", "paper", "hybrid")}
+    """The methods of the registry with their default configs (the learned ones with fewer
+    views), one resources object."""
+    return {name: build(name, {"gatsloc": "sparse", "hybrid": "sparse"}, resources)
+            for name in ("views", "paper", "gatsloc", "hybrid")}
 
 
 @pytest.fixture(scope="module")
@@ -58,8 +60,8 @@ def prepared(methods, resources, room):
 def test_prepare_record(prepared, methods, room):
     record, scene = prepared
     n = len(room.vertices)
-    assert record.info()["methods"] == ["hybrid", "paper", "views"] and scene.version == 1
-    assert sorted(scene.states) == ["hybrid", "paper", "views"]
+    assert record.info()["methods"] == ["gatsloc", "hybrid", "paper", "views"] and scene.version == 1
+    assert sorted(scene.states) == ["gatsloc", "hybrid", "paper", "views"]
     np.testing.assert_array_equal(record.mesh.static, ~room.movable)
     assert record.mesh.normals.shape == (n, 3)
     np.testing.assert_array_equal(record.mesh.semantic_colors, room.semantic)  # for the methods that learn later
@@ -134,13 +136,13 @@ def test_views_outcome_is_reproducible(prepared, methods, frame):
 
 
 @pytest.mark.slow
-def test_hybrid_verifies_the_paper_pose_among_the_views(prepared, methods, frame):
-    """The composition runs the paper method's hypothesis (encode, route, RANSAC) and the views
-    method's verification; its answer is described by the views method's features."""
+def test_hybrid_verifies_the_learned_poses_among_the_views(prepared, methods, frame):
+    """The composition runs the learned method's hypotheses (encode, route, RANSAC) and the
+    views method's verification; its answer is described by the views method's features."""
     _, scene = prepared
     out = methods["hybrid"].localize(decoded(frame), scene)
     assert out.method == "hybrid" and out.world_from_camera is not None
-    assert "encode" in out.timing_ms and "route" in out.timing_ms and "verify" in out.timing_ms
+    assert {"encode", "route", "hypotheses", "verify"} <= set(out.timing_ms)
     assert out.feature_names == VIEW_FEATURES and out.correspondences >= 0
 
 
@@ -165,7 +167,7 @@ def test_missing_depth_is_failed(lean, sparse_views, methods, frame):
 
 def test_a_worker_loads_only_the_methods_a_record_has(lean, methods):
     """A record registered for 'views' alone: a worker that runs every method loads the views
-    state and leaves out the paper method (no artifacts) and the hybrid, which requires it."""
+    state and leaves out the learned methods (no artifacts) and the hybrid, which requires one."""
     record, steps = lean
     assert record.info()["methods"] == ["views"] and "mesh_encoder" not in steps
     assert {"normals", "views", "icp_grid"} <= set(steps)
@@ -190,9 +192,9 @@ def test_a_method_whose_model_is_not_installed_is_left_out(prepared, room):
     """A worker without the model the scene was registered with loads every other method."""
     record, _ = prepared
     bare = Resources({}, "")
-    here = [build(name, resources=bare) for name in ("views", "paper", "hybrid")]
+    here = [build(name, resources=bare) for name in ("views", "paper", "gatsloc", "hybrid")]
     scene = load_record(record, here)
-    assert list(scene.states) == ["views"]
+    assert list(scene.states) == ["views", "gatsloc", "hybrid"]
     from methods.base import MethodUnavailable
 
     with pytest.raises(MethodUnavailable):

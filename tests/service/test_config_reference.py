@@ -14,5 +14,5 @@ def test_reference_names_every_setting_and_method():
     table = reference()
     for name in Settings.model_fields:
         assert f"`RELOC_{name.upper()}`" in table
-    for method in ("views", "paper", "hybrid"):
+    for method in ("views", "paper", "gatsloc", "hybrid"):
         assert f"| `{method}` |" in table

@@ -185,7 +185,7 @@ def test_the_methods_a_deployment_runs(monkeypatch):
     assert Settings(methods="views,paper").method_names == ["views", "paper"]
     assert Settings(method="paper").method_names == ["paper"]
     assert Settings(method="paper", methods="views").method_names == ["views", "paper"]
-    assert Settings(method="hybrid").method_names == ["views", "paper", "hybrid"]   # what it requires first
+    assert Settings(method="hybrid").method_names == ["views", "gatsloc", "hybrid"]   # what it requires first
     assert Settings(methods=" paper , views ,").method_names == ["paper", "views"]
     monkeypatch.setenv("RELOC_METHODS", "views,paper")
     monkeypatch.setenv("RELOC_METHOD", "paper")

@@ -45,7 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fpfh-runs", type=int, default=5, help="frames for the FPFH baseline (0 = skip it)")
     p.add_argument("--profile", help="also write a cProfile of the timed localisations here (.pstats)")
     p.add_argument("--route-chunk", type=int,
-                   help="RoutingConfig.chunk of the methods that route (paper, hybrid) for this run "
+                   help="RoutingConfig.chunk of the paper method's routing for this run "
                         "(default: the routing default)")
     common.add_method_arguments(p)
 
@@ -101,8 +101,6 @@ def route_overrides(names: list[str], chunk: int | None) -> dict[str, dict]:
     out: dict[str, dict] = {}
     if "paper" in names:
         out["paper"] = routing
-    if "hybrid" in names:
-        out["hybrid"] = {"paper": routing}
     return out
 
 

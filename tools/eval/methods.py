@@ -145,6 +145,7 @@ class OursMethod:
         needs_models = any(registry.method_class(n).needs_models for n in names)
         self.model_name = model or DEFAULT_MODEL
         self.model_dir = ""
+        self.resources_dir = models_root
         bundles = {}
         if needs_models:
             models = available_models(models_root)
@@ -153,7 +154,7 @@ class OursMethod:
                                    f"{models_root}/ (installed: {sorted(models) or 'none'}); pass --model NAME")
             self.model_dir = models[self.model_name]
             bundles[self.model_name] = ModelBundle.load(self.model_dir)
-        resources = Resources(bundles, self.model_name)
+        resources = Resources(bundles, self.model_name, models_dir=models_root)
         overrides = {n: {r: {"seed": seed} for r in registry.method_class(n).requires} or {"seed": seed}
                      for n in names}
         self.methods = [registry.build(n, self.presets, resources, overrides.get(n)) for n in names]
@@ -173,6 +174,11 @@ class OursMethod:
         from methods.base import describe
 
         stamp = ""
+        for m in self.methods:
+            encoder = getattr(m.config, "encoder", None)
+            path = os.path.join(self.resources_dir, str(encoder), "grid_encoder.onnx") if encoder else ""
+            if path and os.path.exists(path):
+                stamp += f":encoder={encoder}:{os.path.getsize(path)}:{int(os.path.getmtime(path))}"
         if self.model_dir:
             # Retrained weights under the same name must not reuse cached frames; the model card
             # and figures beside them may change without invalidating anything.
@@ -187,7 +193,8 @@ class OursMethod:
                 f":config={hashlib.sha1(configs.encode()).hexdigest()[:10]}")
 
     def prepare(self, assets: SceneAssets) -> None:
-        record = self._prepare(assets.mesh, self.methods, assets.name, self.model_name, assets.keyframes)
+        record = self._prepare(assets.mesh, self.methods, assets.name, self.model_name,
+                               assets.keyframes if self.keyframes else None)
         record.version = 1
         self.scene = self._load(record, self.methods)
 
@@ -251,4 +258,4 @@ class RetrievalMethod:
         return out
 
 
-METHOD_NAMES = ("ours", "paper", "hybrid", "oracle", "fpfh", "retrieval")
+METHOD_NAMES = ("ours", "paper", "hybrid", "gatsloc", "oracle", "fpfh", "retrieval")

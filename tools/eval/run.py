@@ -66,7 +66,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="report poses below this confidence as NaN (RIO10 penalises wrong poses, not NaN)")
     p.add_argument("--keyframes", metavar="SPLIT[/STRIDE]",
                    help="also run 'ours' with every STRIDE-th frame (default 5) of SPLIT of the same scene added "
-                        "to its view index as keyframes (per-scene refinement), reported as 'ours+keyframes'")
+                        "to its view index as keyframes (per-scene refinement), reported as 'ours+keyframes' (and "
+                        "'gatsloc+keyframes', which learns from them, and so on for each method listed)")
     p.add_argument("--mesh-vertices", type=int, default=0, metavar="N",
                    help="register each scene's mesh decimated to about N vertices (quadric decimation, colours from "
                         "the nearest source vertex), as a coarser scan or a simplified model would be; 0 = as stored")
@@ -75,14 +76,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fresh", action="store_true", help="ignore cached per-frame results")
 
 
+SERVICE_METHODS = ("ours", "paper", "hybrid", "gatsloc")
+
+
 def _make_methods(args: argparse.Namespace) -> list:
     explicit = args.methods is not None
     names = list(args.methods) if explicit else ["ours"] + (["oracle"] if args.oracle else []) + list(args.baseline)
     methods = []
     if args.keyframes:
-        names.append("ours+keyframes")
+        # every service method listed gets a twin that also learns from the keyframes
+        service = [n for n in names if n in SERVICE_METHODS] or ["ours"]
+        names += [f"{n}+keyframes" for n in service]
     for name in dict.fromkeys(names):
-        if name in ("ours", "paper", "hybrid"):
+        if name in SERVICE_METHODS:
             try:
                 methods.append(OursMethod(args.model, args.models_root, args.seed,
                                           {"ours": "views"}.get(name, name), preset=args.preset))
@@ -90,8 +96,10 @@ def _make_methods(args: argparse.Namespace) -> list:
                 if explicit or args.model:
                     raise
                 print(f"warning: skipping {name!r}: {exc}", file=sys.stderr)
-        elif name == "ours+keyframes":
-            methods.append(OursMethod(args.model, args.models_root, args.seed, "views", args.keyframes, args.preset))
+        elif name.endswith("+keyframes"):
+            base = name.removesuffix("+keyframes")
+            methods.append(OursMethod(args.model, args.models_root, args.seed, {"ours": "views"}.get(base, base),
+                                      args.keyframes, args.preset))
         elif name == "oracle":
             from core.ransac import RansacConfig
 

@@ -61,7 +61,7 @@ def test_routing_timer_restores_the_routing_functions(model_root):
 
 
 def test_route_chunk_reaches_every_method_that_routes(model_root):
-    """--route-chunk sets RoutingConfig.chunk of 'paper' and of the paper part of 'hybrid'."""
+    """--route-chunk sets RoutingConfig.chunk of 'paper'."""
     import argparse
 
     from methods.base import DEFAULT_MODEL
@@ -70,12 +70,11 @@ def test_route_chunk_reaches_every_method_that_routes(model_root):
 
     parser = argparse.ArgumentParser()
     stages.add_arguments(parser)
-    args = parser.parse_args(["--models-dir", str(model_root), "--method", "hybrid", "--route-chunk", "512"])
+    args = parser.parse_args(["--models-dir", str(model_root), "--method", "paper", "--route-chunk", "512"])
     bundle = ModelBundle.load(str(model_root / DEFAULT_MODEL), threads=1)
     runtime = stages._runtime(bundle, args)
     try:
-        assert list(runtime.methods) == ["views", "paper", "hybrid"]
+        assert list(runtime.methods) == ["paper"]
         assert runtime.methods["paper"].config.routing.chunk == 512
-        assert runtime.methods["hybrid"].paper.config.routing.chunk == 512
     finally:
         runtime.close()

@@ -1,0 +1,179 @@
+"""'gatsloc': GATs-Loc as a service. A generic grid encoder (trained once, frozen), per-scene vertex
+embeddings learned from renders of the registered mesh, vertices routed down the grid of the
+frame's cells, RANSAC-Kabsch on the routed correspondences, ICP.
+
+prepare (the learn job): render the mesh over the whole pose envelope, scatter the encoder's
+cell embeddings onto the vertices each view sees (`table`). localize: encode -> route
+(`match`) -> RANSAC-Kabsch -> ICP -> confidence. The pose comes from the frame's own
+correspondences only; `hypotheses` gives the best few RANSAC poses to compositions.
+"""
+from __future__ import annotations
+
+import os
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.icp import NO_GRID, IcpConfig, IcpTarget, icp_source_points, refine_icp, target_with_grid
+from core.ransac import PoseEstimate, RansacConfig, solve_pose
+from core.timing import StageClock
+from methods.base import (
+    DEFAULT_THRESHOLD,
+    Artifacts,
+    Frame,
+    LoadedScene,
+    Method,
+    MethodUnavailable,
+    Outcome,
+    Registration,
+    clipped,
+    failed,
+    status_of,
+)
+from methods.gatsloc import confidence
+from methods.gatsloc.encoder import GridEncoder, grid_input
+from methods.gatsloc.match import MatchConfig, Matches, TableMatrices, route
+from methods.gatsloc.table import LearnConfig, VertexTable, learn_table
+
+DEFAULT_ENCODER = "gatsloc-grid"
+MODELS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "models")
+
+_encoders: dict[str, GridEncoder] = {}
+_encoders_lock = threading.Lock()
+
+
+def grid_encoder(models_dir: str, name: str) -> GridEncoder:
+    """The installed grid encoder `name`, loaded once per process."""
+    folder = os.path.join(models_dir or MODELS_DIR, name)
+    with _encoders_lock:
+        if folder not in _encoders:
+            if not GridEncoder.present(folder):
+                raise MethodUnavailable(f"grid encoder {name!r} is not installed under {models_dir or MODELS_DIR}")
+            _encoders[folder] = GridEncoder(folder)
+        return _encoders[folder]
+
+
+@dataclass
+class GatsLocConfig:
+    """encoder: the installed grid encoder (a folder under the models directory);
+    confidence_threshold: below it an answer is 'limited'; min_valid_depth: fraction of pixels
+    with depth below which no pose is tried; icp: refine the RANSAC pose; hypotheses: RANSAC
+    poses handed to a composition's verification."""
+
+    encoder: str = DEFAULT_ENCODER
+    confidence_threshold: float = DEFAULT_THRESHOLD
+    min_valid_depth: float = 0.05
+    icp: bool = True
+    hypotheses: int = 4
+    seed: int = 0
+    learn: LearnConfig = field(default_factory=LearnConfig)
+    match: MatchConfig = field(default_factory=MatchConfig)
+    ransac: RansacConfig = field(default_factory=lambda: RansacConfig(inlier_threshold=0.08, min_inliers=8))
+    icp_config: IcpConfig = field(default_factory=IcpConfig)
+
+
+@dataclass
+class GatsLocState:
+    table: VertexTable
+    matrices: TableMatrices
+    target: IcpTarget
+    encoder: GridEncoder
+
+
+class GatsLoc(Method[GatsLocConfig, GatsLocState]):
+    name = "gatsloc"
+    Config = GatsLocConfig
+    presets = {
+        "default": {},
+        "no-icp": {"icp": False},
+        # fewer views learned: registration in a fraction of the time (tests, demos)
+        "sparse": {"learn": {"views": 96}},
+    }
+    learns = True
+    format = 1
+
+    def encoder(self) -> GridEncoder:
+        return grid_encoder(self.resources.models_dir, self.config.encoder)
+
+    def prepare(self, registration: Registration, clock: StageClock) -> Artifacts:
+        mesh = registration.mesh
+        enc = self.encoder()
+        table = learn_table(mesh.vertices, mesh.faces, mesh.colors, mesh.static, mesh.up, enc, self.config.learn,
+                            extra_views=registration.keyframes, progress=registration.progress)
+        clock.lap("learn_table")
+        meta = {"encoder": enc.name, "encoder_version": str(enc.meta.get("version", "")), "rows": len(table)}
+        return Artifacts(table.arrays(), meta, self.format)
+
+    def load(self, scene: LoadedScene) -> GatsLocState:
+        art, mesh = scene.artifacts[self.name], scene.mesh
+        table = VertexTable.from_arrays(art.arrays)
+        target = scene.shared("icp:static", lambda: target_with_grid(
+            mesh.vertices, mesh.faces, mesh.normals, mesh.colors, mesh.static, NO_GRID, None))
+        return GatsLocState(table, TableMatrices.of(table), target, self.encoder())
+
+    def matches(self, frame: Frame, state: GatsLocState, clock: StageClock) -> Matches:
+        gi = grid_input(frame.color, frame.depth, frame.intrinsics)
+        clock.lap("preprocess")
+        fine, coarse = state.encoder.encode(gi.x)
+        clock.lap("encode")
+        m = route(gi, fine, coarse, state.table, state.matrices, self.config.match)
+        clock.lap("route")
+        return m
+
+    def hypothesis(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> tuple[PoseEstimate, Matches]:
+        """The RANSAC-Kabsch pose of the frame's routed correspondences (no ICP)."""
+        state: GatsLocState = scene.state(self.name)
+        m = self.matches(frame, state, clock)
+        weights = np.clip(m.score, 1e-3, None) ** 4
+        estimate = solve_pose(m.camera, m.world, np.ones(len(m), bool), weights, self.config.ransac,
+                              np.random.default_rng(self.config.seed))
+        clock.lap("solve_pose")
+        return estimate, m
+
+    def hypotheses(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> tuple[np.ndarray, int]:
+        """(H, 4, 4) up to `hypotheses` RANSAC poses of distinct inlier sets, best first, and the
+        number of correspondences they came from."""
+        estimate, m = self.hypothesis(frame, scene, clock)
+        poses: list[np.ndarray] = []
+        remaining = np.ones(len(m), bool)
+        current = estimate
+        rng = np.random.default_rng(self.config.seed + 1)
+        while current.world_from_camera is not None and len(poses) < self.config.hypotheses:
+            poses.append(current.world_from_camera)
+            if current.inlier_mask is None:
+                break
+            idx = np.flatnonzero(remaining)
+            remaining[idx[current.inlier_mask]] = False
+            idx = np.flatnonzero(remaining)
+            if len(idx) < self.config.ransac.min_inliers:
+                break
+            current = solve_pose(m.camera[idx], m.world[idx], np.ones(len(idx), bool),
+                                 np.clip(m.score[idx], 1e-3, None) ** 4, self.config.ransac, rng)
+        clock.lap("hypotheses")
+        return (np.stack(poses) if poses else np.zeros((0, 4, 4))), len(m)
+
+    def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
+        cfg = self.config
+        estimate, m = self.hypothesis(frame, scene, clock)
+        if estimate.world_from_camera is None:
+            return failed(estimate.reason or "no_hypothesis", clock, estimate.inliers, len(m))
+        state: GatsLocState = scene.state(self.name)
+        world_from_camera = estimate.world_from_camera
+        icp_fitness = icp_rmse = None
+        if cfg.icp and len(state.target):
+            source = icp_source_points(frame.depth, frame.intrinsics, cfg.icp_config, np.random.default_rng(cfg.seed))
+            mask = estimate.inlier_mask if estimate.inlier_mask is not None else np.zeros(len(m), bool)
+            refined = refine_icp(world_from_camera, source, state.target, cfg.icp_config,
+                                 m.camera[mask], m.world[mask])
+            icp_fitness, icp_rmse = refined.fitness, refined.rmse
+            if refined.improved:
+                world_from_camera = refined.world_from_camera
+        clock.lap("refine_icp")
+        stats = (estimate.inliers, estimate.static_count, estimate.inlier_rmse, icp_fitness, icp_rmse,
+                 frame.depth_coverage)
+        conf = clipped(confidence.pose_confidence(*stats))
+        clock.lap("confidence")
+        status, reason = status_of(conf, cfg.confidence_threshold)
+        return Outcome(world_from_camera, conf, status, reason, int(estimate.inliers), clock.times, len(m),
+                       icp_fitness, confidence.confidence_features(*stats).tolist(), confidence.FEATURES)
