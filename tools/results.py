@@ -54,6 +54,9 @@ def full_plan(work: str, data: str) -> list[Step]:
                                "--seed", "11", "--held-out", "3"], done_when=f"{d}/heldout/.complete"),
         Step("synth-calib48", ["synth", "--out", f"{d}/calib48", "--scenes", "48", "--configs", "2", "--frames", "30",
                                "--seed", "12", "--held-out", "47"], done_when=f"{d}/calib48/.complete"),
+        Step("synth-envelope", ["synth", "--out", f"{d}/envelope", "--scenes", "3", "--configs", "2", "--frames", "30",
+                                "--seed", "13", "--held-out", "2", "--cameras", "envelope"],
+             done_when=f"{d}/envelope/.complete"),
         Step("eval-calib48", [*ev, f"{d}/calib48", "--split", "val", "--methods", "ours", "--fresh",
                               "--out", f"{w}/eval-calib48.json"], f"{w}/eval-calib48.json"),
         Step("eval-heldout", [*ev, f"{d}/heldout", "--split", "test", "--methods", "ours", "gatsloc", "hybrid",
@@ -64,6 +67,8 @@ def full_plan(work: str, data: str) -> list[Step]:
                                              "--keyframes", "train/2", "--stride", "3", "--fresh",
                                              "--out", f"{w}/eval-heldout-paper-protocol.json"],
              f"{w}/eval-heldout-paper-protocol.json"),
+        Step("eval-envelope", [*ev, f"{d}/envelope", "--split", "val", "--methods", "ours", "gatsloc", "hybrid",
+                               "--fresh", "--out", f"{w}/eval-envelope.json"], f"{w}/eval-envelope.json"),
         Step("routing-heldout", ["routing", f"{d}/heldout", "--split", "test", "--stride", "6",
                                  "--out", f"{w}/routing-heldout.json", "--figure", f"{w}/routing-heldout.png"],
              f"{w}/routing-heldout.json"),
@@ -87,6 +92,8 @@ def full_plan(work: str, data: str) -> list[Step]:
         Step("bench-registration", ["bench", "registration", *bench_scene, "--sizes", "25000,50000,100000,200000",
                                     "--no-fpfh", "--out", f"{w}/bench-registration.json"],
              f"{w}/bench-registration.json"),
+        Step("bench-learn", ["bench", "registration", *bench_scene, "--sizes", "50000,100000", "--no-fpfh",
+                             "--method", "gatsloc", "--out", f"{w}/bench-learn.json"], f"{w}/bench-learn.json"),
         Step("bench-scenes", ["bench", "scenes", *bench_scene, "--out", f"{w}/bench-scenes.json"],
              f"{w}/bench-scenes.json"),
         Step("bench-jobs", ["bench", "jobs", *bench_scene, "--out", f"{w}/bench-jobs.json"], f"{w}/bench-jobs.json"),
@@ -173,12 +180,12 @@ def speed_rows(steps: dict[str, Step]) -> list[str]:
             out.append(f"| HTTP, {r['workers']} worker(s), concurrency {r['concurrency']} | {_ms(r['latency_ms'])}; "
                        f"{r['requests_per_s']:.1f} localisations/s, errors {sum((r.get('errors') or {}).values())} | "
                        f"{command('bench-http')} |")
-    fig = _load(steps["bench-registration"].out) if "bench-registration" in steps else None
-    for r in (fig or {}).get("sizes", []):
-        held = r.get("rss_held_mb")
-        out.append(f"| registration, {r['vertices']} vertices | {r['total_ms'] / 1000:.1f} s; a worker holds "
-                   f"{_f(held, 0)} MB; {_f(r.get('record_arrays_mb'), 0)} MB in the store | "
-                   f"{command('bench-registration')} |")
+    for key, what in (("bench-registration", "registration"), ("bench-learn", "`gatsloc` learning (its whole record)")):
+        fig = _load(steps[key].out) if key in steps else None
+        for r in (fig or {}).get("sizes", []):
+            held = r.get("rss_held_mb")
+            out.append(f"| {what}, {r['vertices']} vertices | {r['total_ms'] / 1000:.1f} s; a worker holds "
+                       f"{_f(held, 0)} MB; {_f(r.get('record_arrays_mb'), 0)} MB in the store | {command(key)} |")
     fig = _load(steps["bench-scenes"].out) if "bench-scenes" in steps else None
     for name, p in (fig or {}).get("phases", {}).items():
         out.append(f"| {fig['scenes']} scenes in Redis, {fig['workers']} workers, phase {name} | "
@@ -257,6 +264,8 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None) -> 
               ("the same, learning also from configuration 01's frames (the paper's protocol)",
                "eval-heldout-paper-protocol"),
               ("the same rooms decimated to 30k vertices", "eval-heldout-30k"),
+              ("unseen rooms, cameras anywhere (0.25 m over the floor to under the ceiling, pitch and roll to "
+               "60 deg), `envelope` val", "eval-envelope"),
               ("7-Scenes redkitchen, real Kinect frames, test half", "eval-kitchen"),
               ("the same, every 3rd frame, learned methods", "eval-kitchen-learned"),
               ("tiny synthetic set", "eval-tiny")]

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from core.icp import NO_GRID, IcpConfig, IcpTarget, icp_source_points, refine_icp, target_with_grid
+from core.icp import NO_GRID, IcpConfig, IcpTarget, target_with_grid
 from core.ransac import PoseEstimate, RansacConfig, solve_pose
 from core.timing import StageClock
 from methods.base import (
@@ -27,14 +27,12 @@ from methods.base import (
     MethodUnavailable,
     Outcome,
     Registration,
-    clipped,
-    failed,
-    status_of,
 )
 from methods.gatsloc import confidence
 from methods.gatsloc.encoder import GridEncoder, grid_input
 from methods.gatsloc.match import MatchConfig, Matches, TableMatrices, route
 from methods.gatsloc.table import LearnConfig, VertexTable, learn_table
+from methods.solved import refined_outcome
 
 DEFAULT_ENCODER = "gatsloc-grid"
 MODELS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "models")
@@ -69,8 +67,12 @@ class GatsLocConfig:
     seed: int = 0
     learn: LearnConfig = field(default_factory=LearnConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
-    ransac: RansacConfig = field(default_factory=lambda: RansacConfig(inlier_threshold=0.08, min_inliers=8))
-    icp_config: IcpConfig = field(default_factory=IcpConfig)
+    # a row's point is the mean of a 6 cm voxel's surface and a cell's the surface under its
+    # centre: a right correspondence is a few centimetres off, which the solver's thresholds
+    # and ICP's anchor check must allow
+    ransac: RansacConfig = field(default_factory=lambda: RansacConfig(
+        inlier_threshold=0.08, min_inliers=8, rigid_tolerance=0.06))
+    icp_config: IcpConfig = field(default_factory=lambda: IcpConfig(anchor_threshold=0.10, anchor_keep=0.8))
 
 
 @dataclass
@@ -156,24 +158,8 @@ class GatsLoc(Method[GatsLocConfig, GatsLocState]):
     def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
         cfg = self.config
         estimate, m = self.hypothesis(frame, scene, clock)
-        if estimate.world_from_camera is None:
-            return failed(estimate.reason or "no_hypothesis", clock, estimate.inliers, len(m))
         state: GatsLocState = scene.state(self.name)
-        world_from_camera = estimate.world_from_camera
-        icp_fitness = icp_rmse = None
-        if cfg.icp and len(state.target):
-            source = icp_source_points(frame.depth, frame.intrinsics, cfg.icp_config, np.random.default_rng(cfg.seed))
-            mask = estimate.inlier_mask if estimate.inlier_mask is not None else np.zeros(len(m), bool)
-            refined = refine_icp(world_from_camera, source, state.target, cfg.icp_config,
-                                 m.camera[mask], m.world[mask])
-            icp_fitness, icp_rmse = refined.fitness, refined.rmse
-            if refined.improved:
-                world_from_camera = refined.world_from_camera
-        clock.lap("refine_icp")
-        stats = (estimate.inliers, estimate.static_count, estimate.inlier_rmse, icp_fitness, icp_rmse,
-                 frame.depth_coverage)
-        conf = clipped(confidence.pose_confidence(*stats))
-        clock.lap("confidence")
-        status, reason = status_of(conf, cfg.confidence_threshold)
-        return Outcome(world_from_camera, conf, status, reason, int(estimate.inliers), clock.times, len(m),
-                       icp_fitness, confidence.confidence_features(*stats).tolist(), confidence.FEATURES)
+        mask = estimate.inlier_mask if estimate.inlier_mask is not None else np.zeros(len(m), bool)
+        return refined_outcome(frame, estimate, len(m), state.target, cfg.icp, cfg.icp_config, cfg.seed,
+                               cfg.confidence_threshold, clock, confidence.pose_confidence,
+                               confidence.confidence_features, confidence.FEATURES, (m.camera[mask], m.world[mask]))

@@ -26,13 +26,15 @@ from methods.gatsloc.table import VertexTable, depth_bin
 
 @dataclass
 class MatchConfig:
-    """gate: 'cell' (each coarse cell keeps its `coarse_k` best rows) or 'none' (no gate);
+    """gate: 'cell' (the `gate_rows` rows that match some coarse cell best go on, and each
+    coarse cell keeps its `coarse_k` best of them) or 'none' (no gate);
     ratio: best minus second-best similarity (cosine) a match must clear; ratio_distance:
     metres apart a second-best row must be to count; min_similarity: cosine below which no
     fine match is taken; max_matches: the best matches by similarity passed on."""
 
     gate: str = "cell"
-    coarse_k: int = 128
+    gate_rows: int = 5000
+    coarse_k: int = 96
     ratio: float = 0.02
     ratio_distance: float = 0.25
     min_similarity: float = 0.3
@@ -136,14 +138,21 @@ def route(gi: GridInput, fine_q: np.ndarray, coarse_q: np.ndarray, table: Vertex
     ccells = np.flatnonzero(np.isfinite(zf).any(axis=1))
     z_coarse[ccells] = np.nanmedian(zf[ccells], axis=1)
     sc = _scores(coarse_q[ccells], depth_bin(z_coarse[ccells], mats.depth_bins), mats.coarse_columns)   # (C, M)
-    k = min(cfg.coarse_k, m)
-    top = np.argpartition(-sc, k - 1, axis=1)[:, :k] if k < m else np.tile(np.arange(m), (len(ccells), 1))
-    cand_of_coarse = np.full((hc * wc, k), -1, np.int64)
-    cand_of_coarse[ccells] = top
-    cand = cand_of_coarse[parent[fcells]]                               # (F, k)
-    emb = mats.fine_rows[cand, bin_fine[fcells][:, None]]               # (F, k, D)
-    sims = np.einsum("fkd,fd->fk", emb, fine_q[fcells])
-    return _finish(gi, fcells, cand, sims, table, z_fine, cfg, top.ravel(), np.repeat(ccells, top.shape[1]))
+    # rows whose best coarse cell matches them well enough go on; each coarse cell keeps its
+    # best `coarse_k` of those, and the fine cells below it choose among them
+    best = sc.max(axis=0)
+    keep = np.argpartition(-best, cfg.gate_rows - 1)[: cfg.gate_rows] if m > cfg.gate_rows else np.arange(m)
+    sk = sc[:, keep]
+    k = min(cfg.coarse_k, len(keep))
+    top = np.argpartition(-sk, k - 1, axis=1)[:, :k] if k < len(keep) else np.tile(np.arange(len(keep)),
+                                                                                      (len(ccells), 1))
+    slot_of_coarse = np.full(hc * wc, -1, np.int64)
+    slot_of_coarse[ccells] = np.arange(len(ccells))
+    local = top[slot_of_coarse[parent[fcells]]]                          # (F, k) indices into keep
+    sf = _scores(fine_q[fcells], bin_fine[fcells], mats.fine_columns[:, :, keep])
+    sims = np.take_along_axis(sf, local, axis=1)
+    cand = keep[local]
+    return _finish(gi, fcells, cand, sims, table, z_fine, cfg, keep[top].ravel(), np.repeat(ccells, k))
 
 
 def _finish(gi: GridInput, fcells: np.ndarray, cand: np.ndarray, sims: np.ndarray, table: VertexTable,
@@ -152,8 +161,7 @@ def _finish(gi: GridInput, fcells: np.ndarray, cand: np.ndarray, sims: np.ndarra
     the best, a ratio test against the best far enough from it, one cell per row."""
     hp, w = gi.x.shape[2], gi.x.shape[3]
     hf, wf = hp // FINE_STRIDE, w // FINE_STRIDE
-    order = np.argsort(-sims, axis=1)
-    best = order[:, 0]
+    best = np.argmax(sims, axis=1)
     f_idx = np.arange(len(fcells))
     s1 = sims[f_idx, best]
     r1 = cand[f_idx, best]

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from core.icp import NO_GRID, IcpConfig, IcpTarget, icp_source_points, refine_icp, target_with_grid
+from core.icp import NO_GRID, IcpConfig, IcpTarget, target_with_grid
 from core.ransac import PoseEstimate, RansacConfig, solve_pose
 from core.timing import StageClock
 from methods.base import (
@@ -22,15 +22,13 @@ from methods.base import (
     MethodUnavailable,
     Outcome,
     Registration,
-    clipped,
-    failed,
-    status_of,
 )
 from methods.paper import confidence
 from methods.paper.correspond import Correspondences, correspondences
 from methods.paper.encoders import ModelBundle
 from methods.paper.features import neighbour_lists, normalisation, vertex_features
 from methods.paper.routing import RoutingConfig, route, split_levels
+from methods.solved import refined_outcome
 
 
 @dataclass
@@ -118,22 +116,7 @@ class Paper(Method[PaperConfig, PaperState]):
     def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
         cfg = self.config
         estimate, corr = self.hypothesis(frame, scene, clock)
-        if estimate.world_from_camera is None:
-            return failed(estimate.reason or "no_hypothesis", clock, estimate.inliers, len(corr))
         state: PaperState = scene.state(self.name)
-        world_from_camera = estimate.world_from_camera
-        icp_fitness = icp_rmse = None
-        if cfg.icp and len(state.target):
-            source = icp_source_points(frame.depth, frame.intrinsics, cfg.icp_config, np.random.default_rng(cfg.seed))
-            refined = refine_icp(world_from_camera, source, state.target, cfg.icp_config)
-            icp_fitness, icp_rmse = refined.fitness, refined.rmse
-            if refined.improved:
-                world_from_camera = refined.world_from_camera
-        clock.lap("refine_icp")
-        stats = (estimate.inliers, estimate.static_count, estimate.inlier_rmse, icp_fitness, icp_rmse,
-                 frame.depth_coverage)
-        conf = clipped(confidence.pose_confidence(*stats))
-        clock.lap("confidence")
-        status, reason = status_of(conf, cfg.confidence_threshold)
-        return Outcome(world_from_camera, conf, status, reason, int(estimate.inliers), clock.times, len(corr),
-                       icp_fitness, confidence.confidence_features(*stats).tolist(), confidence.FEATURES)
+        return refined_outcome(frame, estimate, len(corr), state.target, cfg.icp, cfg.icp_config, cfg.seed,
+                               cfg.confidence_threshold, clock, confidence.pose_confidence,
+                               confidence.confidence_features, confidence.FEATURES)

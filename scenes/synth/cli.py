@@ -23,12 +23,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--held-out", type=int, default=1, help="the last K scenes are held out of training")
+    parser.add_argument("--cameras", choices=("handheld", "envelope"), default="handheld",
+                        help="envelope: the changed configurations' frames are poses anywhere in the room (low, "
+                             "high, pitched, rolled) instead of a handheld walk")
 
 
 def run(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     write_dataset(args.out, args.scenes, args.configs, args.frames, args.seed, args.width, args.height,
-                  args.held_out, log=lambda s: print(s, file=sys.stderr, flush=True))
+                  args.held_out, log=lambda s: print(s, file=sys.stderr, flush=True), cameras=args.cameras)
     print(f"wrote {args.out}: {args.scenes} scenes x {args.configs} configurations x {args.frames} frames "
           f"in {time.monotonic() - t0:.1f} s")
     return 0

@@ -79,6 +79,30 @@ def handheld_trajectory(rng: np.random.Generator, room_size: tuple[float, float]
     raise RuntimeError(f"trajectory found only {len(poses)} of {n_frames} acceptable views")
 
 
+def envelope_poses(rng: np.random.Generator, room_height: float, occupied: np.ndarray, n_frames: int,
+                   renderer: MeshRenderer, intr: Intrinsics, check: ViewCheck | None = None,
+                   max_pitch_deg: float = 60.0, max_roll_deg: float = 60.0) -> list[np.ndarray]:
+    """`n_frames` independent poses over the whole envelope a camera can take in the room:
+    eyes anywhere over the free floor from 0.25 m above it to 0.25 m under the ceiling, any
+    heading, pitch and roll up to the limits (a robot's low camera, a ceiling mount, a phone
+    held sideways)."""
+    check = check or ViewCheck()
+    region, _ = _walkable(occupied, 0.3)
+    cells = np.argwhere(region)
+    poses: list[np.ndarray] = []
+    for _ in range(200 * n_frames):
+        if len(poses) >= n_frames:
+            return poses
+        ij = cells[rng.integers(len(cells))]
+        eye = np.array([(ij[0] + rng.uniform()) * CELL, (ij[1] + rng.uniform()) * CELL,
+                        rng.uniform(0.25, max(0.3, room_height - 0.25))])
+        pose = camera_pose(eye, rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(-max_pitch_deg, max_pitch_deg)),
+                           np.radians(rng.uniform(-max_roll_deg, max_roll_deg)))
+        if check.accept(renderer, pose, intr):
+            poses.append(pose)
+    raise RuntimeError(f"found only {len(poses)} of {n_frames} acceptable envelope views")
+
+
 def _walkable(occupied: np.ndarray, clearance_m: float = 0.35) -> tuple[np.ndarray, np.ndarray]:
     """The largest connected region of floor cells at least `clearance_m` from furniture and
     walls (relaxed when the room is cramped), and the clearance map (metres)."""

@@ -40,7 +40,7 @@ from scenes.synth.configurations import (
 from scenes.synth.objects import CLASSES, dynamic_colors
 from scenes.synth.renderer import FrameRenderer, SensorModel
 from scenes.synth.rooms import Layout, generate_layout, occupancy
-from scenes.synth.trajectories import handheld_trajectory, interest_points
+from scenes.synth.trajectories import envelope_poses, handheld_trajectory, interest_points
 
 FORMAT = "reloc-synth"
 UP = [0.0, 0.0, 1.0]
@@ -120,8 +120,9 @@ def _face_objects(arrays: SceneArrays) -> np.ndarray:
 class SequenceWriter:
     """Renders and writes one configuration's sequence of frames."""
 
-    def __init__(self, spec: SceneSpec, scene_index: int, ref_arrays: SceneArrays, ref_renderer: MeshRenderer) -> None:
-        self.spec, self.scene_index = spec, scene_index
+    def __init__(self, spec: SceneSpec, scene_index: int, ref_arrays: SceneArrays, ref_renderer: MeshRenderer,
+                 cameras: str = "handheld") -> None:
+        self.spec, self.scene_index, self.cameras = spec, scene_index, cameras
         self.ref_arrays, self.ref_renderer = ref_arrays, ref_renderer
         self.ref_face_obj = _face_objects(ref_arrays)
 
@@ -136,8 +137,11 @@ class SequenceWriter:
         sensor = SensorModel.random(rng)
         renderer = FrameRenderer(arrays, config.lighting, detail_seed=seed * 1000 + i)
         occ = occupancy(spec.layout, config.placements)
-        poses = handheld_trajectory(rng, (spec.layout.room.width, spec.layout.room.depth), occ, n_frames,
-                                    renderer.mesh, intr, targets=interest_points(config.placements))
+        if self.cameras == "envelope" and c > 1:
+            poses = envelope_poses(rng, spec.layout.room.height, occ, n_frames, renderer.mesh, intr)
+        else:
+            poses = handheld_trajectory(rng, (spec.layout.room.width, spec.layout.room.depth), occ, n_frames,
+                                        renderer.mesh, intr, targets=interest_points(config.placements))
         folder = os.path.join(root, scene_name(i), sequence_name(i, c))
         os.makedirs(folder, exist_ok=True)
         _write_json(os.path.join(folder, "camera.json"), {
@@ -181,8 +185,10 @@ class SequenceWriter:
 
 
 def write_dataset(root: str, n_scenes: int, n_configs: int, n_frames: int, seed: int, width: int = 640,
-                  height: int = 480, held_out: int = 1, log=print) -> dict:
-    """Generate (or finish generating) a dataset; returns the manifest."""
+                  height: int = 480, held_out: int = 1, log=print, cameras: str = "handheld") -> dict:
+    """Generate (or finish generating) a dataset; returns the manifest. cameras: 'handheld'
+    (every sequence walks a handheld path) or 'envelope' (configuration 01 does; the changed
+    ones are independent poses over the whole envelope, `trajectories.envelope_poses`)."""
     if n_configs < 2:
         raise ValueError("at least two configurations are needed (01 reference, 02 changed)")
     held_out = min(held_out, max(0, n_scenes - 1))
@@ -190,7 +196,8 @@ def write_dataset(root: str, n_scenes: int, n_configs: int, n_frames: int, seed:
     scenes = [scene_name(i) for i in range(1, n_scenes + 1)]
     held = scenes[n_scenes - held_out:] if held_out else []
     manifest = {
-        "format": FORMAT, "version": 1, "seed": seed, "width": width, "height": height, "frames_per_sequence": n_frames,
+        "format": FORMAT, "version": 1, "seed": seed, "cameras": cameras, "width": width, "height": height,
+        "frames_per_sequence": n_frames,
         "up": UP, "train_scenes": [s for s in scenes if s not in held], "held_out_scenes": held,
         "sequences": {sequence_name(i, c): {"scene": scene_name(i), "split": split_of_config(c),
                                             "held_out": scene_name(i) in held}
@@ -222,7 +229,7 @@ def write_dataset(root: str, n_scenes: int, n_configs: int, n_frames: int, seed:
             "room": {"width": round(r.width, 4), "depth": round(r.depth, 4), "height": round(r.height, 4),
                      "spacing": round(r.spacing, 4)},
             "held_out": scene_name(i) in held, "configurations": n_configs})
-        writer = SequenceWriter(spec, i, ref_arrays, ref_renderer)
+        writer = SequenceWriter(spec, i, ref_arrays, ref_renderer, cameras)
         for c in [c for j, c in todo if j == i]:
             info = writer.write(root, c, n_frames, width, height, seed, progress)
             log(f"{sequence_name(i, c)}: {info['vertices']} vertices, {n_frames} frames")

@@ -37,9 +37,9 @@ def sample():
 
 @pytest.fixture(scope="module")
 def learned(sample):
-    """The sample scene registered and learned with the 'sparse' preset, loaded by a worker."""
+    """The sample scene registered and learned from 400 views, loaded by a worker."""
     mesh, _ = sample
-    method = build("gatsloc", {"gatsloc": "sparse"})
+    method = build("gatsloc", overrides={"learn": {"views": 400}})
     record = prepare_record(mesh, [method], "sample")
     record.version = 1
     return method, record, load_record(record, [method])
@@ -100,6 +100,7 @@ def test_depth_bins_keep_distances_apart():
     assert depth_bin(np.array([0.5, 1.5, 2.9, 3.0, 7.0]), (1.5, 3.0)).tolist() == [0, 1, 1, 2, 2]
 
 
+@pytest.mark.slow
 def test_learned_table(learned, sample):
     method, record, scene = learned
     mesh, _ = sample
@@ -114,6 +115,7 @@ def test_learned_table(learned, sample):
     assert record.artifacts["gatsloc"].nbytes < 40e6 * len(mesh.vertices) / 100_000
 
 
+@pytest.mark.slow
 def test_route_matches_are_one_to_one(learned, sample):
     method, _, scene = learned
     _, frames = sample
@@ -128,8 +130,9 @@ def test_route_matches_are_one_to_one(learned, sample):
         assert np.all(m.camera[:, 2] > 0) and np.all(m.score >= MatchConfig().min_similarity)
 
 
+@pytest.mark.slow
 def test_localizes_the_sample_scene(learned, sample):
-    """A changed configuration the encoder never saw, learned from 48 renders only."""
+    """A changed configuration the encoder never saw, learned from 400 renders only."""
     method, _, scene = learned
     _, frames = sample
     right = 0
@@ -143,6 +146,7 @@ def test_localizes_the_sample_scene(learned, sample):
     assert right >= len(frames) // 2
 
 
+@pytest.mark.slow
 def test_hypotheses_are_distinct_poses(learned, sample):
     method, _, scene = learned
     _, frames = sample

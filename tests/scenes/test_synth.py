@@ -195,6 +195,29 @@ def test_trajectories_are_smooth_and_see_the_room() -> None:
         assert r.valid.mean() > 0.6 and np.median(r.depth[r.valid]) > 0.8
 
 
+def test_envelope_cameras_go_low_high_pitched_and_rolled() -> None:
+    """--cameras envelope: independent poses anywhere in the room, each still seeing it."""
+    from scenes.synth.rooms import occupancy
+    from scenes.synth.trajectories import envelope_poses
+    from scenes.synth.writer import random_intrinsics
+
+    spec = generate_scene(3, 1, 1)
+    arrays = assemble(spec.layout, spec.configs[0])
+    renderer = MeshRenderer(arrays.vertices, arrays.faces)
+    rng = np.random.default_rng(1)
+    intr = random_intrinsics(rng, 160, 120)
+    room = spec.layout.room
+    poses = envelope_poses(rng, room.height, occupancy(spec.layout), 40, renderer, intr)
+    assert len(poses) == 40
+    heights = np.array([p[2, 3] for p in poses])
+    assert heights.min() < 0.8 and heights.max() > 1.9 and heights.max() < room.height
+    pitch = np.degrees(np.arcsin(np.array([p[2, 2] for p in poses])))
+    roll = np.degrees(np.arcsin(np.clip(np.array([p[2, 0] for p in poses]), -1, 1)))
+    assert np.abs(pitch).max() > 35 and np.abs(roll).max() > 30
+    for pose in poses[::8]:
+        assert renderer.render(pose, intr).valid.mean() > 0.6
+
+
 def test_resume_skips_finished_sequences(synth_root) -> None:
     marker = synth_root / "seq01" / "seq01_01" / "frame-000000.color.png"
     before = os.stat(marker).st_mtime_ns
