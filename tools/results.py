@@ -276,11 +276,13 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None) -> 
              "do not edit by hand. "
              f"Machine: {machine}. Written {datetime.now(UTC).strftime('%Y-%m-%d %H:%M')} UTC.", "",
              "## Data", "", "```sh", *[s.command() for s in recipes], "```", "",
-             "`heldout` and `calib48` are rooms no network was trained on; their test and validation "
-             "configurations move, remove and add objects and change the light. `calib48` validation frames fit the "
-             "views method's confidence model (`reloc eval ... --calibrate`); the held-out rooms and the kitchen are "
-             "used for neither training nor fitting. Pose(5 cm, 5 deg) is the share of frames within both; "
-             "`flagged` counts the answers that are `limited`.", "",
+             "`heldout`, `calib48` and `envelope` are rooms no network was trained on; their test and validation "
+             "configurations move, remove and add objects and change the light, and `envelope`'s are seen from "
+             "anywhere in the room (low, high, pitched and rolled cameras). `calib48` validation frames fit the "
+             "views method's confidence model (`reloc eval ... --calibrate`); the held-out rooms and the kitchen's "
+             "test half are used for neither training nor fitting. `gatsloc` and `hybrid` learn each scene from "
+             "renders of its mesh in the learn job (`models/gatsloc-grid/MODEL_CARD.md`). Pose(5 cm, 5 deg) is the "
+             "share of frames within both; `flagged` counts the answers that are `limited`.", "",
              "## Accuracy", "", *accuracy_table(rows), ""]
     pictures = pictures or []
     if ACCURACY_PNG in pictures:
