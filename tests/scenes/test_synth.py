@@ -167,18 +167,23 @@ def test_cameras_are_handheld(synth_root) -> None:
         assert heights.min() >= 0.99 and heights.max() <= 1.81
 
 
-def test_trajectories_are_smooth_and_see_the_room() -> None:
-    from scenes.synth.rooms import occupancy
-    from scenes.synth.trajectories import handheld_trajectory
+def _room(seed: int):
+    """A generated room's layout, renderer, a camera and a generator for drawing poses in it."""
     from scenes.synth.writer import random_intrinsics
 
     spec = generate_scene(3, 1, 1)
     arrays = assemble(spec.layout, spec.configs[0])
-    renderer = MeshRenderer(arrays.vertices, arrays.faces)
-    rng = np.random.default_rng(0)
-    intr = random_intrinsics(rng, 160, 120)
-    room = spec.layout.room
-    poses = handheld_trajectory(rng, (room.width, room.depth), occupancy(spec.layout), 40, renderer, intr)
+    rng = np.random.default_rng(seed)
+    return spec.layout, MeshRenderer(arrays.vertices, arrays.faces), random_intrinsics(rng, 160, 120), rng
+
+
+def test_trajectories_are_smooth_and_see_the_room() -> None:
+    from scenes.synth.rooms import occupancy
+    from scenes.synth.trajectories import handheld_trajectory
+
+    layout, renderer, intr, rng = _room(0)
+    room = layout.room
+    poses = handheld_trajectory(rng, (room.width, room.depth), occupancy(layout), 40, renderer, intr)
     assert len(poses) == 40
     eyes = np.array([p[:3, 3] for p in poses])
     steps = np.linalg.norm(np.diff(eyes, axis=0), axis=1)
@@ -199,15 +204,10 @@ def test_envelope_cameras_go_low_high_pitched_and_rolled() -> None:
     """--cameras envelope: independent poses anywhere in the room, each still seeing it."""
     from scenes.synth.rooms import occupancy
     from scenes.synth.trajectories import envelope_poses
-    from scenes.synth.writer import random_intrinsics
 
-    spec = generate_scene(3, 1, 1)
-    arrays = assemble(spec.layout, spec.configs[0])
-    renderer = MeshRenderer(arrays.vertices, arrays.faces)
-    rng = np.random.default_rng(1)
-    intr = random_intrinsics(rng, 160, 120)
-    room = spec.layout.room
-    poses = envelope_poses(rng, room.height, occupancy(spec.layout), 40, renderer, intr)
+    layout, renderer, intr, rng = _room(1)
+    room = layout.room
+    poses = envelope_poses(rng, room.height, occupancy(layout), 40, renderer, intr)
     assert len(poses) == 40
     heights = np.array([p[2, 3] for p in poses])
     assert heights.min() < 0.8 and heights.max() > 1.9 and heights.max() < room.height
