@@ -127,11 +127,14 @@ class GatsLoc(Method[GatsLocConfig, GatsLocState]):
         """The RANSAC-Kabsch pose of the frame's routed correspondences (no ICP)."""
         state: GatsLocState = scene.state(self.name)
         m = self.matches(frame, state, clock)
-        weights = np.clip(m.score, 1e-3, None) ** 4
-        estimate = solve_pose(m.camera, m.world, np.ones(len(m), bool), weights, self.config.ransac,
-                              np.random.default_rng(self.config.seed))
+        estimate = self._solve(m, np.arange(len(m)), np.random.default_rng(self.config.seed))
         clock.lap("solve_pose")
         return estimate, m
+
+    def _solve(self, m: Matches, rows: np.ndarray, rng: np.random.Generator) -> PoseEstimate:
+        """RANSAC-Kabsch on the listed matches, each drawn by its similarity to the fourth power."""
+        return solve_pose(m.camera[rows], m.world[rows], np.ones(len(rows), bool),
+                          np.clip(m.score[rows], 1e-3, None) ** 4, self.config.ransac, rng)
 
     def hypotheses(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> tuple[np.ndarray, int]:
         """(H, 4, 4) up to `hypotheses` RANSAC poses of distinct inlier sets, best first, and the
@@ -150,8 +153,7 @@ class GatsLoc(Method[GatsLocConfig, GatsLocState]):
             idx = np.flatnonzero(remaining)
             if len(idx) < self.config.ransac.min_inliers:
                 break
-            current = solve_pose(m.camera[idx], m.world[idx], np.ones(len(idx), bool),
-                                 np.clip(m.score[idx], 1e-3, None) ** 4, self.config.ransac, rng)
+            current = self._solve(m, idx, rng)
         clock.lap("hypotheses")
         return (np.stack(poses) if poses else np.zeros((0, 4, 4))), len(m)
 

@@ -3,8 +3,9 @@ correspondences.
 
 Every comparison reads a row's embedding of the cell's distance bin (the cell's depth picks it).
 1. Coarse level (1/16), brute force: every table row against every coarse cell with depth;
-   each cell keeps its `coarse_k` best rows. This is the gate: a row no coarse cell ranks high
-   goes no further ('none' skips it: each fine cell against every row, for diagnosis).
+   the `gate_rows` rows whose best coarse cell matches them best go on, and each coarse cell
+   keeps its `coarse_k` best of those. This is the gate: a row no coarse cell ranks high goes
+   no further ('none' skips it: each fine cell against every row, for diagnosis).
 2. Fine level (1/8): each fine cell compares its own embedding with the rows its parent cell
    kept and takes the best; a ratio test against the best row more than `ratio_distance`
    away (neighbouring rows look alike and must not veto each other).
@@ -20,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from core.geometry import backproject_pixels
 from methods.gatsloc.encoder import COARSE_STRIDE, FINE_STRIDE, GridInput, cell_centres
 from methods.gatsloc.table import VertexTable, depth_bin
 
@@ -62,17 +64,16 @@ class Matches:
 @dataclass
 class TableMatrices:
     """A table as the routing multiplies it: per distance bin (D, M) float32 unit columns of
-    the fine and coarse embeddings, and the fine ones as (M, B, D) rows for gathers."""
+    the fine and coarse embeddings."""
 
     fine_columns: np.ndarray
     coarse_columns: np.ndarray
-    fine_rows: np.ndarray
     depth_bins: np.ndarray
 
     @classmethod
     def of(cls, table: VertexTable) -> TableMatrices:
         f, c = _unit(table.fine), _unit(table.coarse)
-        return cls(np.ascontiguousarray(f.transpose(1, 2, 0)), np.ascontiguousarray(c.transpose(1, 2, 0)), f,
+        return cls(np.ascontiguousarray(f.transpose(1, 2, 0)), np.ascontiguousarray(c.transpose(1, 2, 0)),
                    table.depth_bins)
 
 
@@ -178,8 +179,6 @@ def _finish(gi: GridInput, fcells: np.ndarray, cand: np.ndarray, sims: np.ndarra
     sel = sel[np.argsort(-s1[sel])][: cfg.max_matches]
     fcells, r1, s1 = fcells[sel], r1[sel], s1[sel]
     uv = cell_centres(hf, wf, FINE_STRIDE)[fcells]
-    z = z_fine[fcells].astype(np.float64)
-    kk = gi.intrinsics
-    camera = np.stack([(uv[:, 0] - kk.cx) / kk.fx * z, (uv[:, 1] - kk.cy) / kk.fy * z, z], axis=1)
+    camera = backproject_pixels(uv, z_fine[fcells].astype(np.float64), gi.intrinsics)
     return Matches(camera, table.points[r1].astype(np.float64), s1.astype(np.float64), fcells, r1, gate_row,
                    gate_cell)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.geometry import Intrinsics, look_along, transform_points
+from core.geometry import Intrinsics, backproject_pixels, look_along, transform_points
 from core.render import MeshRenderer
 from methods.gatsloc.encoder import COARSE_STRIDE, FINE_STRIDE, GridEncoder, GridInput, cell_centres, grid_input
 
@@ -95,9 +95,9 @@ def roll_about_view(poses: np.ndarray, roll: np.ndarray) -> np.ndarray:
 def envelope_poses(vertices: np.ndarray, up: np.ndarray, renderer: MeshRenderer, cfg: LearnConfig) -> np.ndarray:
     """(V, 4, 4) world_from_camera: eyes anywhere inside the room from floor to ceiling, any
     heading, pitch and roll up to the configured limits."""
-    from methods.views.index import virtual_poses
+    from methods.views.index import up_basis, virtual_poses
 
-    u = np.asarray(up, np.float64) / np.linalg.norm(up)
+    e1, e2, u = up_basis(up)
     h = np.asarray(vertices, np.float64) @ u
     floor, ceiling = np.percentile(h, 1), np.percentile(h, 99)
     top = max(cfg.floor_margin + 0.1, ceiling - floor - cfg.ceiling_margin)
@@ -107,10 +107,6 @@ def envelope_poses(vertices: np.ndarray, up: np.ndarray, renderer: MeshRenderer,
     n = len(eyes)
     if n == 0:
         return np.zeros((0, 4, 4))
-    helper = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(u, helper)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(u, e1)
     yaw = rng.uniform(0, 2 * np.pi, n)
     pitch = np.radians(rng.uniform(-cfg.max_pitch_deg, cfg.max_pitch_deg, n))
     fwd = (np.cos(pitch)[:, None] * (np.cos(yaw)[:, None] * e1 + np.sin(yaw)[:, None] * e2)
@@ -159,8 +155,7 @@ def learn_table(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, sta
         vid = vertex[iv[cells], iu[cells]]
         rows = np.where(vid >= 0, row_of[np.maximum(vid, 0)], -1)
         rows = np.where(rows >= 0, rows, m)
-        k = gi.intrinsics
-        cam = np.stack([(uv[cells, 0] - k.cx) / k.fx * z, (uv[cells, 1] - k.cy) / k.fy * z, z], axis=1)
+        cam = backproject_pixels(uv[cells], z, gi.intrinsics)
         parent = (iv[cells] // COARSE_STRIDE) * (wf // 2) + iu[cells] // COARSE_STRIDE
         slot = rows * nb + depth_bin(z, cfg.depth_bins)
         by_slot.add(slot, fine[cells], coarse[np.minimum(parent, len(coarse) - 1)])

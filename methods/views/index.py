@@ -164,7 +164,7 @@ def render_views(renderer: MeshRenderer, poses: np.ndarray, batch: int = 256,
     return np.concatenate(depths), np.concatenate(colors)
 
 
-def _basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def up_basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     u = np.asarray(up, np.float64)
     u = u / np.linalg.norm(u)
     helper = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
@@ -186,7 +186,7 @@ def virtual_poses(vertices: np.ndarray, up: np.ndarray, renderer: MeshRenderer, 
     directions) keeps only enclosed positions; an open scan, seen from outside like 7-Scenes,
     keeps those that see it in at least 3 directions."""
     rng = np.random.default_rng(seed)
-    e1, e2, u = _basis(up)
+    e1, e2, u = up_basis(up)
     v = np.asarray(vertices, np.float64)
     h = v @ u
     floor, ceiling = np.percentile(h, 1), np.percentile(h, 99)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.geometry import Intrinsics, invert_rigid, project, transform_points
+from core.geometry import Intrinsics, backproject_pixels, invert_rigid, project, transform_points
 from core.render import MeshRenderer
 from methods.gatsloc.encoder import COARSE_STRIDE, FINE_STRIDE, GridInput, cell_centres, grid_input, net_size
 from scenes import open_dataset
@@ -94,9 +94,7 @@ def correspondences(a: GridInput, pose_a: np.ndarray, b: GridInput, pose_b: np.n
     z = np.zeros(len(uv))
     z[inside] = a.depth[iv[inside], iu[inside]]
     ok = z > 0
-    k = a.intrinsics
-    pts = np.stack([(uv[:, 0] - k.cx) / k.fx * z, (uv[:, 1] - k.cy) / k.fy * z, z], axis=1)
-    world = transform_points(pose_a, pts)
+    world = transform_points(pose_a, backproject_pixels(uv, z, a.intrinsics))
     in_b = transform_points(invert_rigid(pose_b), world)
     uvb, zb = project(in_b, b.intrinsics)
     hdb, wdb = b.depth.shape

@@ -35,7 +35,7 @@ def frame_report(method, scene, frame) -> tuple[dict, dict]:  # type: ignore[no-
     state = scene.state(method.name)
     q = Query(frame.color, frame.depth, frame.intrinsics)
     clock = StageClock()
-    m = method.matches(q, state, clock)
+    est, m = method.hypothesis(q, scene, clock)
     gi = grid_input(frame.color, frame.depth, frame.intrinsics)
     gt = frame.world_from_camera
     pts = state.table.points.astype(np.float64)
@@ -64,7 +64,6 @@ def frame_report(method, scene, frame) -> tuple[dict, dict]:  # type: ignore[no-
     dc = np.abs(tf % wf - m.cell % wf)
     fine_near = float(np.mean((tf >= 0) & (dr <= 1) & (dc <= 1))) if len(m) else 0.0
     err = np.linalg.norm(transform_points(gt, m.camera) - m.world, axis=1) if len(m) else np.zeros(0)
-    est, _ = method.hypothesis(q, scene, StageClock())
     out = method.localize(q, scene)
 
     def right(pose: np.ndarray | None) -> bool:
