@@ -342,7 +342,18 @@ def _draw_hypotheses(cam: np.ndarray, world: np.ndarray, p: np.ndarray | None, c
 def solve_pose(camera_points: np.ndarray, world_points: np.ndarray, static: np.ndarray,
                weights: np.ndarray | None = None, config: RansacConfig | None = None,
                rng: np.random.Generator | None = None) -> PoseEstimate:
-    """Camera pose from 3D-3D correspondences.
+    """Camera pose from 3D-3D correspondences (`solve_poses`' best)."""
+    return solve_poses(camera_points, world_points, static, weights, config, rng)[0]
+
+
+def solve_poses(camera_points: np.ndarray, world_points: np.ndarray, static: np.ndarray,
+                weights: np.ndarray | None = None, config: RansacConfig | None = None,
+                rng: np.random.Generator | None = None, count: int = 1,
+                separation: tuple[float, float] = (0.3, 15.0)) -> list[PoseEstimate]:
+    """Camera poses from 3D-3D correspondences: the best hypothesis of one RANSAC refined on its
+    inliers, then up to `count` - 1 more of the next best that are other places (further apart
+    than `separation`, metres and degrees, from every better one), as drawn; best first. One
+    failed estimate when there is no pose.
 
     camera_points: (N, 3) metres, camera frame (back-projected depth);
     world_points: (N, 3) metres, world frame (matched mesh vertices);
@@ -367,7 +378,7 @@ def solve_pose(camera_points: np.ndarray, world_points: np.ndarray, static: np.n
     idx = np.flatnonzero(usable)
     m = len(idx)
     if m < 3:
-        return _failed("too_few_correspondences", m)
+        return [_failed("too_few_correspondences", m)]
     cam, world = cam_all[idx], world_all[idx]
 
     p = None
@@ -378,21 +389,52 @@ def solve_pose(camera_points: np.ndarray, world_points: np.ndarray, static: np.n
             p = w + 0.05 * w.mean()
     hyps, pre = _draw_hypotheses(cam, world, p, cfg, rng)
     if len(hyps) == 0:
-        return _failed("no_hypothesis", m)
-    if len(hyps) > cfg.preemptive_keep:
-        keep = np.argpartition(-pre, cfg.preemptive_keep - 1)[: cfg.preemptive_keep]
-        cand = hyps[keep]
-    else:
-        cand = hyps
+        return [_failed("no_hypothesis", m)]
+    # the best by the subset's score go on to be scored on all points: preemptive_keep of them
+    # for the best pose, as many per pose asked for beyond it
+    n_cand = min(len(hyps), cfg.preemptive_keep * count)
+    keep = np.argpartition(-pre, n_cand - 1)[:n_cand] if len(hyps) > n_cand else np.arange(len(hyps))
+    cand = hyps[keep]
     pairs = PointPairs(cam, world)
-    scores = score_hypotheses(pairs.squared_residuals(cand), cfg)
-    best_i = int(np.argmax(scores))
-    pose, mask = refine_on_inliers(cand[best_i], pairs, cfg)
+    r2_cand = pairs.squared_residuals(cand)
+    scores = score_hypotheses(r2_cand, cfg)
+    tau2 = cfg.inlier_threshold ** 2
+    order = np.argsort(-scores, kind="stable")
+    best = order[0]
+    pose, mask = refine_on_inliers(cand[best], pairs, cfg)
     inliers = int(mask.sum())
     if inliers < max(cfg.min_inliers, 3):
-        return _failed("low_inliers", m, len(hyps), inliers)
+        return [_failed("low_inliers", m, len(hyps), inliers)]
+    out = [_estimate(pose, mask, pairs, idx, n, float(scores[best]), m, len(hyps))]
+    poses = [pose]
+    # past the best, as they are (whoever takes several poses refines them): the next best
+    # that are other places, with more than a third of the best one's inliers
+    support = (r2_cand < tau2).sum(axis=1)
+    for i in order[1:]:
+        if len(out) >= count:
+            break
+        if support[i] <= max(cfg.min_inliers, inliers / 3):
+            continue
+        if _same_place(cand[i], np.stack(poses), separation):
+            continue
+        out.append(_estimate(cand[i], r2_cand[i] < tau2, pairs, idx, n, float(scores[i]), m, len(hyps)))
+        poses.append(cand[i])
+    return out
+
+
+def _estimate(pose: np.ndarray, mask: np.ndarray, pairs: PointPairs, idx: np.ndarray, n: int, score: float,
+              static_count: int, hypotheses: int) -> PoseEstimate:
+    """The PoseEstimate of `pose` with inliers `mask` over the usable pairs (their indices idx
+    into the n input correspondences)."""
     r2 = pairs.squared_residuals(pose[None])[0][mask]
     full_mask = np.zeros(n, dtype=bool)
     full_mask[idx[mask]] = True
-    return PoseEstimate(pose, inliers, float(np.sqrt(r2.mean())), float(scores[best_i]), None,
-                        full_mask, m, len(hyps))
+    return PoseEstimate(pose, int(mask.sum()), float(np.sqrt(r2.mean())), score, None, full_mask, static_count,
+                        hypotheses)
+
+
+def _same_place(pose: np.ndarray, others: np.ndarray, separation: tuple[float, float]) -> bool:
+    """Whether pose (4, 4) is within `separation` (metres and degrees) of any of others (K, 4, 4)."""
+    near = np.linalg.norm(others[:, :3, 3] - pose[:3, 3], axis=1) <= separation[0]
+    cos = (np.einsum("ij,kij->k", pose[:3, :3], others[:, :3, :3]) - 1.0) / 2.0
+    return bool(np.any(near & (cos >= np.cos(np.radians(separation[1])))))

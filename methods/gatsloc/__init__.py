@@ -4,8 +4,10 @@ frame's cells, RANSAC-Kabsch on the routed correspondences, ICP.
 
 prepare (the learn job): render the mesh over the whole pose envelope, scatter the encoder's
 cell embeddings onto the vertices each view sees (`table`). localize: encode -> route
-(`match`) -> RANSAC-Kabsch -> ICP -> confidence. The pose comes from the frame's own
-correspondences only; `hypotheses` gives the best few RANSAC poses to compositions.
+(`match`) -> RANSAC-Kabsch, keeping its best few hypotheses that are different places ->
+ICP of each against the mesh, the best fit the answer (the views method's verification and its
+confidence model of the fit). The pose comes from the frame's own correspondences only;
+`hypotheses` gives the same few RANSAC poses to compositions.
 """
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.icp import NO_GRID, IcpConfig, IcpTarget, target_with_grid
-from core.ransac import PoseEstimate, RansacConfig, solve_pose
+from core.ransac import PoseEstimate, RansacConfig, solve_poses
 from core.timing import StageClock
 from methods.base import (
     DEFAULT_THRESHOLD,
@@ -27,12 +29,16 @@ from methods.base import (
     MethodUnavailable,
     Outcome,
     Registration,
+    failed,
 )
 from methods.gatsloc import confidence
 from methods.gatsloc.encoder import GridEncoder, grid_input
 from methods.gatsloc.match import MatchConfig, Matches, TableMatrices, route
 from methods.gatsloc.table import LearnConfig, VertexTable, learn_table
 from methods.solved import refined_outcome
+from methods.views import verified_outcome
+from methods.views.confidence import AMBIGUITY_MARGIN
+from methods.views.retrieve import RetrieveConfig, verify_poses
 
 DEFAULT_ENCODER = "gatsloc-grid"
 MODELS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "models")
@@ -56,23 +62,31 @@ def grid_encoder(models_dir: str, name: str) -> GridEncoder:
 class GatsLocConfig:
     """encoder: the installed grid encoder (a folder under the models directory);
     confidence_threshold: below it an answer is 'limited'; min_valid_depth: fraction of pixels
-    with depth below which no pose is tried; icp: refine the RANSAC pose; hypotheses: RANSAC
-    poses handed to a composition's verification."""
+    with depth below which no pose is tried; hypotheses: RANSAC poses of distinct inlier sets,
+    verified against the mesh (`verify`) and handed to a composition's verification; verify:
+    the answer is the hypothesis whose ICP fits the frame's depth best (`verification`, the
+    views method's check, with its confidence model of the fit), else the best RANSAC pose
+    refined by ICP (`icp`) with the RANSAC statistics' confidence."""
 
     encoder: str = DEFAULT_ENCODER
     confidence_threshold: float = DEFAULT_THRESHOLD
     min_valid_depth: float = 0.05
     icp: bool = True
     hypotheses: int = 4
+    verify: bool = True
+    ambiguity_margin: float = AMBIGUITY_MARGIN
     seed: int = 0
     learn: LearnConfig = field(default_factory=LearnConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
     # a row's point is the mean of a 6 cm voxel's surface and a cell's the surface under its
     # centre: a right correspondence is a few centimetres off, which the solver's thresholds
-    # and ICP's anchor check must allow
+    # and ICP's anchor check must allow; the verification of several hypotheses lets RANSAC
+    # stop drawing sooner
     ransac: RansacConfig = field(default_factory=lambda: RansacConfig(
-        inlier_threshold=0.08, min_inliers=8, rigid_tolerance=0.06))
+        inlier_threshold=0.08, min_inliers=8, rigid_tolerance=0.06, max_draws=4096))
     icp_config: IcpConfig = field(default_factory=lambda: IcpConfig(anchor_threshold=0.10, anchor_keep=0.8))
+    # a few hypotheses to verify, not a room's worth of views: one full ICP, for the best
+    verification: RetrieveConfig = field(default_factory=lambda: RetrieveConfig(refine=1))
 
 
 @dataclass
@@ -88,7 +102,9 @@ class GatsLoc(Method[GatsLocConfig, GatsLocState]):
     Config = GatsLocConfig
     presets = {
         "default": {},
-        "no-icp": {"icp": False},
+        "no-icp": {"icp": False, "verify": False},
+        # the best RANSAC pose refined by ICP, no verification of the others
+        "single": {"verify": False},
         # fewer views learned: registration in a fraction of the time (tests, demos)
         "sparse": {"learn": {"views": 96}},
     }
@@ -112,7 +128,9 @@ class GatsLoc(Method[GatsLocConfig, GatsLocState]):
         table = VertexTable.from_arrays(art.arrays)
         target = scene.shared("icp:static", lambda: target_with_grid(
             mesh.vertices, mesh.faces, mesh.normals, mesh.colors, mesh.static, NO_GRID, None))
-        return GatsLocState(table, TableMatrices.of(table), target, self.encoder())
+        match = self.config.match
+        return GatsLocState(table, TableMatrices.of(table, match.gate_spacing, match.group_rows), target,
+                            self.encoder())
 
     def matches(self, frame: Frame, state: GatsLocState, clock: StageClock) -> Matches:
         gi = grid_input(frame.color, frame.depth, frame.intrinsics)
@@ -125,42 +143,39 @@ class GatsLoc(Method[GatsLocConfig, GatsLocState]):
 
     def hypothesis(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> tuple[PoseEstimate, Matches]:
         """The RANSAC-Kabsch pose of the frame's routed correspondences (no ICP)."""
+        estimates, m = self._estimates(frame, scene, clock, 1)
+        return estimates[0], m
+
+    def _estimates(self, frame: Frame, scene: LoadedScene, clock: StageClock,
+                   count: int) -> tuple[list[PoseEstimate], Matches]:
+        """Up to `count` RANSAC-Kabsch poses of one RANSAC on the frame's routed correspondences,
+        each drawn by its similarity to the fourth power, that are different places, best first."""
         state: GatsLocState = scene.state(self.name)
         m = self.matches(frame, state, clock)
-        estimate = self._solve(m, np.arange(len(m)), np.random.default_rng(self.config.seed))
+        estimates = solve_poses(m.camera, m.world, np.ones(len(m), bool), np.clip(m.score, 1e-3, None) ** 4,
+                                self.config.ransac, np.random.default_rng(self.config.seed), count=count)
         clock.lap("solve_pose")
-        return estimate, m
-
-    def _solve(self, m: Matches, rows: np.ndarray, rng: np.random.Generator) -> PoseEstimate:
-        """RANSAC-Kabsch on the listed matches, each drawn by its similarity to the fourth power."""
-        return solve_pose(m.camera[rows], m.world[rows], np.ones(len(rows), bool),
-                          np.clip(m.score[rows], 1e-3, None) ** 4, self.config.ransac, rng)
+        return estimates, m
 
     def hypotheses(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> tuple[np.ndarray, int]:
-        """(H, 4, 4) up to `hypotheses` RANSAC poses of distinct inlier sets, best first, and the
-        number of correspondences they came from."""
-        estimate, m = self.hypothesis(frame, scene, clock)
-        poses: list[np.ndarray] = []
-        remaining = np.ones(len(m), bool)
-        current = estimate
-        rng = np.random.default_rng(self.config.seed + 1)
-        while current.world_from_camera is not None and len(poses) < self.config.hypotheses:
-            poses.append(current.world_from_camera)
-            if current.inlier_mask is None:
-                break
-            idx = np.flatnonzero(remaining)
-            remaining[idx[current.inlier_mask]] = False
-            idx = np.flatnonzero(remaining)
-            if len(idx) < self.config.ransac.min_inliers:
-                break
-            current = self._solve(m, idx, rng)
-        clock.lap("hypotheses")
+        """(H, 4, 4) up to `hypotheses` RANSAC poses that are different places, best first, and
+        the number of correspondences they came from."""
+        estimates, m = self._estimates(frame, scene, clock, self.config.hypotheses)
+        poses = [e.world_from_camera for e in estimates if e.world_from_camera is not None]
         return (np.stack(poses) if poses else np.zeros((0, 4, 4))), len(m)
 
     def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
         cfg = self.config
-        estimate, m = self.hypothesis(frame, scene, clock)
         state: GatsLocState = scene.state(self.name)
+        if cfg.verify:
+            poses, correspondences = self.hypotheses(frame, scene, clock)
+            if not len(poses):
+                return failed("no_hypothesis", clock, 0, correspondences)
+            out = verify_poses(poses, state.target, frame.color, frame.depth, frame.intrinsics,
+                               np.random.default_rng(cfg.seed), cfg.verification)
+            return verified_outcome(out, frame, clock, correspondences, cfg.confidence_threshold,
+                                    cfg.ambiguity_margin)
+        estimate, m = self.hypothesis(frame, scene, clock)
         mask = estimate.inlier_mask if estimate.inlier_mask is not None else np.zeros(len(m), bool)
         return refined_outcome(frame, estimate, len(m), state.target, cfg.icp, cfg.icp_config, cfg.seed,
                                cfg.confidence_threshold, clock, confidence.pose_confidence,

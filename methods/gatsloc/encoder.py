@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from PIL import Image
 
 from core.geometry import Intrinsics
 from methods.paper.preprocess import resize_color, resize_depth
@@ -72,15 +73,16 @@ def grid_input(color: np.ndarray, depth: np.ndarray | None, intr: Intrinsics) ->
     hp = -(-h // PAD_TO) * PAD_TO
     x = np.zeros((1, CHANNELS, hp, w), np.float32)
     if (w0, h0) == (2 * w, 2 * h):
-        # the common halving (640 x 480 -> 320 x 240): a 2 x 2 box, several times faster than PIL
-        c16 = color.astype(np.uint16)
-        rgb = ((c16[0::2, 0::2] + c16[1::2, 0::2] + c16[0::2, 1::2] + c16[1::2, 1::2] + 2) >> 2).astype(np.uint8)
+        # the common halving (640 x 480 -> 320 x 240): PIL's 2 x 2 box (the rounded mean of
+        # each 2 x 2 block), several times faster than a resampling resize
+        rgb = np.asarray(Image.fromarray(np.ascontiguousarray(color)).reduce(2))
     else:
         rgb = resize_color(color, w, h)
     x[0, :3, :h] = standardised_rgb(rgb)
     d = np.zeros((h, w), np.float32)
     if depth is not None:
-        d = resize_depth(np.nan_to_num(depth.astype(np.float32, copy=False), nan=0.0, posinf=0.0), w, h)
+        # nearest neighbour first: the non-finite values of a quarter of the pixels to clean
+        d = np.nan_to_num(resize_depth(depth.astype(np.float32, copy=False), w, h), nan=0.0, posinf=0.0)
         d = np.where((d > 0) & (d <= MAX_DEPTH), d, 0.0).astype(np.float32)
         valid = d > 0
         x[0, 3, :h] = np.where(valid, (d - DEPTH_MEAN) / DEPTH_STD, 0.0)

@@ -2,16 +2,20 @@
 correspondences.
 
 Every comparison reads a row's embedding of the cell's distance bin (the cell's depth picks it).
-1. Coarse level (1/16), brute force: every table row against every coarse cell with depth;
-   the `gate_rows` rows whose best coarse cell matches them best go on, and each coarse cell
-   keeps its `coarse_k` best of those. This is the gate: a row no coarse cell ranks high goes
-   no further ('none' skips it: each fine cell against every row, for diagnosis).
-2. Fine level (1/8): each fine cell compares its own embedding with the rows its parent cell
+1. Gate (level 1/16, brute force over groups): near rows are grouped (a voxel of
+   `gate_spacing`, at most `group_rows` rows a group) and each group's coarse embedding is its
+   rows' mean; every group is compared with every coarse cell with depth, and the groups whose
+   best coarse cell matches them best go on, best first, until they hold `gate_rows` rows. A
+   row no coarse cell ranks high goes no further ('none' skips the gate: each fine cell
+   against every row, for diagnosis).
+2. Coarse level (1/16): each coarse cell keeps the rows of its `coarse_groups` best groups of
+   those (a group is about a coarse cell's footprint at a few metres).
+3. Fine level (1/8): each fine cell compares its own embedding with the rows its parent cell
    kept and takes the best; a ratio test against the best row more than `ratio_distance`
    away (neighbouring rows look alike and must not veto each other).
-3. One-to-one: a row claimed by several fine cells keeps the one that scores highest (mutual
+4. One-to-one: a row claimed by several fine cells keeps the one that scores highest (mutual
    nearest neighbours within the candidates).
-4. Each surviving cell's camera point is its centre pixel back-projected with its depth (or the
+5. Each surviving cell's camera point is its centre pixel back-projected with its depth (or the
    depth nearest the median of the cell's valid pixels, where the centre has none); its world
    point the row's point.
 """
@@ -28,15 +32,18 @@ from methods.gatsloc.table import VertexTable, depth_bin
 
 @dataclass
 class MatchConfig:
-    """gate: 'cell' (the `gate_rows` rows that match some coarse cell best go on, and each
-    coarse cell keeps its `coarse_k` best of them) or 'none' (no gate);
-    ratio: best minus second-best similarity (cosine) a match must clear; ratio_distance:
-    metres apart a second-best row must be to count; min_similarity: cosine below which no
-    fine match is taken; max_matches: the best matches by similarity passed on."""
+    """gate: 'cell' (groups of at most `group_rows` rows, `gate_spacing` metres across, that match
+    some coarse cell best go on until they hold `gate_rows` rows, and each coarse cell keeps the
+    rows of its `coarse_groups` best of those) or 'none' (no gate); ratio: best minus second-best
+    similarity (cosine) a match must clear; ratio_distance: metres apart a second-best row must
+    be to count; min_similarity: cosine below which no fine match is taken; max_matches: the
+    best matches by similarity passed on."""
 
     gate: str = "cell"
+    gate_spacing: float = 0.18
+    group_rows: int = 8
     gate_rows: int = 5000
-    coarse_k: int = 96
+    coarse_groups: int = 12
     ratio: float = 0.02
     ratio_distance: float = 0.25
     min_similarity: float = 0.3
@@ -63,18 +70,51 @@ class Matches:
 
 @dataclass
 class TableMatrices:
-    """A table as the routing multiplies it: per distance bin (D, M) float32 unit columns of
-    the fine and coarse embeddings."""
+    """A table as the routing multiplies it: fine and coarse (B, M, D) float32 unit rows per
+    distance bin; the gate's groups of rows (near rows, at most `group_rows` of them): (B, G, D)
+    unit means of their rows' coarse embeddings, group_of (M,), members (G, group_rows) rows
+    (-1 past a group's size) and group_size (G,)."""
 
-    fine_columns: np.ndarray
-    coarse_columns: np.ndarray
+    fine: np.ndarray
+    coarse: np.ndarray
+    groups: np.ndarray
+    group_of: np.ndarray
+    members: np.ndarray
+    group_size: np.ndarray
     depth_bins: np.ndarray
 
     @classmethod
-    def of(cls, table: VertexTable) -> TableMatrices:
-        f, c = _unit(table.fine), _unit(table.coarse)
-        return cls(np.ascontiguousarray(f.transpose(1, 2, 0)), np.ascontiguousarray(c.transpose(1, 2, 0)),
+    def of(cls, table: VertexTable, gate_spacing: float = MatchConfig.gate_spacing,
+           group_rows: int = MatchConfig.group_rows) -> TableMatrices:
+        f = np.ascontiguousarray(_unit(table.fine).transpose(1, 0, 2))
+        c = np.ascontiguousarray(_unit(table.coarse).transpose(1, 0, 2))
+        group_of, members = _groups(table.points, gate_spacing, group_rows)
+        n = len(members)
+        sums = np.zeros((c.shape[0], n, c.shape[2]), np.float32)
+        for b in range(c.shape[0]):
+            np.add.at(sums[b], group_of, c[b])
+        groups = sums / np.maximum(np.linalg.norm(sums, axis=-1, keepdims=True), 1e-6)
+        return cls(f, c, np.ascontiguousarray(groups), group_of, members, np.bincount(group_of, minlength=n),
                    table.depth_bins)
+
+
+def _groups(points: np.ndarray, spacing: float, cap: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows grouped by voxels of `spacing`, a voxel of more than `cap` rows split into groups
+    of `cap`: (M,) group of each row and (G, cap) the rows of each group, -1 padded."""
+    if len(points) == 0:
+        return np.zeros(0, np.int64), np.zeros((0, cap), np.int64)
+    keys = np.floor(points.astype(np.float64) / spacing).astype(np.int64)
+    _, voxel = np.unique(keys, axis=0, return_inverse=True)
+    order = np.argsort(voxel.reshape(-1), kind="stable")
+    v = voxel.reshape(-1)[order]
+    starts = np.flatnonzero(np.r_[True, v[1:] != v[:-1]])
+    rank = np.arange(len(v)) - np.repeat(starts, np.diff(np.r_[starts, len(v)]))
+    _, group = np.unique(v * (len(v) // cap + 1) + rank // cap, return_inverse=True)
+    members = np.full((int(group.max()) + 1, cap), -1, np.int64)
+    members[group, rank % cap] = order
+    group_of = np.empty(len(v), np.int64)
+    group_of[order] = group
+    return group_of, members
 
 
 def _unit(q: np.ndarray) -> np.ndarray:
@@ -83,12 +123,12 @@ def _unit(q: np.ndarray) -> np.ndarray:
     return out
 
 
-def _scores(q: np.ndarray, bins: np.ndarray, columns: np.ndarray) -> np.ndarray:
-    """(n, M) similarities of query rows q (n, D), each against its own bin's columns."""
-    out = np.empty((len(q), columns.shape[2]), np.float32)
+def _scores(q: np.ndarray, bins: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """(n, M) similarities of query rows q (n, D), each against its own bin's rows (B, M, D)."""
+    out = np.empty((len(q), rows.shape[1]), np.float32)
     for b in np.unique(bins):
         sel = bins == b
-        out[sel] = q[sel] @ columns[b]
+        out[sel] = q[sel] @ rows[b].T
     return out
 
 
@@ -103,13 +143,26 @@ def cell_depths(gi: GridInput, stride: int) -> np.ndarray:
     centre = blocks[:, (stride // 2) * stride + stride // 2]
     valid = blocks > 0
     count = valid.sum(axis=1)
-    med = np.zeros(len(blocks), np.float32)
-    some = count > 0
-    med[some] = np.nanmedian(np.where(valid[some], blocks[some], np.nan), axis=1)
-    pick = np.argmin(np.abs(np.where(valid, blocks, np.inf) - med[:, None]), axis=1)
-    nearest = blocks[np.arange(len(blocks)), pick]
-    out = np.where(centre > 0, centre, np.where(count >= stride, nearest, 0.0))
-    return out.astype(np.float32)
+    out = np.where(centre > 0, centre, 0.0).astype(np.float32)
+    # a cell whose centre has no depth but enough valid pixels: the one nearest their median
+    need = np.flatnonzero((centre <= 0) & (count >= stride))
+    if len(need):
+        b, v = blocks[need], valid[need]
+        med = np.nanmedian(np.where(v, b, np.nan), axis=1)
+        pick = np.argmin(np.abs(np.where(v, b, np.inf) - med[:, None]), axis=1)
+        out[need] = b[np.arange(len(need)), pick]
+    return out
+
+
+def _median_of_four(z: np.ndarray) -> np.ndarray:
+    """(n,) median of each row of z (n, 4) over its finite values (NaN sorts last); NaN for
+    a row of none."""
+    s = np.sort(z, axis=1)
+    c = np.isfinite(z).sum(axis=1)
+    lo = s[np.arange(len(z)), np.maximum((c - 1) // 2, 0)]
+    hi = s[np.arange(len(z)), np.maximum(c // 2, 0)]
+    out: np.ndarray = np.where(c > 0, (lo + hi) / 2, np.nan)
+    return out
 
 
 def route(gi: GridInput, fine_q: np.ndarray, coarse_q: np.ndarray, table: VertexTable, mats: TableMatrices,
@@ -128,7 +181,7 @@ def route(gi: GridInput, fine_q: np.ndarray, coarse_q: np.ndarray, table: Vertex
     if len(fcells) == 0 or m == 0:
         return empty
     if cfg.gate == "none":
-        sf = _scores(fine_q[fcells], bin_fine[fcells], mats.fine_columns)
+        sf = _scores(fine_q[fcells], bin_fine[fcells], mats.fine)
         k = min(8, m)
         top = np.argpartition(-sf, k - 1, axis=1)[:, :k]
         sims = np.take_along_axis(sf, top, axis=1)
@@ -137,23 +190,56 @@ def route(gi: GridInput, fine_q: np.ndarray, coarse_q: np.ndarray, table: Vertex
     z_coarse = np.zeros(hc * wc)
     zf = np.where(z_fine > 0, z_fine, np.nan).reshape(hc, 2, wc, 2).transpose(0, 2, 1, 3).reshape(hc * wc, 4)
     ccells = np.flatnonzero(np.isfinite(zf).any(axis=1))
-    z_coarse[ccells] = np.nanmedian(zf[ccells], axis=1)
-    sc = _scores(coarse_q[ccells], depth_bin(z_coarse[ccells], mats.depth_bins), mats.coarse_columns)   # (C, M)
-    # rows whose best coarse cell matches them well enough go on; each coarse cell keeps its
-    # best `coarse_k` of those, and the fine cells below it choose among them
-    best = sc.max(axis=0)
-    keep = np.argpartition(-best, cfg.gate_rows - 1)[: cfg.gate_rows] if m > cfg.gate_rows else np.arange(m)
-    sk = sc[:, keep]
-    k = min(cfg.coarse_k, len(keep))
-    top = np.argpartition(-sk, k - 1, axis=1)[:, :k] if k < len(keep) else np.tile(np.arange(len(keep)),
-                                                                                      (len(ccells), 1))
+    z_coarse[ccells] = _median_of_four(zf[ccells])
+    bin_coarse = depth_bin(z_coarse[ccells], mats.depth_bins)
     slot_of_coarse = np.full(hc * wc, -1, np.int64)
     slot_of_coarse[ccells] = np.arange(len(ccells))
-    local = top[slot_of_coarse[parent[fcells]]]                          # (F, k) indices into keep
-    sf = _scores(fine_q[fcells], bin_fine[fcells], mats.fine_columns[:, :, keep])
-    sims = np.take_along_axis(sf, local, axis=1)
-    cand = keep[local]
-    return _finish(gi, fcells, cand, sims, table, z_fine, cfg, keep[top].ravel(), np.repeat(ccells, k))
+    slot = slot_of_coarse[parent[fcells]]
+    # the gate: the groups that match some coarse cell best; each coarse cell keeps its
+    # `coarse_groups` best of those, and the fine cells below it choose among their rows
+    sg, kept = _gate(coarse_q[ccells], bin_coarse, mats, cfg.gate_rows)
+    kg = min(cfg.coarse_groups, len(kept))
+    sk = sg[:, kept]
+    top = np.argpartition(-sk, kg - 1, axis=1)[:, :kg] if kg < len(kept) else \
+        np.tile(np.arange(len(kept)), (len(ccells), 1))
+    rows = mats.members[kept[top]].reshape(len(ccells), -1)             # (C, kg * group_rows), -1 padded
+    sims = _fine_scores(fine_q[fcells], bin_fine[fcells], slot, _child_index(fcells, wf), rows, bin_coarse, mats)
+    cand = rows[slot]
+    sims[cand < 0] = -1.0
+    real = rows >= 0
+    return _finish(gi, fcells, cand, sims, table, z_fine, cfg, rows[real],
+                   np.repeat(ccells, rows.shape[1])[real.ravel()])
+
+
+def _child_index(fcells: np.ndarray, wf: int) -> np.ndarray:
+    """(F,) which of its coarse parent's four children (0..3, row-major) each fine cell is."""
+    out: np.ndarray = (fcells // wf % 2) * 2 + fcells % wf % 2
+    return out
+
+
+def _fine_scores(q: np.ndarray, bins: np.ndarray, slot: np.ndarray, child: np.ndarray, rows: np.ndarray,
+                 parent_bins: np.ndarray, mats: TableMatrices) -> np.ndarray:
+    """(F, k) similarities of fine cells q (F, D) with their parent's candidate rows (C, k):
+    per parent, its candidates' embeddings in its own distance bin against its (up to four)
+    children at once; a child in another bin than its parent is scored against its own."""
+    emb = mats.fine[parent_bins[:, None], rows]                          # (C, k, D)
+    children = np.zeros((len(rows), 4, q.shape[1]), np.float32)
+    children[slot, child] = q
+    sims: np.ndarray = np.matmul(emb, children.transpose(0, 2, 1))[slot, :, child]
+    other = np.flatnonzero(bins != parent_bins[slot])
+    if len(other):
+        own = mats.fine[bins[other][:, None], rows[slot[other]]]        # (n, k, D)
+        sims[other] = np.einsum("nkd,nd->nk", own, q[other])
+    return sims
+
+
+def _gate(q: np.ndarray, bins: np.ndarray, mats: TableMatrices, rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """(C, G) similarities of the coarse cells q (C, D) with the groups, and the groups whose
+    best coarse cell matches them best, best first, until they hold `rows` rows."""
+    sg = _scores(q, bins, mats.groups)
+    order = np.argsort(-sg.max(axis=0))
+    n = int(np.searchsorted(np.cumsum(mats.group_size[order]), rows)) + 1
+    return sg, order[:n]
 
 
 def _finish(gi: GridInput, fcells: np.ndarray, cand: np.ndarray, sims: np.ndarray, table: VertexTable,
@@ -167,7 +253,8 @@ def _finish(gi: GridInput, fcells: np.ndarray, cand: np.ndarray, sims: np.ndarra
     s1 = sims[f_idx, best]
     r1 = cand[f_idx, best]
     # second best among rows far enough from the best
-    far = np.linalg.norm(table.points[cand] - table.points[r1][:, None], axis=2) > cfg.ratio_distance
+    diff = table.points[cand] - table.points[r1][:, None]
+    far = np.einsum("fkd,fkd->fk", diff, diff) > cfg.ratio_distance ** 2
     s2 = np.max(np.where(far, sims, -1.0), axis=1)
     keep = (s1 >= cfg.min_similarity) & (s1 - s2 >= cfg.ratio)
     fcells, r1, s1 = fcells[keep], r1[keep], s1[keep]

@@ -28,7 +28,13 @@ from methods.base import (
 )
 from methods.views import confidence
 from methods.views.index import ViewIndex, ViewIndexConfig, build_view_index, concatenate, keyframe_index
-from methods.views.retrieve import PreparedViews, RetrieveConfig, coarse_thumbnails, localize_by_views
+from methods.views.retrieve import (
+    PreparedViews,
+    RetrieveConfig,
+    RetrieveOutcome,
+    coarse_thumbnails,
+    localize_by_views,
+)
 
 
 @dataclass
@@ -120,16 +126,23 @@ class Views(Method[ViewsConfig, ViewsState]):
         cfg = self.config
         out = localize_by_views(state.views, state.target, frame.color, frame.depth, frame.intrinsics,
                                 np.random.default_rng(cfg.seed), cfg.retrieve, extra_poses, state.full_target)
-        clock.merge(out.timing_ms)
-        if out.world_from_camera is None:
-            return failed("no_hypothesis", clock, 0, correspondences)
-        feats = confidence.view_confidence_features(out.fitness, out.rmse, out.photometric, out.margin,
-                                                    frame.depth_coverage, out.source_points, out.constraint)
-        conf = clipped(float(confidence.stored().predict(feats)))
-        ambiguous = out.margin < cfg.ambiguity_margin
-        if ambiguous:
-            conf = min(conf, confidence.AMBIGUOUS_CONFIDENCE)
-        clock.lap("confidence")
-        status, reason = status_of(conf, cfg.confidence_threshold, "ambiguous" if ambiguous else "low_confidence")
-        return Outcome(out.world_from_camera, conf, status, reason, out.inliers, clock.times, correspondences,
-                       out.fitness, feats.tolist(), confidence.FEATURES)
+        return verified_outcome(out, frame, clock, correspondences, cfg.confidence_threshold, cfg.ambiguity_margin)
+
+
+def verified_outcome(out: RetrieveOutcome, frame: Frame, clock: StageClock, correspondences: int,
+                     threshold: float, ambiguity_margin: float) -> Outcome:
+    """The answer of a verified pose: the confidence model of its fit, capped when another
+    place fits about as well (`confidence.AMBIGUITY_MARGIN`), and the status."""
+    clock.merge(out.timing_ms)
+    if out.world_from_camera is None:
+        return failed("no_hypothesis", clock, 0, correspondences)
+    feats = confidence.view_confidence_features(out.fitness, out.rmse, out.photometric, out.margin,
+                                                frame.depth_coverage, out.source_points, out.constraint)
+    conf = clipped(float(confidence.stored().predict(feats)))
+    ambiguous = out.margin < ambiguity_margin
+    if ambiguous:
+        conf = min(conf, confidence.AMBIGUOUS_CONFIDENCE)
+    clock.lap("confidence")
+    status, reason = status_of(conf, threshold, "ambiguous" if ambiguous else "low_confidence")
+    return Outcome(out.world_from_camera, conf, status, reason, out.inliers, clock.times, correspondences,
+                   out.fitness, feats.tolist(), confidence.FEATURES)

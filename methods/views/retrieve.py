@@ -412,25 +412,40 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
     (E, 4, 4), e.g. from correspondences), verified against the static mesh `target` and,
     when given, the whole mesh `full_target` (module docstring, step 4)."""
     cfg = config or RetrieveConfig()
-    score = Scorer(target, full_target, cfg)
-    fit = score.fit
     clock = StageClock()
-    lap, times = clock.lap, clock.times
     query = query_thumbnail(depth, color, intr)
-    lap("thumbnail")
+    clock.lap("thumbnail")
     order = nearest_views(views, query, cfg)
     chosen = distinct(views, order, cfg.candidates, cfg.separation)
-    lap("retrieve")
+    clock.lap("retrieve")
     init = views.poses[chosen]
     if extra_poses is not None and len(extra_poses):
         init = np.concatenate([init, np.asarray(extra_poses, np.float64).reshape(-1, 4, 4)])
+    out = verify_poses(init, target, color, depth, intr, rng, cfg, full_target, clock)
+    ranked = out.views
+    out.views = chosen if out.world_from_camera is None else chosen[ranked[ranked < len(chosen)]]
+    return out
+
+
+def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, depth: np.ndarray,
+                 intr: Intrinsics, rng: np.random.Generator, cfg: RetrieveConfig,
+                 full_target: IcpTarget | None = None, clock: StageClock | None = None) -> RetrieveOutcome:
+    """The best of candidate poses init (K, 4, 4) for one RGB-D frame: each refined by a batched
+    ICP on a few hundred of its points and scored, the best `narrow_keep` refined further, the
+    best `refine` given the full ICP, the lowest score the answer (module docstring, step 4).
+    The outcome's `views` are indices into init, best first."""
+    score = Scorer(target, full_target, cfg)
+    fit = score.fit
+    clock = clock or StageClock()
+    lap, times = clock.lap, clock.times
     if color is not None:
         source, source_rgb = icp_source_points(depth, intr, cfg.icp, rng, color)
         source_luma = luminance(source_rgb)
     else:
         source, source_luma = icp_source_points(depth, intr, cfg.icp, rng), None
     if len(init) == 0 or len(source) < cfg.icp.min_points:
-        return RetrieveOutcome(None, 0.0, float("nan"), 1.0, 0, chosen, len(source), timing_ms=times)
+        return RetrieveOutcome(None, 0.0, float("nan"), 1.0, 0, np.zeros(0, np.int64), len(source),
+                               timing_ms=times)
     pick = np.arange(len(source)) if len(source) <= cfg.verify_points else \
         np.sort(rng.choice(len(source), cfg.verify_points, replace=False))
     small, small_luma = source[pick], None if source_luma is None else source_luma[pick]
@@ -439,7 +454,6 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
     keep = np.argsort(costs, kind="stable")[: cfg.narrow_keep]
     verified = batch_icp(verified[keep], small, fit, cfg.narrow_schedule)
     costs = score(verified, small, small_luma, cfg.icp.fit_threshold)
-    candidate_of = keep
     lap("verify")
     best: tuple[int, IcpResult, float] | None = None
     for i in np.argsort(costs, kind="stable")[: cfg.refine]:
@@ -456,9 +470,8 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
     cost, fitness, rmse = fit_cost(pose, source, target, cfg.icp.fit_threshold, cfg.icp.search_radius, exact=True)
     agree = 0.0 if source_luma is None else \
         photometric_agreement(pose, source, source_luma, target, cfg.icp.fit_threshold)
-    ranked = candidate_of[np.argsort(costs, kind="stable")]
     return RetrieveOutcome(pose, fitness, rmse, cost, int(round(fitness * len(source))),
-                           chosen[ranked[ranked < len(chosen)]], len(source),
+                           keep[np.argsort(costs, kind="stable")], len(source),
                            agree, _margin(pose, verified, costs, small, small_luma, cfg, score),
                            constraint(pose, source, target, cfg.icp.fit_threshold), times)
 

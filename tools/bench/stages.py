@@ -27,7 +27,7 @@ STAGE_ORDER = ("scene", "decode", "preprocess", "encode", "route", "correspond",
                "thumbnail", "retrieve", "verify", "refine", "confidence", "serialise")
 STAGE_LABELS = {"scene": "scene lookup (cache)", "decode": "decode (JPEG + PNG)", "preprocess": "resize / preprocess",
                 "thumbnail": "query thumbnail (resample)", "retrieve": "view retrieval",
-                "verify": "batched ICP from candidate views", "refine": "full ICP + photometric check",
+                "verify": "batched ICP from candidate poses", "refine": "full ICP + photometric check",
                 "encode": "image encoder", "route": "routing (all levels)", "correspond": "back-projection",
                 "solve_pose": "RANSAC + Kabsch", "refine_icp": "ICP", "confidence": "confidence",
                 "serialise": "serialisation (JSON)"}
