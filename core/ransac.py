@@ -406,19 +406,25 @@ def solve_poses(camera_points: np.ndarray, world_points: np.ndarray, static: np.
     if inliers < max(cfg.min_inliers, 3):
         return [_failed("low_inliers", m, len(hyps), inliers)]
     out = [_estimate(pose, mask, pairs, idx, n, float(scores[best]), m, len(hyps))]
-    poses = [pose]
-    # past the best, as they are (whoever takes several poses refines them): the next best
-    # that are other places, with more than a third of the best one's inliers
-    support = (r2_cand < tau2).sum(axis=1)
-    for i in order[1:]:
-        if len(out) >= count:
-            break
-        if support[i] <= max(cfg.min_inliers, inliers / 3):
-            continue
-        if _same_place(cand[i], np.stack(poses), separation):
-            continue
-        out.append(_estimate(cand[i], r2_cand[i] < tau2, pairs, idx, n, float(scores[i]), m, len(hyps)))
-        poses.append(cand[i])
+    # past the best, as they are (whoever takes several poses refines them): of all drawn
+    # hypotheses, best first by the subset's score, those that are other places, with more
+    # than a third of the best one's inliers
+    if count > 1:
+        order_all = np.argsort(-pre, kind="stable")
+        others = order_all[~_near(hyps[order_all], pose, separation)][: cfg.preemptive_keep * count]
+        r2_others = pairs.squared_residuals(hyps[others]) if len(others) else np.zeros((0, len(cam)))
+        support = (r2_others < tau2).sum(axis=1)
+        score_others = score_hypotheses(r2_others, cfg)
+        poses = [pose]
+        for j in np.argsort(-score_others, kind="stable"):
+            if len(out) >= count:
+                break
+            if support[j] <= max(cfg.min_inliers, inliers / 3) or _near(hyps[others[j]][None], np.stack(poses),
+                                                                          separation)[0]:
+                continue
+            out.append(_estimate(hyps[others[j]], r2_others[j] < tau2, pairs, idx, n, float(score_others[j]), m,
+                                 len(hyps)))
+            poses.append(hyps[others[j]])
     return out
 
 
@@ -433,8 +439,11 @@ def _estimate(pose: np.ndarray, mask: np.ndarray, pairs: PointPairs, idx: np.nda
                         hypotheses)
 
 
-def _same_place(pose: np.ndarray, others: np.ndarray, separation: tuple[float, float]) -> bool:
-    """Whether pose (4, 4) is within `separation` (metres and degrees) of any of others (K, 4, 4)."""
-    near = np.linalg.norm(others[:, :3, 3] - pose[:3, 3], axis=1) <= separation[0]
-    cos = (np.einsum("ij,kij->k", pose[:3, :3], others[:, :3, :3]) - 1.0) / 2.0
-    return bool(np.any(near & (cos >= np.cos(np.radians(separation[1])))))
+def _near(poses: np.ndarray, other: np.ndarray, separation: tuple[float, float]) -> np.ndarray:
+    """(K,) whether each of poses (K, 4, 4) is within `separation` (metres and degrees) of
+    other (4, 4), or of any of other (L, 4, 4)."""
+    others = other.reshape(-1, 4, 4)
+    near = np.linalg.norm(poses[:, None, :3, 3] - others[None, :, :3, 3], axis=2) <= separation[0]
+    cos = (np.einsum("kij,lij->kl", poses[:, :3, :3], others[:, :3, :3]) - 1.0) / 2.0
+    out: np.ndarray = (near & (cos >= np.cos(np.radians(separation[1])))).any(axis=1)
+    return out

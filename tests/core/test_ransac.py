@@ -256,3 +256,35 @@ def test_screened_checks_agree_with_valid_triplets():
     expected = valid_triplets(cam[tri], world[tri], cfg)
     assert 0 < expected.sum() < len(tri)
     np.testing.assert_array_equal(ransac._valid_indices(cam, world, tri, cfg), expected)
+
+
+def test_several_poses_of_a_frame_that_fits_two_places():
+    """Two rigid motions in one set of correspondences (a repeated structure): the best pose
+    and the other place, both found by one RANSAC; the first is solve_pose's answer."""
+    rng = np.random.default_rng(5)
+    cam, world, gt = make_problem(rng, n=300)
+    other = random_pose(rng)
+    half = np.arange(len(cam)) < 120
+    world[half] = cam[half] @ other[:3, :3].T + other[:3, 3]
+    args = (cam, world, np.ones(len(cam), bool))
+    poses = ransac.solve_poses(*args, rng=np.random.default_rng(0), count=3)
+    best = solve_pose(*args, rng=np.random.default_rng(0))
+    np.testing.assert_allclose(poses[0].world_from_camera, best.world_from_camera)
+    assert pose_ok(poses[0], gt) and len(poses) >= 2
+    assert any(pose_ok(p, other) for p in poses[1:])
+    # every pose after the first is another place
+    for p in poses[1:]:
+        assert np.linalg.norm(p.world_from_camera[:3, 3] - gt[:3, 3]) > 0.3 or \
+            rotation_error_deg(p.world_from_camera[:3, :3], gt[:3, :3]) > 15.0
+
+
+def test_one_place_gives_one_pose():
+    rng = np.random.default_rng(6)
+    cam, world, _ = make_problem(rng, n=200, noise=0.01)
+    poses = ransac.solve_poses(cam, world, np.ones(len(cam), bool), rng=rng, count=4)
+    assert len(poses) == 1 and poses[0].reason is None
+
+
+def test_several_poses_of_nothing_is_one_failure():
+    poses = ransac.solve_poses(np.zeros((2, 3)), np.zeros((2, 3)), np.ones(2, bool), count=4)
+    assert len(poses) == 1 and poses[0].reason == "too_few_correspondences"
