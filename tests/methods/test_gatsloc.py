@@ -165,3 +165,17 @@ def test_without_the_encoder_the_method_is_unavailable(tmp_path, room):
     mesh = SceneMesh(room.vertices, room.faces, room.colors, room.semantic, room.movable, np.array([0.0, 0, 1]))
     with pytest.raises(MethodUnavailable, match="gatsloc-grid"):
         method.prepare(Registration(MeshArrays.of(mesh)), StageClock())
+
+
+def test_gate_groups_split_crowded_voxels():
+    from methods.gatsloc.match import _groups
+
+    pts = np.array([[0.01 * i, 0.0, 0.0] for i in range(11)] + [[1.0, 1.0, 1.0]], np.float32)
+    group_of, members = _groups(pts, 0.18, 4)
+    # eleven rows in one voxel -> groups of 4, 4 and 3; the far row alone
+    sizes = sorted(int((members[g] >= 0).sum()) for g in range(len(members)))
+    assert sizes == [1, 3, 4, 4]
+    for g in range(len(members)):
+        rows = members[g][members[g] >= 0]
+        assert np.all(group_of[rows] == g)
+    assert len(np.unique(np.concatenate([m[m >= 0] for m in members]))) == len(pts)
