@@ -37,13 +37,62 @@ DEFAULT_THRESHOLD = 0.8
 
 
 @dataclass
+class Prior:
+    """Where a query's camera probably is (the client's last answer, or its odometry).
+    world_from_camera: (4, 4) float64 rigid; the answer may lie at most radius_m metres and
+    angle_deg degrees from it; only: answer near it or not at all."""
+
+    world_from_camera: np.ndarray
+    radius_m: float = 0.5
+    angle_deg: float = 30.0
+    only: bool = False
+
+    def holds(self, pose: np.ndarray | None) -> bool:
+        """Whether pose (4, 4) lies within the radius and angle of the prior."""
+        if pose is None:
+            return False
+        p = self.world_from_camera
+        cos = (np.trace(p[:3, :3].T @ pose[:3, :3]) - 1.0) / 2.0
+        angle = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+        return bool(np.linalg.norm(pose[:3, 3] - p[:3, 3]) <= self.radius_m and angle <= self.angle_deg)
+
+    def candidates(self) -> np.ndarray:
+        """(K, 4, 4) poses to start a local search from: the prior itself, then the prior moved
+        a third of the radius along each camera axis and turned a third of the angle about
+        each (a tracker's last pose lags the camera by one frame's motion)."""
+        step, turn = self.radius_m / 3.0, np.radians(self.angle_deg / 3.0)
+        out = [self.world_from_camera]
+        for axis in range(3):
+            for sign in (-1.0, 1.0):
+                moved = self.world_from_camera.copy()
+                moved[:3, 3] += sign * step * self.world_from_camera[:3, axis]
+                out.append(moved)
+        for axis in range(3):
+            for sign in (-1.0, 1.0):
+                r = _axis_rotation(axis, sign * turn)
+                turned = self.world_from_camera.copy()
+                turned[:3, :3] = self.world_from_camera[:3, :3] @ r
+                out.append(turned)
+        return np.stack(out)
+
+
+def _axis_rotation(axis: int, angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    r = np.eye(3)
+    r[i, i], r[i, j], r[j, i], r[j, j] = c, -s, s, c
+    return r
+
+
+@dataclass
 class Frame:
     """One query. color: (H, W, 3) uint8; depth: (H, W) float32 metres registered to color,
-    0 = no measurement; intrinsics: of color."""
+    0 = no measurement; intrinsics: of color; prior: where the camera probably is, or None."""
 
     color: np.ndarray
     depth: np.ndarray
     intrinsics: Intrinsics
+    prior: Prior | None = None
 
     @property
     def depth_coverage(self) -> float:
@@ -54,7 +103,8 @@ class Frame:
 class Outcome:
     """world_from_camera: (4, 4) float64 or None; confidence in [0, 1]; status 'ok' |
     'limited' | 'failed'; reason: None for 'ok', else a stable word; timing_ms: per stage;
-    method: the name of the method that answered."""
+    method: the name of the method that answered; from_prior: the pose was found near the
+    frame's prior, without a search of the whole scene."""
 
     world_from_camera: np.ndarray | None
     confidence: float
@@ -67,6 +117,7 @@ class Outcome:
     confidence_features: list[float] | None = None
     feature_names: tuple[str, ...] = ()
     method: str = ""
+    from_prior: bool = False
 
 
 def failed(reason: str, clock: StageClock, inliers: int = 0, correspondences: int = 0) -> Outcome:
@@ -177,15 +228,39 @@ class Method(abc.ABC, Generic[C, S]):
     def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
         """The pose of one frame (its depth coverage already checked)."""
 
+    def track(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome | None:  # noqa: ARG002
+        """The pose of a frame with a prior, searched near the prior only (no global search),
+        or None when the method has no such search."""
+        return None
+
     def localize(self, frame: Frame, scene: LoadedScene) -> Outcome:
         """answer(), after the check every method shares: a frame with too little depth gets
-        no pose ('depth_mostly_missing')."""
+        no pose ('depth_mostly_missing'). With a prior, first `track`: its answer stands when
+        it is 'ok' and near the prior; else the whole scene is searched (`answer`), unless the
+        prior says only near it ('not_near_prior' when nothing fits there). A wrong prior
+        costs a local search and changes no answer of the global one."""
         clock = StageClock()
         min_valid = float(getattr(self.config, "min_valid_depth", 0.0))
+        prior = frame.prior
         if frame.depth_coverage < min_valid:
             out = failed("depth_mostly_missing", clock)
-        else:
+        elif prior is None:
             out = self.answer(frame, scene, clock)
+        else:
+            # the local search's stages on a clock of their own, "track" the whole of it
+            near_clock = StageClock()
+            near = self.track(frame, scene, near_clock)
+            track_ms = round(sum(near_clock.times.values()), 3)
+            clock = StageClock({"track": track_ms})
+            if near is not None and near.status == "ok" and prior.holds(near.world_from_camera):
+                out, out.from_prior = near, True
+                out.timing_ms = {**near_clock.times, "track": track_ms}
+            elif prior.only and near is not None:
+                out = failed("not_near_prior", clock)
+            else:
+                out = self.answer(frame, scene, clock)
+                if prior.only and not prior.holds(out.world_from_camera):
+                    out = failed("not_near_prior", clock)
         out.method = self.name
         return out
 

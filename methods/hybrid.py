@@ -49,6 +49,9 @@ class Hybrid(Method[HybridConfig, None]):
     def load(self, scene: LoadedScene) -> None:
         return None
 
+    def track(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome | None:
+        return self.views.track(frame, scene, clock)
+
     def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
         poses, correspondences = self.gatsloc.hypotheses(frame, scene, clock)
         extra = poses if len(poses) else None

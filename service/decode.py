@@ -8,6 +8,7 @@ aspect differs from the colour image, unusable intrinsics.
 from __future__ import annotations
 
 import io
+import json
 import struct
 import warnings
 from concurrent.futures import Executor
@@ -17,6 +18,7 @@ import numpy as np
 from PIL import Image
 
 from core.geometry import Intrinsics
+from methods.base import Prior
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 JPEG_SIGNATURE = b"\xff\xd8\xff"
@@ -179,3 +181,46 @@ def _color_intrinsics(color: np.ndarray, fx: float, fy: float, cx: float, cy: fl
     except ValueError as exc:
         raise DecodeError(f"{exc} (rgb is {w}x{h})") from None
     return intr
+
+
+# how far from a rigid motion a prior's 4x4 may be (its rotation's columns orthonormal within
+# this, its last row [0, 0, 0, 1]): a float32 round trip passes, a scaled or sheared matrix fails
+RIGID_TOLERANCE = 1e-3
+
+
+def parse_prior(text: str | None, radius_m: float | None = None, angle_deg: float | None = None,
+                only: bool = False) -> Prior | None:
+    """The `prior` fields of a localisation -> a Prior, or None without `prior`. A prior that is
+    not a finite rigid 4x4, or a radius or angle that is not a positive finite number, is a
+    DecodeError; so are the radius, angle or `prior_only` without a prior."""
+    if text is None or not text.strip():
+        if radius_m is not None or angle_deg is not None or only:
+            raise DecodeError("prior_radius_m, prior_angle_deg and prior_only need a prior")
+        return None
+    try:
+        value = json.loads(text)
+        pose = np.array(value, dtype=np.float64)
+    except (json.JSONDecodeError, ValueError, TypeError):
+        raise DecodeError("prior must be a JSON 4x4 array of numbers (camera-to-world)") from None
+    if pose.shape != (4, 4):
+        raise DecodeError(f"prior must be a 4x4 camera-to-world pose, got shape {list(pose.shape)}")
+    if not np.all(np.isfinite(pose)):
+        raise DecodeError("prior has non-finite values")
+    rot = pose[:3, :3]
+    if (np.abs(rot.T @ rot - np.eye(3)).max() > RIGID_TOLERANCE or np.linalg.det(rot) < 0
+            or np.abs(pose[3] - [0.0, 0.0, 0.0, 1.0]).max() > RIGID_TOLERANCE):
+        raise DecodeError("prior must be a rigid motion: an orthonormal rotation with determinant 1 and a last row "
+                          "of [0, 0, 0, 1]")
+    if np.abs(pose[:3, 3]).max() > 1e5:
+        raise DecodeError("prior has a translation beyond 100 km; poses are in metres")
+    radius = Prior.radius_m if radius_m is None else float(radius_m)
+    angle = Prior.angle_deg if angle_deg is None else float(angle_deg)
+    if not (np.isfinite(radius) and radius > 0):
+        raise DecodeError("prior_radius_m must be a positive number of metres")
+    if not (np.isfinite(angle) and 0 < angle <= 180):
+        raise DecodeError("prior_angle_deg must be a number of degrees in (0, 180]")
+    # the rotation re-orthonormalised, so that what the methods start from is exactly rigid
+    u, _, vt = np.linalg.svd(rot)
+    pose[:3, :3] = u @ vt
+    pose[3] = [0.0, 0.0, 0.0, 1.0]
+    return Prior(pose, radius, angle, bool(only))

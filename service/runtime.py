@@ -23,7 +23,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 import methods as registry
-from methods.base import Frame, LoadedScene, Method, MethodUnavailable, Resources
+from methods.base import Frame, LoadedScene, Method, MethodUnavailable, Prior, Resources
 from service.admission import Admission
 from service.decode import decode_frame
 from service.errors import JobFailed, MethodNotAvailable, NotReady, Saturated, SceneNotFound
@@ -211,10 +211,11 @@ class Runtime:
 
     # ------------------------------------------------------------------ localisation
     async def localize(self, scene_id: str, rgb: bytes, depth: bytes, fx: float, fy: float, cx: float,
-                       cy: float, depth_scale: float, method: str | None = None) -> dict[str, Any]:
+                       cy: float, depth_scale: float, method: str | None = None,
+                       prior: Prior | None = None) -> dict[str, Any]:
         try:
             return await self._run(self.localize_pool, self.localize_queue, self.localize_sync, scene_id, rgb,
-                                   depth, fx, fy, cx, cy, depth_scale, method, time.perf_counter())
+                                   depth, fx, fy, cx, cy, depth_scale, method, time.perf_counter(), prior)
         except Saturated:
             self.metrics.rejected.inc()
             raise
@@ -239,7 +240,7 @@ class Runtime:
 
     def localize_sync(self, scene_id: str, rgb: bytes, depth: bytes, fx: float, fy: float, cx: float,
                       cy: float, depth_scale: float, method: str | None = None,
-                      t_queued: float | None = None) -> dict[str, Any]:
+                      t_queued: float | None = None, prior: Prior | None = None) -> dict[str, Any]:
         t0 = time.perf_counter()
         timing: dict[str, float] = {}
         if t_queued is not None:
@@ -254,7 +255,7 @@ class Runtime:
         decoded = decode_frame(rgb, depth, fx, fy, cx, cy, depth_scale, self.settings.max_depth_m,
                                self.settings.max_image_pixels, self.decode_pool)
         timing["decode"] = round((time.perf_counter() - t1) * 1000.0, 3)
-        outcome = chosen.localize(Frame(decoded.color, decoded.depth, decoded.intrinsics), scene)
+        outcome = chosen.localize(Frame(decoded.color, decoded.depth, decoded.intrinsics, prior), scene)
         timing.update(outcome.timing_ms)
         timing["total"] = round((time.perf_counter() - (t_queued or t0)) * 1000.0, 3)
         for stage, ms in outcome.timing_ms.items():
@@ -270,7 +271,7 @@ class Runtime:
             "confidence": float(outcome.confidence) if ok else 0.0, "inliers": int(outcome.inliers),
             "correspondences": int(outcome.correspondences), "method": outcome.method,
             "timing_ms": timing, "scene_vertices": len(scene.mesh), "model": scene.model,
-            "served_from_cache": stale,
+            "served_from_cache": stale, "from_prior": outcome.from_prior,
         }
 
     # ------------------------------------------------------------------ lifecycle

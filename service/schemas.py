@@ -107,6 +107,8 @@ class LocalizeResult(BaseModel):
     correspondences: int | None = Field(None, description="3D-3D matches the pose solver received")
     scene_vertices: int | None = Field(None, description="vertices of the scene version that answered")
     model: str | None = Field(None, description="model that answered")
+    from_prior: bool = Field(False, description="true: the pose was found near the request's prior, without a "
+                                                "search of the whole scene")
     request_id: str | None = Field(None, description="the X-Request-ID of this call")
     served_from_cache: bool = Field(False, description="true when the store was unreachable and this "
                                                        "worker answered from its cached scene")

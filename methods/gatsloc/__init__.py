@@ -36,7 +36,7 @@ from methods.gatsloc.encoder import GridEncoder, grid_input
 from methods.gatsloc.match import MatchConfig, Matches, TableMatrices, route
 from methods.gatsloc.table import LearnConfig, VertexTable, learn_table
 from methods.solved import refined_outcome
-from methods.views import verified_outcome
+from methods.views import verified_outcome, verify_near_prior
 from methods.views.confidence import AMBIGUITY_MARGIN
 from methods.views.retrieve import RetrieveConfig, verify_poses
 
@@ -163,6 +163,13 @@ class GatsLoc(Method[GatsLocConfig, GatsLocState]):
         estimates, m = self._estimates(frame, scene, clock, self.config.hypotheses)
         poses = [e.world_from_camera for e in estimates if e.world_from_camera is not None]
         return (np.stack(poses) if poses else np.zeros((0, 4, 4))), len(m)
+
+    def track(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome | None:
+        """The verification of the prior and a few poses around it: no encoder, no routing."""
+        cfg = self.config
+        state: GatsLocState = scene.state(self.name)
+        return verify_near_prior(frame, state.target, None, cfg.verification, cfg.seed, clock,
+                                 cfg.confidence_threshold, cfg.ambiguity_margin)
 
     def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
         cfg = self.config

@@ -34,6 +34,7 @@ from methods.views.retrieve import (
     RetrieveOutcome,
     coarse_thumbnails,
     localize_by_views,
+    verify_poses,
 )
 
 
@@ -119,6 +120,12 @@ class Views(Method[ViewsConfig, ViewsState]):
     def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
         return self.verify(frame, scene.state(self.name), clock)
 
+    def track(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome | None:
+        """The verification of the prior and a few poses around it, no retrieval."""
+        state: ViewsState = scene.state(self.name)
+        return verify_near_prior(frame, state.target, state.full_target, self.config.retrieve, self.config.seed,
+                                 clock, self.config.confidence_threshold, self.config.ambiguity_margin)
+
     def verify(self, frame: Frame, state: ViewsState, clock: StageClock, extra_poses: np.ndarray | None = None,
                correspondences: int = 0) -> Outcome:
         """Retrieval + verified ICP + confidence; extra_poses (E, 4, 4) join the retrieved views
@@ -146,3 +153,13 @@ def verified_outcome(out: RetrieveOutcome, frame: Frame, clock: StageClock, corr
     status, reason = status_of(conf, threshold, "ambiguous" if ambiguous else "low_confidence")
     return Outcome(out.world_from_camera, conf, status, reason, out.inliers, clock.times, correspondences,
                    out.fitness, feats.tolist(), confidence.FEATURES)
+
+
+def verify_near_prior(frame: Frame, target: IcpTarget, full_target: IcpTarget | None, cfg: RetrieveConfig, seed: int,
+                      clock: StageClock, threshold: float, ambiguity_margin: float) -> Outcome:
+    """The answer of the frame's prior and the poses around it (`Prior.candidates`), verified
+    as any candidates are."""
+    assert frame.prior is not None, "verify_near_prior needs a frame with a prior"
+    out = verify_poses(frame.prior.candidates(), target, frame.color, frame.depth, frame.intrinsics,
+                       np.random.default_rng(seed), cfg, full_target, clock)
+    return verified_outcome(out, frame, clock, 0, threshold, ambiguity_margin)

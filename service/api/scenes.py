@@ -7,6 +7,7 @@ from fastapi import APIRouter, File, Form, Request, UploadFile
 
 from service.api.deps import ApiKeyAuth, RuntimeDep, SceneId
 from service.api.errors import error_responses
+from service.decode import parse_prior
 from service.errors import SceneNotFound
 from service.schemas import LocalizeResult, SceneInfo, SceneList
 
@@ -45,7 +46,18 @@ async def localize(
     depth_scale: Annotated[float, Form(description="depth units per metre")] = 1000.0,
     method: Annotated[str | None, Form(description="a name from the scene's methods (default: the service's "
                                                    "configured method); another name is 422")] = None,
+    prior: Annotated[str | None, Form(description="JSON 4x4 camera-to-world pose the camera is probably near (the "
+                                                  "last answer, or odometry): searched first, then the whole scene "
+                                                  "unless prior_only")] = None,
+    prior_radius_m: Annotated[float | None, Form(description="how far from prior the answer may lie, metres "
+                                                             "(default 0.5)")] = None,
+    prior_angle_deg: Annotated[float | None, Form(description="how far from prior the answer may turn, degrees "
+                                                              "(default 30)")] = None,
+    prior_only: Annotated[bool, Form(description="true: answer only near prior (failed, reason not_near_prior, "
+                                                 "when nothing fits there)")] = False,
 ) -> LocalizeResult:
+    near = parse_prior(prior, prior_radius_m, prior_angle_deg, prior_only)
     rgb_bytes, depth_bytes = await rgb.read(), await depth.read()
-    result = await runtime.localize(scene_id, rgb_bytes, depth_bytes, fx, fy, cx, cy, depth_scale, method or None)
+    result = await runtime.localize(scene_id, rgb_bytes, depth_bytes, fx, fy, cx, cy, depth_scale, method or None,
+                                    near)
     return LocalizeResult(**result, request_id=request.scope.get("state", {}).get("request_id"))

@@ -5,6 +5,7 @@ says otherwise; registrations reuse the artifacts of an identical earlier one
 from __future__ import annotations
 
 import io
+import json
 
 import numpy as np
 import pytest
@@ -436,3 +437,40 @@ def test_a_scene_without_a_methods_artifacts_says_so(make_client, room, frame, b
     assert r.status_code == 200 and r.json()["methods"] == ["views"] and r.json()["learning"]["kind"] == "learn"
     assert both.get("/scenes/room").json()["methods"] == ["paper", "views"]
     assert localize(both, frame, method="paper").json()["method"] == "paper"
+
+
+def test_localize_with_a_prior(make_client, room, frame):
+    """The true pose a little off as the prior: found near it, without retrieval; the same
+    prior 1 m off with prior_only: failed, not_near_prior."""
+    import json
+
+    c = make_client()
+    register(c, room)
+    prior = frame.world_from_camera.copy()
+    prior[:3, 3] += [0.05, -0.05, 0.02]
+    r = localize(c, frame, prior=json.dumps(prior.tolist()))
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["from_prior"] is True and body["status"] == "ok"
+    assert np.linalg.norm(np.array(body["pose"])[:3, 3] - frame.world_from_camera[:3, 3]) < 0.05
+    assert "track" in body["timing_ms"] and "retrieve" not in body["timing_ms"]
+    assert localize(c, frame).json()["from_prior"] is False
+    prior[:3, 3] += [1.0, 0.0, 0.0]
+    far = localize(c, frame, prior=json.dumps(prior.tolist()), prior_only="true", prior_radius_m="0.3").json()
+    assert far["status"] == "failed" and far["reason"] == "not_near_prior" and far["pose"] is None
+
+
+@pytest.mark.parametrize("form, contains", [
+    ({"prior": "[[1, 0, 0]]"}, "4x4"),
+    ({"prior": "not json"}, "json"),
+    ({"prior": json.dumps([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, float("nan")], [0, 0, 0, 1]])}, "non-finite"),
+    ({"prior": json.dumps([[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])}, "rigid"),
+    ({"prior": json.dumps([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, -1, 0], [0, 0, 0, 1]])}, "rigid"),
+    ({"prior": json.dumps(np.eye(4).tolist()), "prior_radius_m": "-1"}, "prior_radius_m"),
+    ({"prior": json.dumps(np.eye(4).tolist()), "prior_angle_deg": "0"}, "prior_angle_deg"),
+    ({"prior_only": "true"}, "need a prior"),
+])
+def test_bad_prior_is_422(make_client, room, frame, form, contains):
+    c = make_client()
+    register(c, room)
+    assert_error(localize(c, frame, **form), 422, contains)
