@@ -197,30 +197,55 @@ def parse_prior(text: str | None, radius_m: float | None = None, angle_deg: floa
         if radius_m is not None or angle_deg is not None or only:
             raise DecodeError("prior_radius_m, prior_angle_deg and prior_only need a prior")
         return None
-    try:
-        value = json.loads(text)
-        pose = np.array(value, dtype=np.float64)
-    except (json.JSONDecodeError, ValueError, TypeError):
-        raise DecodeError("prior must be a JSON 4x4 array of numbers (camera-to-world)") from None
-    if pose.shape != (4, 4):
-        raise DecodeError(f"prior must be a 4x4 camera-to-world pose, got shape {list(pose.shape)}")
-    if not np.all(np.isfinite(pose)):
-        raise DecodeError("prior has non-finite values")
-    rot = pose[:3, :3]
-    if (np.abs(rot.T @ rot - np.eye(3)).max() > RIGID_TOLERANCE or np.linalg.det(rot) < 0
-            or np.abs(pose[3] - [0.0, 0.0, 0.0, 1.0]).max() > RIGID_TOLERANCE):
-        raise DecodeError("prior must be a rigid motion: an orthonormal rotation with determinant 1 and a last row "
-                          "of [0, 0, 0, 1]")
-    if np.abs(pose[:3, 3]).max() > 1e5:
-        raise DecodeError("prior has a translation beyond 100 km; poses are in metres")
+    pose = parse_pose(text, "prior")
     radius = Prior.radius_m if radius_m is None else float(radius_m)
     angle = Prior.angle_deg if angle_deg is None else float(angle_deg)
     if not (np.isfinite(radius) and radius > 0):
         raise DecodeError("prior_radius_m must be a positive number of metres")
     if not (np.isfinite(angle) and 0 < angle <= 180):
         raise DecodeError("prior_angle_deg must be a number of degrees in (0, 180]")
-    # the rotation re-orthonormalised, so that what the methods start from is exactly rigid
+    return Prior(pose, radius, angle, bool(only))
+
+
+def parse_pose(text: str, what: str) -> np.ndarray:
+    """JSON 4x4 camera-to-world -> (4, 4) float64, its rotation re-orthonormalised (what the
+    methods start from is exactly rigid); DecodeError unless a finite rigid motion in metres."""
+    try:
+        pose = np.array(json.loads(text), dtype=np.float64)
+    except (json.JSONDecodeError, ValueError, TypeError):
+        raise DecodeError(f"{what} must be a JSON 4x4 array of numbers (camera-to-world)") from None
+    if pose.shape != (4, 4):
+        raise DecodeError(f"{what} must be a 4x4 camera-to-world pose, got shape {list(pose.shape)}")
+    if not np.all(np.isfinite(pose)):
+        raise DecodeError(f"{what} has non-finite values")
+    rot = pose[:3, :3]
+    if (np.abs(rot.T @ rot - np.eye(3)).max() > RIGID_TOLERANCE or np.linalg.det(rot) < 0
+            or np.abs(pose[3] - [0.0, 0.0, 0.0, 1.0]).max() > RIGID_TOLERANCE):
+        raise DecodeError(f"{what} must be a rigid motion: an orthonormal rotation with determinant 1 and a last "
+                          "row of [0, 0, 0, 1]")
+    if np.abs(pose[:3, 3]).max() > 1e5:
+        raise DecodeError(f"{what} has a translation beyond 100 km; poses are in metres")
     u, _, vt = np.linalg.svd(rot)
     pose[:3, :3] = u @ vt
     pose[3] = [0.0, 0.0, 0.0, 1.0]
-    return Prior(pose, radius, angle, bool(only))
+    return pose
+
+
+# the largest image GET /scenes/{id}/render draws
+MAX_RENDER_SIZE = (1920, 1080)
+
+
+def render_request(pose: str, fx: float, fy: float, cx: float, cy: float, width: int,
+                   height: int) -> tuple[np.ndarray, Intrinsics]:
+    """The query of a render -> (world_from_camera, intrinsics); DecodeError for a pose that is
+    not rigid, intrinsics that are not finite and positive, a principal point outside the
+    image, or a size past MAX_RENDER_SIZE."""
+    world_from_camera = parse_pose(pose, "pose")
+    if not (1 <= width <= MAX_RENDER_SIZE[0] and 1 <= height <= MAX_RENDER_SIZE[1]):
+        raise DecodeError(f"width x height must be within 1..{MAX_RENDER_SIZE[0]} x 1..{MAX_RENDER_SIZE[1]}, "
+                          f"got {width} x {height}")
+    if not all(np.isfinite(v) for v in (fx, fy, cx, cy)) or fx <= 0 or fy <= 0:
+        raise DecodeError("fx and fy must be positive and fx, fy, cx, cy finite")
+    if not (0 <= cx < width and 0 <= cy < height):
+        raise DecodeError(f"the principal point ({cx}, {cy}) is outside the {width} x {height} image")
+    return world_from_camera, Intrinsics(float(fx), float(fy), float(cx), float(cy), int(width), int(height))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextvars
 import functools
+import io
 import json
 import logging
 import time
@@ -21,8 +22,11 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
+from PIL import Image
 
 import methods as registry
+from core.geometry import Intrinsics
+from core.render import MeshRenderer
 from methods.base import Frame, LoadedScene, Method, MethodUnavailable, Prior, Resources
 from service.admission import Admission
 from service.decode import decode_frame
@@ -273,6 +277,29 @@ class Runtime:
             "timing_ms": timing, "scene_vertices": len(scene.mesh), "model": scene.model,
             "served_from_cache": stale, "from_prior": outcome.from_prior,
         }
+
+    # ------------------------------------------------------------------ rendering
+    async def render(self, scene_id: str, world_from_camera: np.ndarray, intr: Intrinsics) -> bytes:
+        """PNG of the scene's mesh, in its vertex colours, seen from world_from_camera with intr;
+        on the localisation pool, behind its queue."""
+        try:
+            return await self._run(self.localize_pool, self.localize_queue, self.render_sync, scene_id,
+                                   world_from_camera, intr)
+        except Saturated:
+            self.metrics.rejected.inc()
+            raise
+
+    def render_sync(self, scene_id: str, world_from_camera: np.ndarray, intr: Intrinsics) -> bytes:
+        found = self.cache.get(scene_id)
+        if found is None:
+            raise SceneNotFound(scene_id)
+        scene = found[0]
+        mesh = scene.mesh
+        renderer = scene.shared("renderer", lambda: MeshRenderer(mesh.vertices, mesh.faces, mesh.colors))
+        image = renderer.render(world_from_camera, intr).color
+        buf = io.BytesIO()
+        Image.fromarray(image).save(buf, format="PNG", compress_level=1)
+        return buf.getvalue()
 
     # ------------------------------------------------------------------ lifecycle
     def autoload_sample(self) -> None:

@@ -3,11 +3,11 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, File, Form, Request, UploadFile
+from fastapi import APIRouter, File, Form, Query, Request, Response, UploadFile
 
 from service.api.deps import ApiKeyAuth, RuntimeDep, SceneId
 from service.api.errors import error_responses
-from service.decode import parse_prior
+from service.decode import MAX_RENDER_SIZE, parse_prior, render_request
 from service.errors import SceneNotFound
 from service.schemas import LocalizeResult, SceneInfo, SceneList
 
@@ -61,3 +61,23 @@ async def localize(
     result = await runtime.localize(scene_id, rgb_bytes, depth_bytes, fx, fy, cx, cy, depth_scale, method or None,
                                     near)
     return LocalizeResult(**result, request_id=request.scope.get("state", {}).get("request_id"))
+
+
+@router.get("/scenes/{scene_id}/render", operation_id="render", summary="the scene's mesh rendered at a pose",
+            responses={200: {"content": {"image/png": {}}, "description": "the mesh in its vertex colours, PNG"},
+                       **error_responses(401, 404, 422, 429, 503)},
+            response_class=Response, dependencies=[ApiKeyAuth])
+async def render(
+    scene_id: SceneId,
+    runtime: RuntimeDep,
+    pose: Annotated[str, Query(description="JSON 4x4 camera-to-world pose (OpenCV camera axes, metres)")],
+    fx: Annotated[float, Query(description="focal length, pixels")],
+    fy: Annotated[float, Query(description="focal length, pixels")],
+    cx: Annotated[float, Query(description="principal point, pixels")],
+    cy: Annotated[float, Query(description="principal point, pixels")],
+    width: Annotated[int, Query(description=f"pixels, at most {MAX_RENDER_SIZE[0]}")],
+    height: Annotated[int, Query(description=f"pixels, at most {MAX_RENDER_SIZE[1]}")],
+) -> Response:
+    world_from_camera, intr = render_request(pose, fx, fy, cx, cy, width, height)
+    png = await runtime.render(scene_id, world_from_camera, intr)
+    return Response(png, media_type="image/png")

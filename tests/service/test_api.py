@@ -474,3 +474,22 @@ def test_bad_prior_is_422(make_client, room, frame, form, contains):
     c = make_client()
     register(c, room)
     assert_error(localize(c, frame, **form), 422, contains)
+
+
+def test_render_draws_the_mesh_at_a_pose(make_client, room, frame):
+    """The mesh rendered at the frame's own pose and intrinsics is the frame (a render of it)."""
+    c = make_client()
+    register(c, room)
+    i = frame.intrinsics
+    query = {"pose": json.dumps(frame.world_from_camera.tolist()), "fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy,
+             "width": i.width, "height": i.height}
+    r = c.get("/scenes/room/render", params=query)
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+    drawn = np.asarray(Image.open(io.BytesIO(r.content)).convert("RGB"))
+    expected = np.asarray(Image.open(io.BytesIO(frame.color_png)).convert("RGB"))
+    assert drawn.shape == (i.height, i.width, 3)
+    assert np.mean(np.abs(drawn.astype(int) - expected.astype(int)) <= 2) > 0.99
+    assert_error(c.get("/scenes/nope/render", params=query), 404)
+    for bad, contains in (({"pose": "[[1, 0]]"}, "4x4"), ({"width": 4000}, "1920"), ({"cx": -5}, "principal point"),
+                          ({"fx": 0}, "positive")):
+        assert_error(c.get("/scenes/room/render", params={**query, **bad}), 422, contains)
