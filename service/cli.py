@@ -1,4 +1,4 @@
-"""`reloc serve | worker | register | openapi | config | synth | eval | routing | results | train | train-grid |
+"""`reloc serve | worker | register | openapi | config | fuse | synth | eval | routing | results | train | train-grid |
 export | bench | render-bench`
 
 Each subcommand lives in its own module exposing `add_arguments(parser)` and `run(args)`;
@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "register": ("service.register_cmd", "register a scene with a running service, with a progress bar"),
     "openapi": ("service.openapi_cmd", "write the OpenAPI file generated from the app"),
     "config": ("service.config_cmd", "write the README's configuration reference generated from the settings"),
+    "fuse": ("service.fuse_cmd", "fuse a mesh from an RGB-D scan (folder or archive), as a registration does"),
     "synth": ("scenes.synth.cli", "generate a synthetic RGB-D dataset of changing rooms"),
     "render-bench": ("scenes.synth.bench", "time the RGB-D renderer"),
     "results": ("tools.results", "run the evaluations and benchmarks and write docs/results.md"),

@@ -34,7 +34,8 @@ from service.errors import JobFailed, MethodNotAvailable, NotReady, Saturated, S
 from service.jobs import JobFinished, JobNotFound, Registrar, Tracker, Upload, accepted, open_jobs, submit_learning
 from service.jobs.work import default_model
 from service.metrics import Metrics
-from service.scene.load import check_upload
+from service.scene.frames import read_scan
+from service.scene.load import MeshError, check_upload
 from service.scene.registration import load_record
 from service.settings import REPO_ROOT, Settings
 from service.store.base import SceneStore, StoreUnavailable, VersionConflict
@@ -158,8 +159,13 @@ class Runtime:
         """Queue the registration (off the event loop: the checks read the upload, pickling
         copies it); what is wrong with it at a glance is a 422 now, not a failed job later."""
         self.registrar.model_name(upload.model)
-        check_upload(upload.mesh, upload.mesh_name, upload.semantic, upload.semantic_name, upload.dynamic_classes,
-                     upload.up, self.settings.max_vertices)
+        if upload.mesh is None and upload.frames is None:
+            raise MeshError("a registration needs 'mesh', 'frames' or both")
+        if upload.mesh is not None:
+            check_upload(upload.mesh, upload.mesh_name, upload.semantic, upload.semantic_name,
+                         upload.dynamic_classes, upload.up, self.settings.max_vertices)
+        if upload.frames is not None:
+            read_scan(upload.frames, decode=False)   # the layout, the names, the sizes and the poses
         return self.jobs.submit("register", upload.scene_id, {}, upload.dumps())
 
     def _after_job(self, job: dict[str, Any]) -> None:

@@ -42,8 +42,8 @@ async def put_scene(
     scene_id: SceneId,
     runtime: RuntimeDep,
     response: Response,
-    mesh: Annotated[UploadFile, File(description="triangle mesh .ply, .obj, .glb or .off in metres; "
-                                                 "per-vertex colours (or a texture) are the appearance")],
+    mesh: Annotated[UploadFile | None, File(description="triangle mesh .ply, .obj, .glb or .off in metres; "
+                                                        "per-vertex colours (or a texture) are the appearance")] = None,
     semantic_mesh: Annotated[UploadFile | None, File(description="same vertices in the same order, "
                                                                  "vertex colours = semantic class colours")] = None,
     dynamic_classes: Annotated[str | None, Form(description="JSON [[r, g, b], ...] colours of movable classes")] = None,
@@ -51,10 +51,15 @@ async def put_scene(
     up: Annotated[str | None, Form(description="JSON [x, y, z] up direction, default [0, 0, 1]")] = None,
     wait: Annotated[bool, Form(description="true: answer when the scene can be localised; false: 202 with the "
                                            "job at once")] = True,
+    frames: Annotated[UploadFile | None, File(description="a .zip or .tar of an RGB-D scan (camera.json, "
+                                                          "frame-NNNNNN.color.png|jpg, .depth.png, .pose.txt): with "
+                                                          "no mesh, a mesh is fused from it; with one, its frames "
+                                                          "are real views the methods may use")] = None,
 ) -> SceneInfo | JSONResponse:
-    upload = Upload(scene_id, await mesh.read(), mesh.filename,
+    upload = Upload(scene_id, await mesh.read() if mesh is not None else None, mesh.filename if mesh else None,
                     await semantic_mesh.read() if semantic_mesh is not None else None,
-                    semantic_mesh.filename if semantic_mesh is not None else None, dynamic_classes, model, up)
+                    semantic_mesh.filename if semantic_mesh is not None else None, dynamic_classes, model, up,
+                    frames=await frames.read() if frames is not None else None)
     status, body = await runtime.register(upload, wait)
     if status == 202:
         return JSONResponse(JobAccepted(**body).model_dump(), status_code=202,

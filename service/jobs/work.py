@@ -13,12 +13,17 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 import methods as registry
+from core.fusion import FusionConfig, fuse, up_from_poses
+from core.mesh import SceneMesh
 from core.timing import StageClock
 from methods.base import DEFAULT_MODEL, Method, MethodUnavailable, Registration
 from service.errors import NotReady, UnknownModel
 from service.jobs.base import Cancelled, Failure, JobFinished, JobNotFound, JobQueue, Tracker
-from service.scene.load import MeshError, load_scene_mesh
+from service.scene.frames import ArchiveError, read_scan
+from service.scene.load import MeshError, load_scene_mesh, parse_up
 from service.scene.registration import prepare_artifacts, prepare_record
 from service.settings import Settings
 from service.store.base import COMMITTED, ClaimTaken, SceneStore, StoreUnavailable, VersionConflict
@@ -31,7 +36,7 @@ class Upload:
     """What a registration job reads: the request's fields, as uploaded."""
 
     scene_id: str
-    mesh: bytes
+    mesh: bytes | None
     mesh_name: str | None = None
     semantic: bytes | None = None
     semantic_name: str | None = None
@@ -39,6 +44,7 @@ class Upload:
     model: str | None = None
     up: str | None = None
     if_absent: bool = False
+    frames: bytes | None = None
 
     def dumps(self) -> bytes:
         return pickle.dumps(self, protocol=pickle.HIGHEST_PROTOCOL)
@@ -100,15 +106,16 @@ class Registrar:
         written unless every step succeeded. Returns (SceneInfo, replaced)."""
         t0 = time.perf_counter()
         model_name = self.model_name(upload.model)
-        scene_mesh = load_scene_mesh(upload.mesh, upload.mesh_name, upload.semantic, upload.semantic_name,
-                                     upload.dynamic_classes, upload.up, self.settings.max_vertices)
-        progress(0.05)
+        scene_mesh, keyframes = self._mesh(upload, progress)
+        # a scan's reading and fusion take the first 30 % of the job, a mesh's parsing 5 %
+        start = 0.3 if upload.frames is not None else 0.05
+        progress(start)
         t_load = time.perf_counter()
         steps: dict[str, float] = {}
         now = [m for name, m in self.methods.items() if name not in self.learned]
         try:
-            record = prepare_record(scene_mesh, now, upload.scene_id, model_name, timing_ms=steps,
-                                    progress=progress.part(0.05, 0.95))
+            record = prepare_record(scene_mesh, now, upload.scene_id, model_name, keyframes, timing_ms=steps,
+                                    progress=progress.part(start, 0.95))
         except MethodUnavailable as exc:
             raise NotReady(str(exc)) from exc
         version, replaced = self.store.put(record, if_absent=upload.if_absent, claim=claim)
@@ -118,6 +125,29 @@ class Registrar:
             "load_ms": round((t_load - t0) * 1000, 1), "steps_ms": steps,
             "total_ms": round((time.perf_counter() - t0) * 1000, 1)})
         return record.info(), replaced
+
+    def _mesh(self, upload: Upload, progress: Tracker) -> tuple[SceneMesh, list[Any]]:
+        """The upload's mesh, and its scan's frames as keyframes; with a scan and no mesh, the
+        mesh fused from the scan (its up from the cameras unless `up` is given), no keyframes."""
+        scan = None
+        if upload.frames is not None:
+            scan = read_scan(upload.frames, progress=progress.part(0.0, 0.1))
+        if upload.mesh is not None:
+            mesh = load_scene_mesh(upload.mesh, upload.mesh_name, upload.semantic, upload.semantic_name,
+                                   upload.dynamic_classes, upload.up, self.settings.max_vertices)
+            return mesh, scan.keyframes() if scan is not None else []
+        if scan is None:
+            raise MeshError("a registration needs a mesh or frames")
+        poses = np.stack([f.world_from_camera for f in scan.frames])
+        vertices, faces, colors = fuse([(f.color, f.depth, f.world_from_camera) for f in scan.frames],
+                                       scan.intrinsics, FusionConfig(), progress.part(0.1, 0.3))
+        if len(faces) == 0:
+            raise ArchiveError("the frames fused into no surface: check the poses and the depth scale")
+        if len(vertices) > self.settings.max_vertices:
+            raise ArchiveError(f"the fused mesh has {len(vertices)} vertices, more than the "
+                               f"{self.settings.max_vertices} allowed")
+        up = parse_up(upload.up) if upload.up else up_from_poses(poses)
+        return SceneMesh(vertices, faces, colors, np.zeros_like(colors), np.zeros(len(vertices), bool), up), []
 
     def learn(self, scene_id: str, version: int, progress: Tracker, claim: str | None = None) -> dict[str, Any]:
         """Prepare the methods that learn for `version` and add their artifacts to it; its

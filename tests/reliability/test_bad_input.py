@@ -223,10 +223,10 @@ def test_missing_fields(localize_client, frame, tally):
     assert_clean_error(r, 422, "required")
     r = c.put("/admin/scenes/room", headers=ADMIN, data={"up": "[0, 0, 1]"})  # no mesh
     tally.add("missing fields", PUT, r.status_code)
-    assert_clean_error(r, 422, "'mesh' is required")
+    assert_clean_error(r, 422, "needs 'mesh', 'frames' or both")
     r = c.put("/admin/scenes/room", headers=ADMIN)
     tally.add("missing fields", PUT, r.status_code)
-    assert_clean_error(r, 422, "required")
+    assert_clean_error(r, 422, "needs 'mesh', 'frames' or both")
     assert c.get("/scenes/room").json()["version"] == 1
 
 

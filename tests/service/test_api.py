@@ -273,7 +273,8 @@ def test_missing_fields_and_wrong_content_type_are_422(make_client, room, frame)
                  422, "'depth' is required")
     assert_error(c.post("/scenes/room/localize", files=frame.files(), data={"fx": "1"}), 422, "required")
     assert_error(c.post("/scenes/room/localize", json={"rgb": "x"}), 422)
-    assert_error(c.put("/admin/scenes/room", headers=ADMIN, data={"up": "[0,0,1]"}), 422, "'mesh' is required")
+    assert_error(c.put("/admin/scenes/room", headers=ADMIN, data={"up": "[0,0,1]"}), 422,
+                 "needs 'mesh', 'frames' or both")
 
 
 @pytest.mark.parametrize("case", ["garbage", "no_colour", "semantic_count", "dynamic_json", "up", "model", "nan"])
