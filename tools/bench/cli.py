@@ -17,6 +17,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "scenes": ("tools.bench.scenes", "many scenes in Redis, bounded worker cache: latency on hit vs miss"),
     "quantize": ("tools.bench.quantize", "int8 encoders (onnxruntime's quantiser) against float32: speed, fidelity"),
     "jobs": ("tools.bench.jobs", "localisation p50/p95 with and without a registration worker beside the API"),
+    "fuse": ("tools.bench.fuse", "registration from an RGB-D scan archive (TSDF fusion) against the shipped mesh"),
     "track": ("tools.bench.track", "tracking with the previous answer as prior: latency and accuracy against the "
                                    "global search, and a wrong prior"),
 }
