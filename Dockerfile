@@ -1,4 +1,11 @@
 # The relocalisation API (runtime only: no torch). Build: docker build -t reloc .
+
+# the /ui page's JavaScript (three.js), pinned by its lock file, from the npm registry
+FROM node:20-slim AS ui
+WORKDIR /ui
+COPY service/ui/package.json service/ui/package-lock.json ./
+RUN npm ci --no-audit --no-fund --loglevel=error
+
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
@@ -22,6 +29,7 @@ COPY service ./service
 COPY scenes ./scenes
 COPY models ./models
 COPY openapi ./openapi
+COPY --from=ui /ui/node_modules ./service/ui/node_modules
 RUN pip install --no-deps . \
  && useradd --system --uid 10001 --no-create-home --home-dir /app reloc \
  && chown -R root:root /app && chmod -R a+rX /app

@@ -3,13 +3,15 @@ PY      ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
-DEBS    := libusb-1.0-0 libgomp1 redis-server
+# chromium: the /ui page's browser test (tests/service/test_ui.py) and `reloc ui-shot`
+DEBS    := libusb-1.0-0 libgomp1 redis-server chromium
+UI      := service/ui
 
 .PHONY: setup run test test-fast lint openapi openapi-check config results clean
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml $(UI)/package-lock.json
 	@missing=""; for p in $(DEBS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	if [ -n "$$missing" ]; then \
 	  echo "installing Debian packages:$$missing"; \
@@ -22,6 +24,8 @@ $(STAMP): pyproject.toml
 	else \
 	  $(BIN)/pip install -q --upgrade pip && $(BIN)/pip install -q -e '.[dev,train,tools]'; \
 	fi
+	@# the page's JavaScript (three.js), pinned by the lock file, from the npm registry
+	cd $(UI) && npm ci --no-audit --no-fund --loglevel=error
 	@touch $(STAMP)
 
 run: setup

@@ -32,8 +32,16 @@ class PlyMesh:
 
 def write_ply(path: str, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None,
               normals: np.ndarray | None = None, compact: bool = False) -> None:
-    """`compact` stores face indices as ushort when there are at most 65536 vertices
-    (standard PLY that trimesh and open3d read; 7 instead of 13 bytes per face)."""
+    """`binary_ply` to a file."""
+    with open(path, "wb") as fh:
+        fh.write(binary_ply(vertices, faces, colors, normals, compact))
+
+
+def binary_ply(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None,
+               normals: np.ndarray | None = None, compact: bool = False) -> bytes:
+    """The mesh as binary little-endian PLY. `compact` stores face indices as ushort when there
+    are at most 65536 vertices (standard PLY that trimesh and open3d read; 7 instead of 13 bytes
+    per face)."""
     n, m = len(vertices), len(faces)
     index_type = ("<u2", "ushort") if compact and n <= 65536 else ("<i4", "int")
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
@@ -54,10 +62,7 @@ def write_ply(path: str, vertices: np.ndarray, faces: np.ndarray, colors: np.nda
     header = ["ply", "format binary_little_endian 1.0", "comment written by scenes.plyio", f"element vertex {n}"]
     header += [f"property {names[t]} {name}" for name, t in fields]
     header += [f"element face {m}", f"property list uchar {index_type[1]} vertex_indices", "end_header"]
-    with open(path, "wb") as fh:
-        fh.write(("\n".join(header) + "\n").encode("ascii"))
-        fh.write(vert.tobytes())
-        fh.write(face.tobytes())
+    return ("\n".join(header) + "\n").encode("ascii") + vert.tobytes() + face.tobytes()
 
 
 def read_ply(path: str) -> PlyMesh:

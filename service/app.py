@@ -16,7 +16,7 @@ from typing import Any
 from fastapi import FastAPI
 
 from methods import load_models, method_class
-from service.api import admin, health, scenes
+from service.api import admin, health, scenes, ui
 from service.api.errors import install_error_handlers
 from service.api.middleware import BodyLimitMiddleware, RequestContextMiddleware
 from service.metrics import Metrics
@@ -73,6 +73,7 @@ def create_app(settings: Settings | None = None, *, store: SceneStore | None = N
     app.include_router(health.router)
     app.include_router(scenes.router)
     app.include_router(admin.router)
+    app.include_router(ui.router)
 
     def body_limit(method: str, path: str, headers: dict[bytes, bytes]) -> int:
         # The mesh limit only with the admin token: without it nobody can make a worker buffer

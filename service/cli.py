@@ -1,5 +1,5 @@
 """`reloc serve | worker | register | openapi | config | fuse | synth | eval | routing | results | train | train-grid |
-export | bench | render-bench`
+export | bench | ui-shot | render-bench`
 
 Each subcommand lives in its own module exposing `add_arguments(parser)` and `run(args)`;
 this file only wires them, importing a module when its command runs so that `reloc serve`
@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-grid": ("models.train.grid_train", "train the generic grid encoder of 'gatsloc' (PyTorch)"),
     "export": ("models.train.export", "export trained networks to ONNX"),
     "bench": ("tools.bench.cli", "latency, throughput and scale benchmarks"),
+    "ui-shot": ("tools.ui", "drive the /ui page in headless Chromium and save a screenshot"),
 }
 
 

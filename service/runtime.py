@@ -28,6 +28,7 @@ import methods as registry
 from core.geometry import Intrinsics
 from core.render import MeshRenderer
 from methods.base import Frame, LoadedScene, Method, MethodUnavailable, Prior, Resources
+from scenes.plyio import binary_ply
 from service.admission import Admission
 from service.decode import decode_frame
 from service.errors import JobFailed, MethodNotAvailable, NotReady, Saturated, SceneNotFound
@@ -306,6 +307,15 @@ class Runtime:
         buf = io.BytesIO()
         Image.fromarray(image).save(buf, format="PNG", compress_level=1)
         return buf.getvalue()
+
+    def mesh_ply(self, scene_id: str) -> bytes:
+        """The scene's mesh (vertices, colours, faces) as binary PLY, built once per loaded scene."""
+        found = self.cache.get(scene_id)
+        if found is None:
+            raise SceneNotFound(scene_id)
+        scene = found[0]
+        mesh = scene.mesh
+        return scene.shared("mesh.ply", lambda: binary_ply(mesh.vertices, mesh.faces, mesh.colors))
 
     # ------------------------------------------------------------------ lifecycle
     def autoload_sample(self) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, File, Form, Query, Request, Response, UploadFile
+from fastapi.concurrency import run_in_threadpool
 
 from service.api.deps import ApiKeyAuth, RuntimeDep, SceneId
 from service.api.errors import error_responses
@@ -81,3 +82,12 @@ async def render(
     world_from_camera, intr = render_request(pose, fx, fy, cx, cy, width, height)
     png = await runtime.render(scene_id, world_from_camera, intr)
     return Response(png, media_type="image/png")
+
+
+@router.get("/scenes/{scene_id}/mesh", operation_id="get_mesh", summary="the scene's mesh as binary PLY",
+            responses={200: {"content": {"application/octet-stream": {}},
+                             "description": "vertices, vertex colours and triangles (binary little-endian PLY)"},
+                       **error_responses(401, 404, 422, 503)},
+            response_class=Response, dependencies=[ApiKeyAuth])
+async def get_mesh(scene_id: SceneId, runtime: RuntimeDep) -> Response:
+    return Response(await run_in_threadpool(runtime.mesh_ply, scene_id), media_type="application/octet-stream")
