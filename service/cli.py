@@ -1,5 +1,5 @@
-"""`reloc serve | worker | register | openapi | config | synth | eval | routing | results | train | train-grid |
-export | bench | render-bench`
+"""`reloc serve | worker | register | openapi | config | fuse | synth | eval | routing | results | train | train-grid |
+export | bench | ui-shot | render-bench`
 
 Each subcommand lives in its own module exposing `add_arguments(parser)` and `run(args)`;
 this file only wires them, importing a module when its command runs so that `reloc serve`
@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "register": ("service.register_cmd", "register a scene with a running service, with a progress bar"),
     "openapi": ("service.openapi_cmd", "write the OpenAPI file generated from the app"),
     "config": ("service.config_cmd", "write the README's configuration reference generated from the settings"),
+    "fuse": ("service.fuse_cmd", "fuse a mesh from an RGB-D scan (folder or archive), as a registration does"),
     "synth": ("scenes.synth.cli", "generate a synthetic RGB-D dataset of changing rooms"),
     "render-bench": ("scenes.synth.bench", "time the RGB-D renderer"),
     "results": ("tools.results", "run the evaluations and benchmarks and write docs/results.md"),
@@ -26,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-grid": ("models.train.grid_train", "train the generic grid encoder of 'gatsloc' (PyTorch)"),
     "export": ("models.train.export", "export trained networks to ONNX"),
     "bench": ("tools.bench.cli", "latency, throughput and scale benchmarks"),
+    "ui-shot": ("tools.ui", "drive the /ui page in headless Chromium and save a screenshot"),
 }
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextvars
 import functools
+import io
 import json
 import logging
 import time
@@ -21,16 +22,21 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
+from PIL import Image
 
 import methods as registry
-from methods.base import Frame, LoadedScene, Method, MethodUnavailable, Resources
+from core.geometry import Intrinsics
+from core.render import MeshRenderer
+from methods.base import Frame, LoadedScene, Method, MethodUnavailable, Prior, Resources
+from scenes.plyio import binary_ply
 from service.admission import Admission
 from service.decode import decode_frame
 from service.errors import JobFailed, MethodNotAvailable, NotReady, Saturated, SceneNotFound
 from service.jobs import JobFinished, JobNotFound, Registrar, Tracker, Upload, accepted, open_jobs, submit_learning
 from service.jobs.work import default_model
 from service.metrics import Metrics
-from service.scene.load import check_upload
+from service.scene.frames import read_scan
+from service.scene.load import MeshError, check_upload
 from service.scene.registration import load_record
 from service.settings import REPO_ROOT, Settings
 from service.store.base import SceneStore, StoreUnavailable, VersionConflict
@@ -154,8 +160,13 @@ class Runtime:
         """Queue the registration (off the event loop: the checks read the upload, pickling
         copies it); what is wrong with it at a glance is a 422 now, not a failed job later."""
         self.registrar.model_name(upload.model)
-        check_upload(upload.mesh, upload.mesh_name, upload.semantic, upload.semantic_name, upload.dynamic_classes,
-                     upload.up, self.settings.max_vertices)
+        if upload.mesh is None and upload.frames is None:
+            raise MeshError("a registration needs 'mesh', 'frames' or both")
+        if upload.mesh is not None:
+            check_upload(upload.mesh, upload.mesh_name, upload.semantic, upload.semantic_name,
+                         upload.dynamic_classes, upload.up, self.settings.max_vertices)
+        if upload.frames is not None:
+            read_scan(upload.frames, decode=False)   # the layout, the names, the sizes and the poses
         return self.jobs.submit("register", upload.scene_id, {}, upload.dumps())
 
     def _after_job(self, job: dict[str, Any]) -> None:
@@ -211,10 +222,11 @@ class Runtime:
 
     # ------------------------------------------------------------------ localisation
     async def localize(self, scene_id: str, rgb: bytes, depth: bytes, fx: float, fy: float, cx: float,
-                       cy: float, depth_scale: float, method: str | None = None) -> dict[str, Any]:
+                       cy: float, depth_scale: float, method: str | None = None,
+                       prior: Prior | None = None) -> dict[str, Any]:
         try:
             return await self._run(self.localize_pool, self.localize_queue, self.localize_sync, scene_id, rgb,
-                                   depth, fx, fy, cx, cy, depth_scale, method, time.perf_counter())
+                                   depth, fx, fy, cx, cy, depth_scale, method, time.perf_counter(), prior)
         except Saturated:
             self.metrics.rejected.inc()
             raise
@@ -239,7 +251,7 @@ class Runtime:
 
     def localize_sync(self, scene_id: str, rgb: bytes, depth: bytes, fx: float, fy: float, cx: float,
                       cy: float, depth_scale: float, method: str | None = None,
-                      t_queued: float | None = None) -> dict[str, Any]:
+                      t_queued: float | None = None, prior: Prior | None = None) -> dict[str, Any]:
         t0 = time.perf_counter()
         timing: dict[str, float] = {}
         if t_queued is not None:
@@ -254,7 +266,7 @@ class Runtime:
         decoded = decode_frame(rgb, depth, fx, fy, cx, cy, depth_scale, self.settings.max_depth_m,
                                self.settings.max_image_pixels, self.decode_pool)
         timing["decode"] = round((time.perf_counter() - t1) * 1000.0, 3)
-        outcome = chosen.localize(Frame(decoded.color, decoded.depth, decoded.intrinsics), scene)
+        outcome = chosen.localize(Frame(decoded.color, decoded.depth, decoded.intrinsics, prior), scene)
         timing.update(outcome.timing_ms)
         timing["total"] = round((time.perf_counter() - (t_queued or t0)) * 1000.0, 3)
         for stage, ms in outcome.timing_ms.items():
@@ -270,8 +282,40 @@ class Runtime:
             "confidence": float(outcome.confidence) if ok else 0.0, "inliers": int(outcome.inliers),
             "correspondences": int(outcome.correspondences), "method": outcome.method,
             "timing_ms": timing, "scene_vertices": len(scene.mesh), "model": scene.model,
-            "served_from_cache": stale,
+            "served_from_cache": stale, "from_prior": outcome.from_prior,
         }
+
+    # ------------------------------------------------------------------ rendering
+    async def render(self, scene_id: str, world_from_camera: np.ndarray, intr: Intrinsics) -> bytes:
+        """PNG of the scene's mesh, in its vertex colours, seen from world_from_camera with intr;
+        on the localisation pool, behind its queue."""
+        try:
+            return await self._run(self.localize_pool, self.localize_queue, self.render_sync, scene_id,
+                                   world_from_camera, intr)
+        except Saturated:
+            self.metrics.rejected.inc()
+            raise
+
+    def render_sync(self, scene_id: str, world_from_camera: np.ndarray, intr: Intrinsics) -> bytes:
+        found = self.cache.get(scene_id)
+        if found is None:
+            raise SceneNotFound(scene_id)
+        scene = found[0]
+        mesh = scene.mesh
+        renderer = scene.shared("renderer", lambda: MeshRenderer(mesh.vertices, mesh.faces, mesh.colors))
+        image = renderer.render(world_from_camera, intr).color
+        buf = io.BytesIO()
+        Image.fromarray(image).save(buf, format="PNG", compress_level=1)
+        return buf.getvalue()
+
+    def mesh_ply(self, scene_id: str) -> bytes:
+        """The scene's mesh (vertices, colours, faces) as binary PLY, built once per loaded scene."""
+        found = self.cache.get(scene_id)
+        if found is None:
+            raise SceneNotFound(scene_id)
+        scene = found[0]
+        mesh = scene.mesh
+        return scene.shared("mesh.ply", lambda: binary_ply(mesh.vertices, mesh.faces, mesh.colors))
 
     # ------------------------------------------------------------------ lifecycle
     def autoload_sample(self) -> None:

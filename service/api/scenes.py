@@ -3,10 +3,12 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, File, Form, Request, UploadFile
+from fastapi import APIRouter, File, Form, Query, Request, Response, UploadFile
+from fastapi.concurrency import run_in_threadpool
 
 from service.api.deps import ApiKeyAuth, RuntimeDep, SceneId
 from service.api.errors import error_responses
+from service.decode import MAX_RENDER_SIZE, parse_prior, render_request
 from service.errors import SceneNotFound
 from service.schemas import LocalizeResult, SceneInfo, SceneList
 
@@ -45,7 +47,47 @@ async def localize(
     depth_scale: Annotated[float, Form(description="depth units per metre")] = 1000.0,
     method: Annotated[str | None, Form(description="a name from the scene's methods (default: the service's "
                                                    "configured method); another name is 422")] = None,
+    prior: Annotated[str | None, Form(description="JSON 4x4 camera-to-world pose the camera is probably near (the "
+                                                  "last answer, or odometry): searched first, then the whole scene "
+                                                  "unless prior_only")] = None,
+    prior_radius_m: Annotated[float | None, Form(description="how far from prior the answer may lie, metres "
+                                                             "(default 0.5)")] = None,
+    prior_angle_deg: Annotated[float | None, Form(description="how far from prior the answer may turn, degrees "
+                                                              "(default 30)")] = None,
+    prior_only: Annotated[bool, Form(description="true: answer only near prior (failed, reason not_near_prior, "
+                                                 "when nothing fits there)")] = False,
 ) -> LocalizeResult:
+    near = parse_prior(prior, prior_radius_m, prior_angle_deg, prior_only)
     rgb_bytes, depth_bytes = await rgb.read(), await depth.read()
-    result = await runtime.localize(scene_id, rgb_bytes, depth_bytes, fx, fy, cx, cy, depth_scale, method or None)
+    result = await runtime.localize(scene_id, rgb_bytes, depth_bytes, fx, fy, cx, cy, depth_scale, method or None,
+                                    near)
     return LocalizeResult(**result, request_id=request.scope.get("state", {}).get("request_id"))
+
+
+@router.get("/scenes/{scene_id}/render", operation_id="render", summary="the scene's mesh rendered at a pose",
+            responses={200: {"content": {"image/png": {}}, "description": "the mesh in its vertex colours, PNG"},
+                       **error_responses(401, 404, 422, 429, 503)},
+            response_class=Response, dependencies=[ApiKeyAuth])
+async def render(
+    scene_id: SceneId,
+    runtime: RuntimeDep,
+    pose: Annotated[str, Query(description="JSON 4x4 camera-to-world pose (OpenCV camera axes, metres)")],
+    fx: Annotated[float, Query(description="focal length, pixels")],
+    fy: Annotated[float, Query(description="focal length, pixels")],
+    cx: Annotated[float, Query(description="principal point, pixels")],
+    cy: Annotated[float, Query(description="principal point, pixels")],
+    width: Annotated[int, Query(description=f"pixels, at most {MAX_RENDER_SIZE[0]}")],
+    height: Annotated[int, Query(description=f"pixels, at most {MAX_RENDER_SIZE[1]}")],
+) -> Response:
+    world_from_camera, intr = render_request(pose, fx, fy, cx, cy, width, height)
+    png = await runtime.render(scene_id, world_from_camera, intr)
+    return Response(png, media_type="image/png")
+
+
+@router.get("/scenes/{scene_id}/mesh", operation_id="get_mesh", summary="the scene's mesh as binary PLY",
+            responses={200: {"content": {"application/octet-stream": {}},
+                             "description": "vertices, vertex colours and triangles (binary little-endian PLY)"},
+                       **error_responses(401, 404, 422, 503)},
+            response_class=Response, dependencies=[ApiKeyAuth])
+async def get_mesh(scene_id: SceneId, runtime: RuntimeDep) -> Response:
+    return Response(await run_in_threadpool(runtime.mesh_ply, scene_id), media_type="application/octet-stream")

@@ -5,6 +5,7 @@ says otherwise; registrations reuse the artifacts of an identical earlier one
 from __future__ import annotations
 
 import io
+import json
 
 import numpy as np
 import pytest
@@ -272,7 +273,8 @@ def test_missing_fields_and_wrong_content_type_are_422(make_client, room, frame)
                  422, "'depth' is required")
     assert_error(c.post("/scenes/room/localize", files=frame.files(), data={"fx": "1"}), 422, "required")
     assert_error(c.post("/scenes/room/localize", json={"rgb": "x"}), 422)
-    assert_error(c.put("/admin/scenes/room", headers=ADMIN, data={"up": "[0,0,1]"}), 422, "'mesh' is required")
+    assert_error(c.put("/admin/scenes/room", headers=ADMIN, data={"up": "[0,0,1]"}), 422,
+                 "needs 'mesh', 'frames' or both")
 
 
 @pytest.mark.parametrize("case", ["garbage", "no_colour", "semantic_count", "dynamic_json", "up", "model", "nan"])
@@ -436,3 +438,59 @@ def test_a_scene_without_a_methods_artifacts_says_so(make_client, room, frame, b
     assert r.status_code == 200 and r.json()["methods"] == ["views"] and r.json()["learning"]["kind"] == "learn"
     assert both.get("/scenes/room").json()["methods"] == ["paper", "views"]
     assert localize(both, frame, method="paper").json()["method"] == "paper"
+
+
+def test_localize_with_a_prior(make_client, room, frame):
+    """The true pose a little off as the prior: found near it, without retrieval; the same
+    prior 1 m off with prior_only: failed, not_near_prior."""
+    import json
+
+    c = make_client()
+    register(c, room)
+    prior = frame.world_from_camera.copy()
+    prior[:3, 3] += [0.05, -0.05, 0.02]
+    r = localize(c, frame, prior=json.dumps(prior.tolist()))
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["from_prior"] is True and body["status"] == "ok"
+    assert np.linalg.norm(np.array(body["pose"])[:3, 3] - frame.world_from_camera[:3, 3]) < 0.05
+    assert "track" in body["timing_ms"] and "retrieve" not in body["timing_ms"]
+    assert localize(c, frame).json()["from_prior"] is False
+    prior[:3, 3] += [1.0, 0.0, 0.0]
+    far = localize(c, frame, prior=json.dumps(prior.tolist()), prior_only="true", prior_radius_m="0.3").json()
+    assert far["status"] == "failed" and far["reason"] == "not_near_prior" and far["pose"] is None
+
+
+@pytest.mark.parametrize("form, contains", [
+    ({"prior": "[[1, 0, 0]]"}, "4x4"),
+    ({"prior": "not json"}, "json"),
+    ({"prior": json.dumps([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, float("nan")], [0, 0, 0, 1]])}, "non-finite"),
+    ({"prior": json.dumps([[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])}, "rigid"),
+    ({"prior": json.dumps([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, -1, 0], [0, 0, 0, 1]])}, "rigid"),
+    ({"prior": json.dumps(np.eye(4).tolist()), "prior_radius_m": "-1"}, "prior_radius_m"),
+    ({"prior": json.dumps(np.eye(4).tolist()), "prior_angle_deg": "0"}, "prior_angle_deg"),
+    ({"prior_only": "true"}, "need a prior"),
+])
+def test_bad_prior_is_422(make_client, room, frame, form, contains):
+    c = make_client()
+    register(c, room)
+    assert_error(localize(c, frame, **form), 422, contains)
+
+
+def test_render_draws_the_mesh_at_a_pose(make_client, room, frame):
+    """The mesh rendered at the frame's own pose and intrinsics is the frame (a render of it)."""
+    c = make_client()
+    register(c, room)
+    i = frame.intrinsics
+    query = {"pose": json.dumps(frame.world_from_camera.tolist()), "fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy,
+             "width": i.width, "height": i.height}
+    r = c.get("/scenes/room/render", params=query)
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+    drawn = np.asarray(Image.open(io.BytesIO(r.content)).convert("RGB"))
+    expected = np.asarray(Image.open(io.BytesIO(frame.color_png)).convert("RGB"))
+    assert drawn.shape == (i.height, i.width, 3)
+    assert np.mean(np.abs(drawn.astype(int) - expected.astype(int)) <= 2) > 0.99
+    assert_error(c.get("/scenes/nope/render", params=query), 404)
+    for bad, contains in (({"pose": "[[1, 0]]"}, "4x4"), ({"width": 4000}, "1920"), ({"cx": -5}, "principal point"),
+                          ({"fx": 0}, "positive")):
+        assert_error(c.get("/scenes/room/render", params={**query, **bad}), 422, contains)
