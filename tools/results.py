@@ -97,6 +97,16 @@ def full_plan(work: str, data: str) -> list[Step]:
         Step("bench-scenes", ["bench", "scenes", *bench_scene, "--out", f"{w}/bench-scenes.json"],
              f"{w}/bench-scenes.json"),
         Step("bench-jobs", ["bench", "jobs", *bench_scene, "--out", f"{w}/bench-jobs.json"], f"{w}/bench-jobs.json"),
+        Step("synth-tracked", ["synth", "--out", f"{d}/tracked", "--scenes", "2", "--configs", "2", "--frames", "60",
+                               "--seed", "14", "--held-out", "1", "--cameras", "tracked"],
+             done_when=f"{d}/tracked/.complete"),
+        Step("bench-track", ["bench", "track", "--data", f"{d}/tracked", "--scene", "seq01", "--frames", "60",
+                             "--out", f"{w}/bench-track.json"], f"{w}/bench-track.json"),
+        Step("bench-track-kitchen", ["bench", "track", "--data", str(KITCHEN), "--stride", "3", "--frames", "100",
+                                     "--out", f"{w}/bench-track-kitchen.json"], f"{w}/bench-track-kitchen.json",
+             needs=_kitchen_missing),
+        Step("bench-fuse", ["bench", "fuse", "--data", str(KITCHEN), "--stride", "2", "--test-stride", "1",
+                            "--out", f"{w}/bench-fuse.json"], f"{w}/bench-fuse.json", needs=_kitchen_missing),
     ]
 
 
@@ -201,6 +211,22 @@ def speed_rows(steps: dict[str, Step]) -> list[str]:
     if fig:
         out.append(f"| p95 while a registration runs / idle | {fig['p95_ratio']:.2f}x "
                    f"({'PASS' if fig['pass'] else 'FAIL'} at most {1 + fig['max_p95_rise']:.2f}x) | same |")
+    for key, what in (("bench-track", "tracking, a generated room's 10 Hz walk"),
+                      ("bench-track-kitchen", "tracking, the kitchen's test frames at 10 Hz")):
+        fig = _load(steps[key].out) if key in steps else None
+        if fig:
+            g, t, wr = fig["global"], fig["tracked"], fig["wrong_prior"]
+            out.append(f"| {what}, in process ({fig['scene']['frames']} frames) | no prior: {_ms(g['ms'])}, Pose(5 cm, "
+                       f"5 deg) {_f(g['pose_5cm_5deg'])}; the previous answer as prior: {_ms(t['ms'])} "
+                       f"({_f(t['from_prior'])} from the prior: {_ms(t['ms_from_prior'])}), {_f(t['pose_5cm_5deg'])}; "
+                       f"a prior 1 m and 45 deg off: {wr['answers_changed']} answers changed | {command(key)} |")
+    fig = _load(steps["bench-fuse"].out) if "bench-fuse" in steps else None
+    if fig:
+        out.append(f"| registration from a scan archive (no mesh), the kitchen's {fig['scan_frames']} frames "
+                   f"({fig['archive_mib']:.0f} MiB) | {fig['register_s']:.1f} s, {fig['fused_vertices']} vertices; "
+                   f"test frames Pose(5 cm, 5 deg) {_f(fig['pose_5cm_5deg']['fused'])} against it, "
+                   f"{_f(fig['pose_5cm_5deg']['shipped'])} against the shipped mesh ({fig['test_frames']} frames) | "
+                   f"{command('bench-fuse')} |")
     return out if len(out) > 2 else []
 
 

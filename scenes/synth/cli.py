@@ -23,9 +23,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--held-out", type=int, default=1, help="the last K scenes are held out of training")
-    parser.add_argument("--cameras", choices=("handheld", "envelope"), default="handheld",
+    parser.add_argument("--cameras", choices=("handheld", "envelope", "tracked"), default="handheld",
                         help="envelope: the changed configurations' frames are poses anywhere in the room (low, "
-                             "high, pitched, rolled) instead of a handheld walk")
+                             "high, pitched, rolled) instead of a handheld walk; tracked: a handheld walk sampled "
+                             "as a tracking client sends frames (about 7 cm and a degree or two apart)")
 
 
 def run(args: argparse.Namespace) -> int:

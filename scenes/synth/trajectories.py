@@ -228,3 +228,24 @@ def interest_points(placements) -> np.ndarray:
     """(K, 3) centres of the placed objects (scenes.synth.rooms.Placement) at half height."""
     pts = [p.position + np.array([0.0, 0.0, max(0.5 * p.model.height, 0.5)]) for p in placements]
     return np.array(pts) if pts else np.zeros((0, 3))
+
+
+def densified(poses: list[np.ndarray], per_step: int) -> list[np.ndarray]:
+    """The path through `poses` with per_step - 1 poses between each two (positions along the
+    line, rotations along the shortest arc): a handheld walk sampled as a tracking client
+    sends its frames, about 10 per second."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    if per_step <= 1 or len(poses) < 2:
+        return list(poses)
+    out: list[np.ndarray] = []
+    for a, b in zip(poses[:-1], poses[1:], strict=True):
+        slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([a[:3, :3], b[:3, :3]])))
+        for k in range(per_step):
+            f = k / per_step
+            pose = np.eye(4)
+            pose[:3, :3] = slerp([f]).as_matrix()[0]
+            pose[:3, 3] = (1 - f) * a[:3, 3] + f * b[:3, 3]
+            out.append(pose)
+    out.append(poses[-1])
+    return out

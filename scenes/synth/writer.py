@@ -40,7 +40,10 @@ from scenes.synth.configurations import (
 from scenes.synth.objects import CLASSES, dynamic_colors
 from scenes.synth.renderer import FrameRenderer, SensorModel
 from scenes.synth.rooms import Layout, generate_layout, occupancy
-from scenes.synth.trajectories import envelope_poses, handheld_trajectory, interest_points
+from scenes.synth.trajectories import densified, envelope_poses, handheld_trajectory, interest_points
+
+# frames between two key poses of a 'tracked' walk
+TRACKED_STEP = 12
 
 FORMAT = "reloc-synth"
 UP = [0.0, 0.0, 1.0]
@@ -139,6 +142,12 @@ class SequenceWriter:
         occ = occupancy(spec.layout, config.placements)
         if self.cameras == "envelope" and c > 1:
             poses = envelope_poses(rng, spec.layout.room.height, occ, n_frames, renderer.mesh, intr)
+        elif self.cameras == "tracked" and c > 1:
+            # a walk's key poses, TRACKED_STEP frames apart: about 7 cm and a degree or two a frame
+            keys = handheld_trajectory(rng, (spec.layout.room.width, spec.layout.room.depth), occ,
+                                       max(2, -(-n_frames // TRACKED_STEP) + 1), renderer.mesh, intr,
+                                       targets=interest_points(config.placements))
+            poses = densified(keys, TRACKED_STEP)[:n_frames]
         else:
             poses = handheld_trajectory(rng, (spec.layout.room.width, spec.layout.room.depth), occ, n_frames,
                                         renderer.mesh, intr, targets=interest_points(config.placements))
@@ -187,8 +196,9 @@ class SequenceWriter:
 def write_dataset(root: str, n_scenes: int, n_configs: int, n_frames: int, seed: int, width: int = 640,
                   height: int = 480, held_out: int = 1, log=print, cameras: str = "handheld") -> dict:
     """Generate (or finish generating) a dataset; returns the manifest. cameras: 'handheld'
-    (every sequence walks a handheld path) or 'envelope' (configuration 01 does; the changed
-    ones are independent poses over the whole envelope, `trajectories.envelope_poses`)."""
+    (every sequence walks a handheld path), 'envelope' (configuration 01 does; the changed
+    ones are independent poses over the whole envelope, `trajectories.envelope_poses`) or
+    'tracked' (the changed ones walk a path sampled at a tracker's rate, `densified`)."""
     if n_configs < 2:
         raise ValueError("at least two configurations are needed (01 reference, 02 changed)")
     held_out = min(held_out, max(0, n_scenes - 1))

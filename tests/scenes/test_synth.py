@@ -227,3 +227,19 @@ def test_resume_skips_finished_sequences(synth_root) -> None:
     write_dataset(str(synth_root), 2, 3, 6, SEED, 320, 240, held_out=1, log=lambda _s: None)
     assert os.stat(marker).st_mtime_ns == before
     assert (redo / ".complete").exists() and (redo / "frame-000005.color.png").exists()
+
+
+def test_densified_walks_between_key_poses():
+    from core.geometry import rotation_error_deg
+    from scenes.synth.trajectories import camera_pose, densified
+
+    a = camera_pose(np.array([0.0, 0.0, 1.5]), 0.0, 0.0, 0.0)
+    b = camera_pose(np.array([0.84, 0.0, 1.5]), np.radians(24), 0.0, 0.0)
+    path = densified([a, b], 12)
+    assert len(path) == 13
+    np.testing.assert_allclose(path[0], a) and np.testing.assert_allclose(path[-1], b, atol=1e-9)
+    steps = [np.linalg.norm(p[:3, 3] - q[:3, 3]) for p, q in zip(path, path[1:], strict=False)]
+    turns = [rotation_error_deg(p[:3, :3], q[:3, :3]) for p, q in zip(path, path[1:], strict=False)]
+    np.testing.assert_allclose(steps, 0.07, atol=1e-9)
+    np.testing.assert_allclose(turns, 2.0, atol=1e-6)
+    assert all(np.allclose(p[:3, :3] @ p[:3, :3].T, np.eye(3)) for p in path)
