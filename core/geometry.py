@@ -105,6 +105,26 @@ def orthonormalize(rotation: np.ndarray) -> np.ndarray:
     return r
 
 
+def rigid_pose(pose: np.ndarray, tolerance: float, max_translation: float = 1e5) -> tuple[np.ndarray | None, str]:
+    """A client's 4x4 camera-to-world as a rigid pose: (pose with its rotation orthonormalised
+    and its last row exact, '') when it is one within `tolerance`, else (None, what is wrong)."""
+    pose = np.asarray(pose, np.float64)
+    if pose.shape != (4, 4):
+        return None, f"must be a 4x4 camera-to-world pose, got shape {list(pose.shape)}"
+    if not np.all(np.isfinite(pose)):
+        return None, "has non-finite values"
+    rot = pose[:3, :3]
+    if (np.abs(rot.T @ rot - np.eye(3)).max() > tolerance or np.linalg.det(rot) < 0
+            or np.abs(pose[3] - [0.0, 0.0, 0.0, 1.0]).max() > tolerance):
+        return None, "must be a rigid motion: an orthonormal rotation with determinant 1 and a last row of [0, 0, 0, 1]"
+    if np.abs(pose[:3, 3]).max() > max_translation:
+        return None, f"has a translation beyond {max_translation:g} m; poses are in metres"
+    out = pose.copy()
+    out[:3, :3] = orthonormalize(rot)
+    out[3] = [0.0, 0.0, 0.0, 1.0]
+    return out, ""
+
+
 def project(points_camera: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     """Project (N, 3) camera-frame points. Returns uv (N, 2) float and z (N,).
 

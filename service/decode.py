@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image
 
-from core.geometry import Intrinsics
+from core.geometry import Intrinsics, rigid_pose
 from methods.base import Prior
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -211,23 +211,12 @@ def parse_pose(text: str, what: str) -> np.ndarray:
     """JSON 4x4 camera-to-world -> (4, 4) float64, its rotation re-orthonormalised (what the
     methods start from is exactly rigid); DecodeError unless a finite rigid motion in metres."""
     try:
-        pose = np.array(json.loads(text), dtype=np.float64)
+        value = np.array(json.loads(text), dtype=np.float64)
     except (json.JSONDecodeError, ValueError, TypeError):
         raise DecodeError(f"{what} must be a JSON 4x4 array of numbers (camera-to-world)") from None
-    if pose.shape != (4, 4):
-        raise DecodeError(f"{what} must be a 4x4 camera-to-world pose, got shape {list(pose.shape)}")
-    if not np.all(np.isfinite(pose)):
-        raise DecodeError(f"{what} has non-finite values")
-    rot = pose[:3, :3]
-    if (np.abs(rot.T @ rot - np.eye(3)).max() > RIGID_TOLERANCE or np.linalg.det(rot) < 0
-            or np.abs(pose[3] - [0.0, 0.0, 0.0, 1.0]).max() > RIGID_TOLERANCE):
-        raise DecodeError(f"{what} must be a rigid motion: an orthonormal rotation with determinant 1 and a last "
-                          "row of [0, 0, 0, 1]")
-    if np.abs(pose[:3, 3]).max() > 1e5:
-        raise DecodeError(f"{what} has a translation beyond 100 km; poses are in metres")
-    u, _, vt = np.linalg.svd(rot)
-    pose[:3, :3] = u @ vt
-    pose[3] = [0.0, 0.0, 0.0, 1.0]
+    pose, problem = rigid_pose(value, RIGID_TOLERANCE)
+    if pose is None:
+        raise DecodeError(f"{what} {problem}")
     return pose
 
 

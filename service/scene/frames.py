@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image
 
-from core.geometry import Intrinsics
+from core.geometry import Intrinsics, rigid_pose
 from service.scene.load import MeshError
 
 FRAME_RE = re.compile(r"^frame-(\d{1,9})\.(color\.png|color\.jpg|color\.jpeg|depth\.png|pose\.txt)$")
@@ -237,20 +237,12 @@ def _camera(content: bytes) -> tuple[Intrinsics, float]:
 
 def _pose(name: str, content: bytes) -> np.ndarray:
     try:
-        pose = np.array([[float(x) for x in line.split()] for line in content.decode().strip().splitlines()])
+        value = np.array([[float(x) for x in line.split()] for line in content.decode().strip().splitlines()])
     except (ValueError, UnicodeDecodeError):
         raise ArchiveError(f"{name} must hold a 4x4 matrix of numbers") from None
-    if pose.shape != (4, 4):
-        raise ArchiveError(f"{name} must hold a 4x4 camera-to-world matrix, got {list(pose.shape)}")
-    if not np.all(np.isfinite(pose)):
-        raise ArchiveError(f"{name} has non-finite values")
-    rot = pose[:3, :3]
-    if (np.abs(rot.T @ rot - np.eye(3)).max() > POSE_TOLERANCE or np.linalg.det(rot) < 0
-            or np.abs(pose[3] - [0, 0, 0, 1]).max() > POSE_TOLERANCE or np.abs(pose[:3, 3]).max() > 1e5):
-        raise ArchiveError(f"{name} is not a rigid camera-to-world motion in metres")
-    u, _, vt = np.linalg.svd(rot)
-    pose[:3, :3] = u @ vt
-    pose[3] = [0, 0, 0, 1]
+    pose, problem = rigid_pose(value, POSE_TOLERANCE)
+    if pose is None:
+        raise ArchiveError(f"{name} {problem}")
     return pose
 
 
