@@ -102,6 +102,8 @@ def full_plan(work: str, data: str) -> list[Step]:
              done_when=f"{d}/tracked/.complete"),
         Step("bench-track", ["bench", "track", "--data", f"{d}/tracked", "--scene", "seq01", "--frames", "60",
                              "--out", f"{w}/bench-track.json"], f"{w}/bench-track.json"),
+        Step("bench-track-http", ["bench", "track", "--data", f"{d}/tracked", "--scene", "seq01", "--frames", "60",
+                                  "--http", "--out", f"{w}/bench-track-http.json"], f"{w}/bench-track-http.json"),
         Step("bench-track-kitchen", ["bench", "track", "--data", str(KITCHEN), "--stride", "3", "--frames", "100",
                                      "--out", f"{w}/bench-track-kitchen.json"], f"{w}/bench-track-kitchen.json",
              needs=_kitchen_missing),
@@ -212,11 +214,13 @@ def speed_rows(steps: dict[str, Step]) -> list[str]:
         out.append(f"| p95 while a registration runs / idle | {fig['p95_ratio']:.2f}x "
                    f"({'PASS' if fig['pass'] else 'FAIL'} at most {1 + fig['max_p95_rise']:.2f}x) | same |")
     for key, what in (("bench-track", "tracking, a generated room's 10 Hz walk"),
+                      ("bench-track-http", "tracking over HTTP (reloc.client), the same walk"),
                       ("bench-track-kitchen", "tracking, the kitchen's test frames at 10 Hz")):
         fig = _load(steps[key].out) if key in steps else None
         if fig:
             g, t, wr = fig["global"], fig["tracked"], fig["wrong_prior"]
-            out.append(f"| {what}, in process ({fig['scene']['frames']} frames) | no prior: {_ms(g['ms'])}, Pose(5 cm, "
+            where = "" if fig.get("http") else ", in process"
+            out.append(f"| {what}{where} ({fig['scene']['frames']} frames) | no prior: {_ms(g['ms'])}, Pose(5 cm, "
                        f"5 deg) {_f(g['pose_5cm_5deg'])}; the previous answer as prior: {_ms(t['ms'])} "
                        f"({_f(t['from_prior'])} from the prior: {_ms(t['ms_from_prior'])}), {_f(t['pose_5cm_5deg'])}; "
                        f"a prior 1 m and 45 deg off: {wr['answers_changed']} answers changed | {command(key)} |")

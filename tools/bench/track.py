@@ -9,7 +9,8 @@ the answer) in their recorded order, three times:
    sends it;
 3. wrong prior: each frame's true pose moved 1 m and turned 45 degrees as the prior, which
    must leave every answer the global one.
-It reports latency (median, p95), Pose(5 cm, 5 deg) of each pass, the share of tracked answers
+With --http the same passes go through `reloc serve` (one worker) and `reloc.client`, timed at
+the client. It reports latency (median, p95), Pose(5 cm, 5 deg) of each pass, the share of tracked answers
 that came from the prior, and how many wrong-prior answers differ from the global ones.
 
     reloc bench track --data data/heldout --scene seq02 --out track.json
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -33,6 +35,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="every STRIDE-th recorded frame (3: a 30 Hz recording as 10 Hz queries)")
     p.add_argument("--wrong-m", type=float, default=1.0, help="metres the wrong prior is moved")
     p.add_argument("--wrong-deg", type=float, default=45.0, help="degrees the wrong prior is turned")
+    p.add_argument("--http", action="store_true",
+                   help="through `reloc serve` (one worker) and reloc.client instead of in process")
+    p.add_argument("--log", help="with --http: the server's log file (default: a temporary file)")
 
 
 def wrong_prior(pose: np.ndarray, metres: float, degrees: float) -> np.ndarray:
@@ -55,54 +60,21 @@ def right(pose: list | None, gt: np.ndarray | None) -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
-    from core.progress import Progress
-    from methods.base import Prior
-    from service.runtime import Runtime
-    from service.scene.registration import prepare_record
-    from service.store.memory import MemoryStore
     from tools.bench.solver import single_threaded_blas
 
     single_threaded_blas()
     info = common.announce_machine()
     bench = common.load_bench_scene(args.data, args.scene, args.vertices, max_frames=args.frames * args.stride)
     bench.frames = bench.frames[:: args.stride]
-    settings = common.method_settings(args, store="memory", sample_scene=False, models_dir=args.models_dir,
-                                      workers=1)
-    runtime = Runtime(settings, MemoryStore(), {})
+    uploads = [common.frame_bytes(f) for f in bench.frames]
     print(f"scene: {bench.source} -> {len(bench.mesh.vertices)} vertices; {len(bench.frames)} frames in order; "
-          f"method {args.method}")
-    passes = ("global", "tracked", "wrong_prior")
-    answers: dict[str, list[dict]] = {k: [] for k in passes}
-    times: dict[str, list[float]] = {k: [] for k in passes}
-    try:
-        record = prepare_record(bench.mesh, list(runtime.methods.values()), "bench", "")
-        runtime.store.put(record)
-        uploads = [common.frame_bytes(f) for f in bench.frames]
-        prog = Progress(len(passes) * len(uploads) + 1, "bench track")
-        warm = bench.frames[0].intrinsics
-        runtime.localize_sync("bench", *uploads[0], warm.fx, warm.fy, warm.cx, warm.cy, 1000.0)
-        prog.update()
-        for name in passes:
-            previous: dict | None = None
-            for f, (rgb, depth) in zip(bench.frames, uploads, strict=True):
-                prior = None
-                if name == "tracked" and previous is not None and previous["status"] == "ok":
-                    prior = Prior(np.asarray(previous["pose"]))
-                elif name == "wrong_prior" and f.world_from_camera is not None:
-                    prior = Prior(wrong_prior(f.world_from_camera, args.wrong_m, args.wrong_deg))
-                i = f.intrinsics
-                t = time.perf_counter()
-                out = runtime.localize_sync("bench", rgb, depth, i.fx, i.fy, i.cx, i.cy, 1000.0, None, None, prior)
-                times[name].append((time.perf_counter() - t) * 1000.0)
-                answers[name].append(out)
-                previous = out
-                prog.update(1, name)
-    finally:
-        runtime.close()
+          f"method {args.method}; {'over HTTP' if args.http else 'in process'}")
+    answers, times = (_over_http if args.http else _in_process)(args, bench, uploads)
     gts = [f.world_from_camera for f in bench.frames]
     figures: dict = {"machine": info, "scene": {"source": bench.source, "vertices": int(len(bench.mesh.vertices)),
-                                                "frames": len(bench.frames)}, "method": args.method}
-    for name in passes:
+                                                "frames": len(bench.frames)}, "method": args.method,
+                     "http": bool(args.http)}
+    for name in PASSES:
         ok = [right(a["pose"], g) for a, g in zip(answers[name], gts, strict=True)]
         figures[name] = {"ms": common.summarise(times[name]), "pose_5cm_5deg": float(np.mean(ok)),
                          "right": int(np.sum(ok)),
@@ -114,6 +86,78 @@ def run(args: argparse.Namespace) -> int:
     _report(figures, args)
     common.write_json(args.out, figures)
     return 0
+
+
+PASSES = ("global", "tracked", "wrong_prior")
+Ask = Callable[[int, "np.ndarray | None"], dict]
+
+
+def _passes(bench, ask: Ask, args: argparse.Namespace) -> tuple[dict[str, list[dict]], dict[str, list[float]]]:
+    """The three passes over the frames in order; ask(i, prior pose or None) answers frame i."""
+    from core.progress import Progress
+
+    answers: dict[str, list[dict]] = {k: [] for k in PASSES}
+    times: dict[str, list[float]] = {k: [] for k in PASSES}
+    prog = Progress(len(PASSES) * len(bench.frames) + 1, "bench track")
+    ask(0, None)   # the scene loaded, the caches warm
+    prog.update()
+    for name in PASSES:
+        previous: dict | None = None
+        for i, f in enumerate(bench.frames):
+            prior = None
+            if name == "tracked" and previous is not None and previous["status"] == "ok":
+                prior = np.asarray(previous["pose"])
+            elif name == "wrong_prior" and f.world_from_camera is not None:
+                prior = wrong_prior(f.world_from_camera, args.wrong_m, args.wrong_deg)
+            t = time.perf_counter()
+            out = ask(i, prior)
+            times[name].append((time.perf_counter() - t) * 1000.0)
+            answers[name].append(out)
+            previous = out
+            prog.update(1, name)
+    return answers, times
+
+
+def _in_process(args: argparse.Namespace, bench, uploads) -> tuple[dict, dict]:
+    """The passes through the worker's own path (Runtime.localize_sync), no HTTP."""
+    from methods.base import Prior
+    from service.runtime import Runtime
+    from service.scene.registration import prepare_record
+    from service.store.memory import MemoryStore
+
+    settings = common.method_settings(args, store="memory", sample_scene=False, models_dir=args.models_dir,
+                                      workers=1)
+    runtime = Runtime(settings, MemoryStore(), {})
+    try:
+        runtime.store.put(prepare_record(bench.mesh, list(runtime.methods.values()), "bench", ""))
+
+        def ask(i: int, prior: np.ndarray | None) -> dict:
+            intr = bench.frames[i].intrinsics
+            return runtime.localize_sync("bench", *uploads[i], intr.fx, intr.fy, intr.cx, intr.cy, 1000.0, None, None,
+                                         None if prior is None else Prior(prior))
+        return _passes(bench, ask, args)
+    finally:
+        runtime.close()
+
+
+def _over_http(args: argparse.Namespace, bench, uploads) -> tuple[dict, dict]:
+    """The passes through `reloc serve` (one worker, the memory store) with reloc.client."""
+    from reloc.client import Client
+
+    env = {"RELOC_WORKERS": "1", "RELOC_STORE": "memory", "RELOC_JOBS": "inline", "RELOC_MODELS_DIR": args.models_dir,
+           **common.method_env(args)}
+    with common.ServerProcess(env, args.log or None) as server:
+        code, seconds, body = server.register("bench", bench.mesh)
+        if code not in (200, 201):
+            raise SystemExit(f"registration failed: {code} {body}")
+        with Client(server.url) as client:
+            def ask(i: int, prior: np.ndarray | None) -> dict:
+                intr = bench.frames[i].intrinsics
+                r = client.localize("bench", uploads[i][0], uploads[i][1], (intr.fx, intr.fy, intr.cx, intr.cy),
+                                    prior=prior)
+                return {"pose": None if r.pose is None else r.pose.tolist(), "status": r.status,
+                        "from_prior": r.from_prior}
+            return _passes(bench, ask, args)
 
 
 def _same(a: dict, b: dict) -> bool:
