@@ -26,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cameras", choices=("handheld", "envelope", "tracked"), default="handheld",
                         help="envelope: the changed configurations' frames are poses anywhere in the room (low, "
                              "high, pitched, rolled) instead of a handheld walk; tracked: a handheld walk sampled "
-                             "as a tracking client sends frames (about 7 cm and a degree or two apart)")
+                             "densely, as a tracking client sends frames (12 frames between its key poses)")
 
 
 def run(args: argparse.Namespace) -> int:

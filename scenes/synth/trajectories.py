@@ -233,7 +233,7 @@ def interest_points(placements) -> np.ndarray:
 def densified(poses: list[np.ndarray], per_step: int) -> list[np.ndarray]:
     """The path through `poses` with per_step - 1 poses between each two (positions along the
     line, rotations along the shortest arc): a handheld walk sampled as a tracking client
-    sends its frames, about 10 per second."""
+    sends its frames."""
     from scipy.spatial.transform import Rotation, Slerp
 
     if per_step <= 1 or len(poses) < 2:

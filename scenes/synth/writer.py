@@ -143,7 +143,7 @@ class SequenceWriter:
         if self.cameras == "envelope" and c > 1:
             poses = envelope_poses(rng, spec.layout.room.height, occ, n_frames, renderer.mesh, intr)
         elif self.cameras == "tracked" and c > 1:
-            # a walk's key poses, TRACKED_STEP frames apart: about 7 cm and a degree or two a frame
+            # a walk's key poses, TRACKED_STEP frames apart
             keys = handheld_trajectory(rng, (spec.layout.room.width, spec.layout.room.depth), occ,
                                        max(2, -(-n_frames // TRACKED_STEP) + 1), renderer.mesh, intr,
                                        targets=interest_points(config.placements))

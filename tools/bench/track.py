@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     gts = [f.world_from_camera for f in bench.frames]
     figures: dict = {"machine": info, "scene": {"source": bench.source, "vertices": int(len(bench.mesh.vertices)),
                                                 "frames": len(bench.frames)}, "method": args.method,
-                     "http": bool(args.http)}
+                     "http": bool(args.http), "step": _steps(gts)}
     for name in PASSES:
         ok = [right(a["pose"], g) for a, g in zip(answers[name], gts, strict=True)]
         figures[name] = {"ms": common.summarise(times[name]), "pose_5cm_5deg": float(np.mean(ok)),
@@ -160,6 +160,17 @@ def _over_http(args: argparse.Namespace, bench, uploads) -> tuple[dict, dict]:
             return _passes(bench, ask, args)
 
 
+def _steps(poses: list) -> dict:
+    """Median metres and degrees between consecutive true poses: how far a prior lags."""
+    from core.geometry import rotation_error_deg
+
+    pairs = [(a, b) for a, b in zip(poses, poses[1:], strict=False) if a is not None and b is not None]
+    if not pairs:
+        return {"m": float("nan"), "deg": float("nan")}
+    return {"m": float(np.median([np.linalg.norm(a[:3, 3] - b[:3, 3]) for a, b in pairs])),
+            "deg": float(np.median([rotation_error_deg(a[:3, :3], b[:3, :3]) for a, b in pairs]))}
+
+
 def _same(a: dict, b: dict) -> bool:
     if (a["pose"] is None) != (b["pose"] is None):
         return False
@@ -171,6 +182,7 @@ def _report(figures: dict, args: argparse.Namespace) -> None:
     for name in ("global", "tracked", "wrong_prior"):
         f = figures[name]
         rows.append([name, f["ms"]["median"], f["ms"]["p95"], f["pose_5cm_5deg"], f["from_prior"]])
+    print(f"frames {100 * figures['step']['m']:.1f} cm and {figures['step']['deg']:.1f} deg apart (median)")
     print(common.table(["pass", "median ms", "p95 ms", "Pose(5cm,5deg)", "from prior"], rows))
     fp = figures["tracked"]["ms_from_prior"]
     print(f"tracked answers from the prior: median {fp['median']:.1f} ms, p95 {fp['p95']:.1f} ms ({fp['n']} frames)")
