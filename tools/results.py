@@ -213,7 +213,7 @@ def speed_rows(steps: dict[str, Step]) -> list[str]:
     if fig:
         out.append(f"| p95 while a registration runs / idle | {fig['p95_ratio']:.2f}x "
                    f"({'PASS' if fig['pass'] else 'FAIL'} at most {1 + fig['max_p95_rise']:.2f}x) | same |")
-    for key, what in (("bench-track", "tracking, a generated room's 10 Hz walk"),
+    for key, what in (("bench-track", "tracking, a generated room's walk (synth --cameras tracked)"),
                       ("bench-track-http", "tracking over HTTP (reloc.client), the same walk"),
                       ("bench-track-kitchen", "tracking, the kitchen's test frames at 10 Hz")):
         fig = _load(steps[key].out) if key in steps else None
