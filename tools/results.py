@@ -104,10 +104,11 @@ def full_plan(work: str, data: str) -> list[Step]:
                              "--out", f"{w}/bench-track.json"], f"{w}/bench-track.json"),
         Step("bench-track-http", ["bench", "track", "--data", f"{d}/tracked", "--scene", "seq01", "--frames", "60",
                                   "--http", "--out", f"{w}/bench-track-http.json"], f"{w}/bench-track-http.json"),
-        Step("bench-track-kitchen", ["bench", "track", "--data", str(KITCHEN), "--stride", "3", "--frames", "100",
-                                     "--out", f"{w}/bench-track-kitchen.json"], f"{w}/bench-track-kitchen.json",
+        Step("bench-track-kitchen", ["bench", "track", "--data", os.path.relpath(KITCHEN), "--stride", "3",
+                                     "--frames", "100", "--out", f"{w}/bench-track-kitchen.json"],
+             f"{w}/bench-track-kitchen.json",
              needs=_kitchen_missing),
-        Step("bench-fuse", ["bench", "fuse", "--data", str(KITCHEN), "--stride", "2", "--test-stride", "1",
+        Step("bench-fuse", ["bench", "fuse", "--data", os.path.relpath(KITCHEN), "--stride", "2", "--test-stride", "1",
                             "--out", f"{w}/bench-fuse.json"], f"{w}/bench-fuse.json", needs=_kitchen_missing),
     ]
 

@@ -142,7 +142,7 @@ def test_hybrid_verifies_the_learned_poses_among_the_views(prepared, methods, fr
     _, scene = prepared
     out = methods["hybrid"].localize(decoded(frame), scene)
     assert out.method == "hybrid" and out.world_from_camera is not None
-    assert {"encode", "route", "hypotheses", "verify"} <= set(out.timing_ms)
+    assert {"encode", "route", "solve_pose", "verify"} <= set(out.timing_ms)
     assert out.feature_names == VIEW_FEATURES and out.correspondences >= 0
 
 

@@ -46,8 +46,10 @@ def map_case(_context, case):
     # blame the service for accepting what this hook repaired.
     if os.environ.get("RELIABILITY_ST_SWAP") != "1" or not isinstance(body, dict) or not _positive(case):
         return case
-    if case.method.upper() == "PUT" and "mesh" in body and _pick(body["mesh"], 3):
-        body = {**body, "mesh": _file("mesh.ply")}
+    if case.method.upper() == "PUT" and case.path.startswith("/admin/scenes") and \
+            _pick(body.get("mesh", sorted(body)), 3):
+        # a real mesh, and no fuzzed scan beside it (random bytes are never a frames archive)
+        body = {**{k: v for k, v in body.items() if k != "frames"}, "mesh": _file("mesh.ply")}
         if "semantic_mesh" in body:
             body["semantic_mesh"] = _file("semantic.ply")
         case.body = body

@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     tests = [f for s in ds.sequences("test") if s.scene == scene for f in ds.frames(s, args.test_stride)]
     t0 = time.perf_counter()
     blob = archive(scan)
-    print(f"scan: {len(scan)} frames of {scene} (every {args.stride}-th of {len(recorded)}) -> "
+    print(f"scan: {len(scan)} frames of {scene} (one in {args.stride} of {len(recorded)}) -> "
           f"{len(blob) / 2 ** 20:.0f} MiB archive in {time.perf_counter() - t0:.1f} s; {len(tests)} test frames")
     settings = common.method_settings(args, store="memory", sample_scene=False, workers=1)
     runtime = Runtime(settings, MemoryStore(), {})
