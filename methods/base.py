@@ -238,7 +238,8 @@ class Method(abc.ABC, Generic[C, S]):
         no pose ('depth_mostly_missing'). With a prior, first `track`: its answer stands when
         it is 'ok' and near the prior; else the whole scene is searched (`answer`), unless the
         prior says only near it ('not_near_prior' when nothing fits there). A wrong prior
-        costs a local search and changes no answer of the global one."""
+        costs a local search, and changes the answer only where a pose near it fits well
+        enough to be 'ok'."""
         clock = StageClock()
         min_valid = float(getattr(self.config, "min_valid_depth", 0.0))
         prior = frame.prior
