@@ -42,19 +42,21 @@ async def put_scene(
     scene_id: SceneId,
     runtime: RuntimeDep,
     response: Response,
-    mesh: Annotated[UploadFile | None, File(description="triangle mesh .ply, .obj, .glb or .off in metres; "
-                                                        "per-vertex colours (or a texture) are the appearance")] = None,
-    semantic_mesh: Annotated[UploadFile | None, File(description="same vertices in the same order, "
-                                                                 "vertex colours = semantic class colours")] = None,
+    # optional files typed as UploadFile with a None default: the OpenAPI file then says
+    # `format: binary` of them, as of any file, and clients (and the fuzzer) send them as files
+    mesh: Annotated[UploadFile, File(description="triangle mesh .ply, .obj, .glb or .off in metres; "
+                                                 "per-vertex colours (or a texture) are the appearance")] = None,  # type: ignore[assignment]
+    semantic_mesh: Annotated[UploadFile, File(description="same vertices in the same order, "
+                                                          "vertex colours = semantic class colours")] = None,  # type: ignore[assignment]
     dynamic_classes: Annotated[str | None, Form(description="JSON [[r, g, b], ...] colours of movable classes")] = None,
     model: Annotated[str | None, Form(description="installed model name (default: the generic one)")] = None,
     up: Annotated[str | None, Form(description="JSON [x, y, z] up direction, default [0, 0, 1]")] = None,
     wait: Annotated[bool, Form(description="true: answer when the scene can be localised; false: 202 with the "
                                            "job at once")] = True,
-    frames: Annotated[UploadFile | None, File(description="a .zip or .tar of an RGB-D scan (camera.json, "
-                                                          "frame-NNNNNN.color.png|jpg, .depth.png, .pose.txt): with "
-                                                          "no mesh, a mesh is fused from it; with one, its frames "
-                                                          "are real views the methods may use")] = None,
+    frames: Annotated[UploadFile, File(description="a .zip or .tar of an RGB-D scan (camera.json, "
+                                                   "frame-NNNNNN.color.png|jpg, .depth.png, .pose.txt): with no mesh, "
+                                                   "a mesh is fused from it; with one, its frames are real views the "
+                                                   "methods may use")] = None,  # type: ignore[assignment]
 ) -> SceneInfo | JSONResponse:
     upload = Upload(scene_id, await mesh.read() if mesh is not None else None, mesh.filename if mesh else None,
                     await semantic_mesh.read() if semantic_mesh is not None else None,

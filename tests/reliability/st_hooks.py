@@ -46,12 +46,15 @@ def map_case(_context, case):
     # blame the service for accepting what this hook repaired.
     if os.environ.get("RELIABILITY_ST_SWAP") != "1" or not isinstance(body, dict) or not _positive(case):
         return case
-    if case.method.upper() == "PUT" and case.path.startswith("/admin/scenes") and \
-            _pick(body.get("mesh", sorted(body)), 3):
-        # a real mesh, and no fuzzed scan beside it (random bytes are never a frames archive)
-        body = {**{k: v for k, v in body.items() if k != "frames"}, "mesh": _file("mesh.ply")}
-        if "semantic_mesh" in body:
-            body["semantic_mesh"] = _file("semantic.ply")
+    if case.method.upper() == "PUT" and case.operation.path.startswith("/admin/scenes"):
+        # no fuzzed scan (random bytes are never a frames archive); a third become real
+        # registrations: the real meshes, without the fuzzed JSON fields random text never is
+        body = {k: v for k, v in body.items() if k != "frames"}
+        if _pick(body.get("mesh", sorted(body)), 3):
+            body = {k: v for k, v in body.items() if k not in ("dynamic_classes", "up", "model")}
+            body["mesh"] = _file("mesh.ply")
+            if "semantic_mesh" in body:
+                body["semantic_mesh"] = _file("semantic.ply")
         case.body = body
     elif case.method.upper() == "POST" and "rgb" in body and _pick(body.get("rgb"), 3):
         body = {**body, "rgb": _file("rgb.png"), "depth": _file("depth.png")}
