@@ -399,8 +399,7 @@ def solve_poses(camera_points: np.ndarray, world_points: np.ndarray, static: np.
     r2_cand = pairs.squared_residuals(cand)
     scores = score_hypotheses(r2_cand, cfg)
     tau2 = cfg.inlier_threshold ** 2
-    order = np.argsort(-scores, kind="stable")
-    best = order[0]
+    best = int(np.argmax(scores))
     pose, mask = refine_on_inliers(cand[best], pairs, cfg)
     inliers = int(mask.sum())
     if inliers < max(cfg.min_inliers, 3):

@@ -20,7 +20,7 @@ from typing import Any, ClassVar, Generic, TypeVar
 
 import numpy as np
 
-from core.geometry import Intrinsics
+from core.geometry import Intrinsics, rotation_error_deg
 from core.mesh import MeshArrays
 from core.timing import StageClock
 
@@ -52,9 +52,8 @@ class Prior:
         if pose is None:
             return False
         p = self.world_from_camera
-        cos = (np.trace(p[:3, :3].T @ pose[:3, :3]) - 1.0) / 2.0
-        angle = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
-        return bool(np.linalg.norm(pose[:3, 3] - p[:3, 3]) <= self.radius_m and angle <= self.angle_deg)
+        return bool(np.linalg.norm(pose[:3, 3] - p[:3, 3]) <= self.radius_m
+                    and rotation_error_deg(p[:3, :3], pose[:3, :3]) <= self.angle_deg)
 
     def candidates(self) -> np.ndarray:
         """(K, 4, 4) poses to start a local search from: the prior itself, then the prior moved

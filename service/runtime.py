@@ -224,9 +224,13 @@ class Runtime:
     async def localize(self, scene_id: str, rgb: bytes, depth: bytes, fx: float, fy: float, cx: float,
                        cy: float, depth_scale: float, method: str | None = None,
                        prior: Prior | None = None) -> dict[str, Any]:
+        return await self._on_localize_pool(self.localize_sync, scene_id, rgb, depth, fx, fy, cx, cy, depth_scale,
+                                            method, time.perf_counter(), prior)
+
+    async def _on_localize_pool(self, fn: Callable[..., T], *args: Any) -> T:
+        """fn on the localisation pool behind its bounded queue; a rejection is counted."""
         try:
-            return await self._run(self.localize_pool, self.localize_queue, self.localize_sync, scene_id, rgb,
-                                   depth, fx, fy, cx, cy, depth_scale, method, time.perf_counter(), prior)
+            return await self._run(self.localize_pool, self.localize_queue, fn, *args)
         except Saturated:
             self.metrics.rejected.inc()
             raise
@@ -249,6 +253,14 @@ class Runtime:
     def answers_with(self, scene: LoadedScene) -> list[str]:
         return [name for name in self.methods if name in scene.states]
 
+    def loaded(self, scene_id: str) -> tuple[LoadedScene, int, bool]:
+        """(the scene as this worker holds it, its version, served from the cache while the
+        store is unreachable); SceneNotFound when it is not registered."""
+        found = self.cache.get(scene_id)
+        if found is None:
+            raise SceneNotFound(scene_id)
+        return found
+
     def localize_sync(self, scene_id: str, rgb: bytes, depth: bytes, fx: float, fy: float, cx: float,
                       cy: float, depth_scale: float, method: str | None = None,
                       t_queued: float | None = None, prior: Prior | None = None) -> dict[str, Any]:
@@ -256,10 +268,7 @@ class Runtime:
         timing: dict[str, float] = {}
         if t_queued is not None:
             timing["queue"] = round((t0 - t_queued) * 1000.0, 3)
-        found = self.cache.get(scene_id)
-        if found is None:
-            raise SceneNotFound(scene_id)
-        scene, version, stale = found
+        scene, version, stale = self.loaded(scene_id)
         chosen = self.method_for(scene, method)
         t1 = time.perf_counter()
         timing["scene"] = round((t1 - t0) * 1000.0, 3)
@@ -289,18 +298,10 @@ class Runtime:
     async def render(self, scene_id: str, world_from_camera: np.ndarray, intr: Intrinsics) -> bytes:
         """PNG of the scene's mesh, in its vertex colours, seen from world_from_camera with intr;
         on the localisation pool, behind its queue."""
-        try:
-            return await self._run(self.localize_pool, self.localize_queue, self.render_sync, scene_id,
-                                   world_from_camera, intr)
-        except Saturated:
-            self.metrics.rejected.inc()
-            raise
+        return await self._on_localize_pool(self.render_sync, scene_id, world_from_camera, intr)
 
     def render_sync(self, scene_id: str, world_from_camera: np.ndarray, intr: Intrinsics) -> bytes:
-        found = self.cache.get(scene_id)
-        if found is None:
-            raise SceneNotFound(scene_id)
-        scene = found[0]
+        scene = self.loaded(scene_id)[0]
         mesh = scene.mesh
         renderer = scene.shared("renderer", lambda: MeshRenderer(mesh.vertices, mesh.faces, mesh.colors))
         image = renderer.render(world_from_camera, intr).color
@@ -310,10 +311,7 @@ class Runtime:
 
     def mesh_ply(self, scene_id: str) -> bytes:
         """The scene's mesh (vertices, colours, faces) as binary PLY, built once per loaded scene."""
-        found = self.cache.get(scene_id)
-        if found is None:
-            raise SceneNotFound(scene_id)
-        scene = found[0]
+        scene = self.loaded(scene_id)[0]
         mesh = scene.mesh
         return scene.shared("mesh.ply", lambda: binary_ply(mesh.vertices, mesh.faces, mesh.colors))
 

@@ -10,12 +10,13 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import subprocess
-import sys
 import tempfile
 import time
 from dataclasses import dataclass
-from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from tools.bench.common import ServerProcess
 
 CHROMIUM = ("/usr/bin/chromium", "/usr/bin/chromium-browser")
 
@@ -91,48 +92,12 @@ _CANVAS_PIXELS = """() => {
 }"""
 
 
-class Served:
-    """`reloc serve` on a free port with the sample scene, in memory, for as long as it is
-    entered."""
+def served(log: str) -> ServerProcess:
+    """`reloc serve` on a free port with the sample scene, in memory (registered before it
+    answers /readyz), for as long as it is entered."""
+    from tools.bench.common import ServerProcess
 
-    def __init__(self, log: str) -> None:
-        import socket
-
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            self.port = s.getsockname()[1]
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log = open(log, "ab")
-        env = {**os.environ, "RELOC_STORE": "memory", "RELOC_SAMPLE_SCENE": "true", "RELOC_ADMIN_TOKEN": "ui-shot",
-               "RELOC_PORT": str(self.port)}
-        exe = str(Path(sys.executable).parent / "reloc")
-        self.proc = subprocess.Popen([exe, "serve", "--port", str(self.port)], env=env, stdout=self.log,
-                                     stderr=subprocess.STDOUT)
-
-    def __enter__(self) -> Served:
-        import httpx
-
-        deadline = time.monotonic() + 180
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"reloc serve exited {self.proc.returncode}")
-            try:
-                scenes = httpx.get(f"{self.url}/scenes", timeout=2).json()["scenes"]
-                if any(s["scene_id"] == "sample" for s in scenes):
-                    return self
-            except (httpx.HTTPError, ValueError, KeyError):
-                pass
-            time.sleep(0.3)
-        self.__exit__()
-        raise RuntimeError("reloc serve did not register the sample scene in time")
-
-    def __exit__(self, *_exc: object) -> None:
-        self.proc.terminate()
-        try:
-            self.proc.wait(20)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-        self.log.close()
+    return ServerProcess({"RELOC_STORE": "memory", "RELOC_JOBS": "inline", "RELOC_SAMPLE_SCENE": "true"}, log)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -145,8 +110,8 @@ def run(args: argparse.Namespace) -> int:
         result = drive(args.url, args.out)
     else:
         log = os.path.join(tempfile.gettempdir(), "reloc-ui-shot.log")
-        with Served(log) as served:
-            result = drive(served.url, args.out)
+        with served(log) as server:
+            result = drive(server.url, args.out)
     print(f"{result.text}; overlay changed {100 * result.overlay_share:.0f} % of the frame; 3D view: "
           f"{result.view_status}; wrote {args.out}")
     return 0 if result.status in ("ok", "limited") else 1

@@ -36,9 +36,9 @@ from methods.gatsloc.encoder import GridEncoder, grid_input
 from methods.gatsloc.match import MatchConfig, Matches, TableMatrices, route
 from methods.gatsloc.table import LearnConfig, VertexTable, learn_table
 from methods.solved import refined_outcome
-from methods.views import verified_outcome, verify_near_prior
+from methods.views import verified_answer, verify_near_prior
 from methods.views.confidence import AMBIGUITY_MARGIN
-from methods.views.retrieve import RetrieveConfig, verify_poses
+from methods.views.retrieve import RetrieveConfig
 
 DEFAULT_ENCODER = "gatsloc-grid"
 MODELS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "models")
@@ -62,7 +62,7 @@ def grid_encoder(models_dir: str, name: str) -> GridEncoder:
 class GatsLocConfig:
     """encoder: the installed grid encoder (a folder under the models directory);
     confidence_threshold: below it an answer is 'limited'; min_valid_depth: fraction of pixels
-    with depth below which no pose is tried; hypotheses: RANSAC poses of distinct inlier sets,
+    with depth below which no pose is tried; hypotheses: RANSAC poses that are different places,
     verified against the mesh (`verify`) and handed to a composition's verification; verify:
     the answer is the hypothesis whose ICP fits the frame's depth best (`verification`, the
     views method's check, with its confidence model of the fit), else the best RANSAC pose
@@ -178,10 +178,8 @@ class GatsLoc(Method[GatsLocConfig, GatsLocState]):
             poses, correspondences = self.hypotheses(frame, scene, clock)
             if not len(poses):
                 return failed("no_hypothesis", clock, 0, correspondences)
-            out = verify_poses(poses, state.target, frame.color, frame.depth, frame.intrinsics,
-                               np.random.default_rng(cfg.seed), cfg.verification)
-            return verified_outcome(out, frame, clock, correspondences, cfg.confidence_threshold,
-                                    cfg.ambiguity_margin)
+            return verified_answer(poses, frame, state.target, None, cfg.verification, cfg.seed, clock,
+                                   correspondences, cfg.confidence_threshold, cfg.ambiguity_margin)
         estimate, m = self.hypothesis(frame, scene, clock)
         mask = estimate.inlier_mask if estimate.inlier_mask is not None else np.zeros(len(m), bool)
         return refined_outcome(frame, estimate, len(m), state.target, cfg.icp, cfg.icp_config, cfg.seed,

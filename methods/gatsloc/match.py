@@ -27,7 +27,7 @@ import numpy as np
 
 from core.geometry import backproject_pixels
 from methods.gatsloc.encoder import COARSE_STRIDE, FINE_STRIDE, GridInput, cell_centres
-from methods.gatsloc.table import VertexTable, depth_bin
+from methods.gatsloc.table import VertexTable, depth_bin, voxel_rows
 
 
 @dataclass
@@ -72,13 +72,12 @@ class Matches:
 class TableMatrices:
     """A table as the routing multiplies it: fine and coarse (B, M, D) float32 unit rows per
     distance bin; the gate's groups of rows (near rows, at most `group_rows` of them): (B, G, D)
-    unit means of their rows' coarse embeddings, group_of (M,), members (G, group_rows) rows
-    (-1 past a group's size) and group_size (G,)."""
+    unit means of their rows' coarse embeddings, members (G, group_rows) rows (-1 past a
+    group's size) and group_size (G,)."""
 
     fine: np.ndarray
     coarse: np.ndarray
     groups: np.ndarray
-    group_of: np.ndarray
     members: np.ndarray
     group_size: np.ndarray
     depth_bins: np.ndarray
@@ -94,8 +93,7 @@ class TableMatrices:
         for b in range(c.shape[0]):
             np.add.at(sums[b], group_of, c[b])
         groups = sums / np.maximum(np.linalg.norm(sums, axis=-1, keepdims=True), 1e-6)
-        return cls(f, c, np.ascontiguousarray(groups), group_of, members, np.bincount(group_of, minlength=n),
-                   table.depth_bins)
+        return cls(f, c, np.ascontiguousarray(groups), members, np.bincount(group_of, minlength=n), table.depth_bins)
 
 
 def _groups(points: np.ndarray, spacing: float, cap: int) -> tuple[np.ndarray, np.ndarray]:
@@ -103,10 +101,9 @@ def _groups(points: np.ndarray, spacing: float, cap: int) -> tuple[np.ndarray, n
     of `cap`: (M,) group of each row and (G, cap) the rows of each group, -1 padded."""
     if len(points) == 0:
         return np.zeros(0, np.int64), np.zeros((0, cap), np.int64)
-    keys = np.floor(points.astype(np.float64) / spacing).astype(np.int64)
-    _, voxel = np.unique(keys, axis=0, return_inverse=True)
-    order = np.argsort(voxel.reshape(-1), kind="stable")
-    v = voxel.reshape(-1)[order]
+    voxel, _ = voxel_rows(points.astype(np.float64), np.ones(len(points), bool), spacing)
+    order = np.argsort(voxel, kind="stable")
+    v = voxel[order]
     starts = np.flatnonzero(np.r_[True, v[1:] != v[:-1]])
     rank = np.arange(len(v)) - np.repeat(starts, np.diff(np.r_[starts, len(v)]))
     _, group = np.unique(v * (len(v) // cap + 1) + rank // cap, return_inverse=True)

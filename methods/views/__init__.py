@@ -155,11 +155,20 @@ def verified_outcome(out: RetrieveOutcome, frame: Frame, clock: StageClock, corr
                    out.fitness, feats.tolist(), confidence.FEATURES)
 
 
+def verified_answer(poses: np.ndarray, frame: Frame, target: IcpTarget, full_target: IcpTarget | None,
+                    cfg: RetrieveConfig, seed: int, clock: StageClock, correspondences: int, threshold: float,
+                    ambiguity_margin: float) -> Outcome:
+    """The answer of candidate poses (K, 4, 4) for the frame: the best after verification
+    (`verify_poses`), with its confidence and status (`verified_outcome`)."""
+    out = verify_poses(poses, target, frame.color, frame.depth, frame.intrinsics, np.random.default_rng(seed), cfg,
+                       full_target, clock)
+    return verified_outcome(out, frame, clock, correspondences, threshold, ambiguity_margin)
+
+
 def verify_near_prior(frame: Frame, target: IcpTarget, full_target: IcpTarget | None, cfg: RetrieveConfig, seed: int,
                       clock: StageClock, threshold: float, ambiguity_margin: float) -> Outcome:
     """The answer of the frame's prior and the poses around it (`Prior.candidates`), verified
     as any candidates are."""
     assert frame.prior is not None, "verify_near_prior needs a frame with a prior"
-    out = verify_poses(frame.prior.candidates(), target, frame.color, frame.depth, frame.intrinsics,
-                       np.random.default_rng(seed), cfg, full_target, clock)
-    return verified_outcome(out, frame, clock, 0, threshold, ambiguity_margin)
+    return verified_answer(frame.prior.candidates(), frame, target, full_target, cfg, seed, clock, 0, threshold,
+                           ambiguity_margin)

@@ -99,50 +99,61 @@ class _Members:
             self.files[clean] = content
 
     def _entries(self, data: bytes) -> Iterator[tuple[str, int, int, Callable[[int], bytes]]]:
-        """(name, unpacked size, packed size or 0, read(at most n)) of each regular file."""
-        if data[:4] == b"PK\x03\x04":
+        """(name, unpacked size, packed size or 0, read(at most n)) of each regular file, its
+        name and kind checked: no absolute or climbing names, no links or devices."""
+        for name, size, packed, plain, read in (_zip_members(data) if data[:4] == b"PK\x03\x04"
+                                                 else _tar_members(data)):
+            _check_name(name)
+            if not plain:
+                raise ArchiveError(f"{name} is a link or device; the archive must hold plain files")
+            yield name, size, packed, read
+
+
+Member = tuple[str, int, int, bool, Callable[[int], bytes]]
+
+
+def _zip_members(data: bytes) -> Iterator[Member]:
+    """(name, unpacked size, packed size, plain file, read) of a .zip's files."""
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(data))
+        infos = zf.infolist()
+    except (zipfile.BadZipFile, ValueError, OSError) as exc:
+        raise ArchiveError(f"frames is not a readable .zip: {exc}") from None
+    for info in infos:
+        if info.is_dir():
+            continue
+
+        def read(n: int, info: zipfile.ZipInfo = info) -> bytes:
             try:
-                zf = zipfile.ZipFile(io.BytesIO(data))
-                infos = zf.infolist()
-            except (zipfile.BadZipFile, ValueError, OSError) as exc:
-                raise ArchiveError(f"frames is not a readable .zip: {exc}") from None
-            for info in infos:
-                if info.is_dir():
-                    continue
-                _check_name(info.filename)
-                if (info.external_attr >> 16) & 0o170000 == 0o120000:
-                    raise ArchiveError(f"{info.filename} is a link; the archive must hold plain files")
-
-                def read(n: int, info: zipfile.ZipInfo = info) -> bytes:
-                    try:
-                        with zf.open(info) as fh:
-                            return fh.read(n)
-                    except (zipfile.BadZipFile, OSError, EOFError, RuntimeError) as exc:  # CRC, truncation, crypto
-                        raise ArchiveError(f"{info.filename} cannot be read: {exc}") from None
-                yield info.filename, info.file_size, info.compress_size, read
-            return
-        try:
-            tf = tarfile.open(fileobj=io.BytesIO(data), mode="r:*")
-            members = tf.getmembers()
-        except (tarfile.TarError, EOFError, OSError) as exc:
-            raise ArchiveError(f"frames is neither a .zip nor a readable .tar: {exc}") from None
-        for m in members:
-            if m.isdir():
-                continue
-            _check_name(m.name)
-            if not m.isfile():
-                raise ArchiveError(f"{m.name} is a link or device; the archive must hold plain files")
-
-            def read_tar(n: int, m: tarfile.TarInfo = m) -> bytes:
-                fh = tf.extractfile(m)
-                if fh is None:
-                    raise ArchiveError(f"{m.name} cannot be read")
-                try:
+                with zf.open(info) as fh:
                     return fh.read(n)
-                except (tarfile.TarError, OSError, EOFError) as exc:
-                    raise ArchiveError(f"{m.name} cannot be read: {exc}") from None
-            # a .tar.gz's members have no packed size of their own: the total's ratio stands for them
-            yield m.name, m.size, 0, read_tar
+            except (zipfile.BadZipFile, OSError, EOFError, RuntimeError) as exc:  # CRC, truncation, crypto
+                raise ArchiveError(f"{info.filename} cannot be read: {exc}") from None
+        plain = (info.external_attr >> 16) & 0o170000 != 0o120000
+        yield info.filename, info.file_size, info.compress_size, plain, read
+
+
+def _tar_members(data: bytes) -> Iterator[Member]:
+    """(name, unpacked size, 0, plain file, read) of a .tar's (or .tar.gz's) files: their
+    members have no packed size of their own, the whole archive's ratio stands for them."""
+    try:
+        tf = tarfile.open(fileobj=io.BytesIO(data), mode="r:*")
+        members = tf.getmembers()
+    except (tarfile.TarError, EOFError, OSError) as exc:
+        raise ArchiveError(f"frames is neither a .zip nor a readable .tar: {exc}") from None
+    for m in members:
+        if m.isdir():
+            continue
+
+        def read(n: int, m: tarfile.TarInfo = m) -> bytes:
+            fh = tf.extractfile(m)
+            if fh is None:
+                raise ArchiveError(f"{m.name} cannot be read")
+            try:
+                return fh.read(n)
+            except (tarfile.TarError, OSError, EOFError) as exc:
+                raise ArchiveError(f"{m.name} cannot be read: {exc}") from None
+        yield m.name, m.size, 0, m.isfile(), read
 
 
 def _check_name(name: str) -> None:
@@ -200,11 +211,11 @@ def scan_of(files: dict[str, bytes], decode: bool = True, progress: Callable[[fl
     keys = sorted(frames)
     for i, key in enumerate(keys):
         parts = frames[key]
-        color = _image(f"frame-{key}.color", parts["color"], intr, ("RGB", "RGBA", "L", "P"), decode)
-        raw = _image(f"frame-{key}.depth.png", parts["depth"], intr, ("I;16", "I;16B", "I;16L", "I"), decode)
+        color = _image(f"frame-{key}.color", parts["color"], intr, ("RGB", "RGBA", "L", "P"))
+        depth = _image(f"frame-{key}.depth.png", parts["depth"], intr, ("I;16", "I;16B", "I;16L", "I"))
         if decode:
-            depth = raw.astype(np.float32) / depth_scale
-            out.append(ScanFrame(f"frame-{key}", np.asarray(Image.fromarray(color).convert("RGB")), depth,
+            out.append(ScanFrame(f"frame-{key}", np.asarray(_loaded(color, f"frame-{key}.color").convert("RGB")),
+                                 np.asarray(_loaded(depth, f"frame-{key}.depth.png")).astype(np.float32) / depth_scale,
                                  poses[key]))
         if progress is not None and i % 16 == 0:
             progress(i / len(keys))
@@ -246,22 +257,25 @@ def _pose(name: str, content: bytes) -> np.ndarray:
     return pose
 
 
-def _image(name: str, content: bytes, intr: Intrinsics, modes: tuple[str, ...], decode: bool) -> np.ndarray:
-    """The image's pixels (an empty array unless decode), after its header's checks: readable,
-    the camera's size, one of `modes` (8-bit colour, or 16-bit depth)."""
+def _image(name: str, content: bytes, intr: Intrinsics, modes: tuple[str, ...]) -> Image.Image:
+    """The image, its header checked (nothing decoded yet): readable, the camera's size, one of
+    `modes` (8-bit colour, or 16-bit depth)."""
     try:
         img = Image.open(io.BytesIO(content))
-        size, mode = (img.width, img.height), img.mode
-        if size != (intr.width, intr.height):
-            raise ArchiveError(f"{name} is {size[0]} x {size[1]}; camera.json says {intr.width} x {intr.height}")
-        if mode not in modes:
-            raise ArchiveError(f"{name} has pixel mode {mode}; it must be "
-                               f"{'16-bit single-channel' if 'I;16' in modes else '8-bit colour'}")
-        if not decode:
-            return np.zeros(0)
-        img.load()
-        return np.asarray(img)
-    except ArchiveError:
-        raise
     except Exception as exc:  # PIL raises many kinds for broken files
         raise ArchiveError(f"{name} is not a readable image ({type(exc).__name__})") from None
+    if (img.width, img.height) != (intr.width, intr.height):
+        raise ArchiveError(f"{name} is {img.width} x {img.height}; camera.json says {intr.width} x {intr.height}")
+    if img.mode not in modes:
+        raise ArchiveError(f"{name} has pixel mode {img.mode}; it must be "
+                           f"{'16-bit single-channel' if 'I;16' in modes else '8-bit colour'}")
+    return img
+
+
+def _loaded(img: Image.Image, name: str) -> Image.Image:
+    """The image's pixels decoded; ArchiveError when they cannot be."""
+    try:
+        img.load()
+    except Exception as exc:  # PIL raises many kinds for broken files
+        raise ArchiveError(f"{name} is not a readable image ({type(exc).__name__})") from None
+    return img

@@ -48,10 +48,10 @@ def test_mesh_endpoint_serves_the_registered_mesh(client, tmp_path):
 
 @pytest.mark.slow
 def test_the_page_localises_a_sample_frame_in_a_browser(tmp_path):
-    from tools.ui import Served, drive
+    from tools.ui import drive, served
 
-    with Served(str(tmp_path / "serve.log")) as served:
-        result = drive(served.url, str(tmp_path / "ui.png"))
+    with served(str(tmp_path / "serve.log")) as server:
+        result = drive(server.url, str(tmp_path / "ui.png"))
     assert "sample" in result.scenes
     assert result.status == "ok", result.text
     # the mesh drawn over the frame changes a good part of it, and the 3D view loaded the mesh
