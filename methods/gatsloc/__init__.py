@@ -38,7 +38,7 @@ from methods.gatsloc.table import LearnConfig, VertexTable, learn_table
 from methods.solved import refined_outcome
 from methods.views import verified_answer, verify_near_prior
 from methods.views.confidence import AMBIGUITY_MARGIN
-from methods.views.retrieve import RetrieveConfig
+from methods.views.retrieve import RetrieveConfig, near_config
 
 DEFAULT_ENCODER = "gatsloc-grid"
 MODELS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "models")
@@ -66,7 +66,8 @@ class GatsLocConfig:
     verified against the mesh (`verify`) and handed to a composition's verification; verify:
     the answer is the hypothesis whose ICP fits the frame's depth best (`verification`, the
     views method's check, with its confidence model of the fit), else the best RANSAC pose
-    refined by ICP (`icp`) with the RANSAC statistics' confidence."""
+    refined by ICP (`icp`) with the RANSAC statistics' confidence; track: how the poses near
+    a frame's prior are verified."""
 
     encoder: str = DEFAULT_ENCODER
     confidence_threshold: float = DEFAULT_THRESHOLD
@@ -87,6 +88,7 @@ class GatsLocConfig:
     icp_config: IcpConfig = field(default_factory=lambda: IcpConfig(anchor_threshold=0.10, anchor_keep=0.8))
     # a few hypotheses to verify, not a room's worth of views: one full ICP, for the best
     verification: RetrieveConfig = field(default_factory=lambda: RetrieveConfig(refine=1))
+    track: RetrieveConfig = field(default_factory=near_config)
 
 
 @dataclass
@@ -168,7 +170,7 @@ class GatsLoc(Method[GatsLocConfig, GatsLocState]):
         """The verification of the prior and a few poses around it: no encoder, no routing."""
         cfg = self.config
         state: GatsLocState = scene.state(self.name)
-        return verify_near_prior(frame, state.target, None, cfg.verification, cfg.seed, clock,
+        return verify_near_prior(frame, state.target, None, cfg.track, cfg.seed, clock,
                                  cfg.confidence_threshold, cfg.ambiguity_margin)
 
     def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:

@@ -8,6 +8,7 @@ camera is fed at about the same angular resolution it was trained at. Training
 """
 from __future__ import annotations
 
+import functools
 import json
 import os
 from dataclasses import dataclass
@@ -90,10 +91,14 @@ def grid_input(color: np.ndarray, depth: np.ndarray | None, intr: Intrinsics) ->
     return GridInput(x, d, intr.scaled(w, h))
 
 
+@functools.lru_cache(maxsize=16)
 def cell_centres(rows: int, cols: int, stride: int) -> np.ndarray:
-    """(rows * cols, 2) float64 pixel (u, v) of each cell's centre, row-major."""
+    """(rows * cols, 2) float64 pixel (u, v) of each cell's centre, row-major; read-only (one
+    array per grid shape, shared by every frame of that shape)."""
     v, u = np.mgrid[0:rows, 0:cols]
-    return np.stack([(u.ravel() + 0.5) * stride - 0.5, (v.ravel() + 0.5) * stride - 0.5], axis=1)
+    out = np.stack([(u.ravel() + 0.5) * stride - 0.5, (v.ravel() + 0.5) * stride - 0.5], axis=1)
+    out.flags.writeable = False
+    return out
 
 
 class GridEncoder:

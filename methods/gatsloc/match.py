@@ -249,11 +249,13 @@ def _finish(gi: GridInput, fcells: np.ndarray, cand: np.ndarray, sims: np.ndarra
     f_idx = np.arange(len(fcells))
     s1 = sims[f_idx, best]
     r1 = cand[f_idx, best]
-    # second best among rows far enough from the best
-    diff = table.points[cand] - table.points[r1][:, None]
-    far = np.einsum("fkd,fkd->fk", diff, diff) > cfg.ratio_distance ** 2
-    s2 = np.max(np.where(far, sims, -1.0), axis=1)
-    keep = (s1 >= cfg.min_similarity) & (s1 - s2 >= cfg.ratio)
+    # the ratio test fails where a row far enough from the best scores within `ratio` of it:
+    # only the few rows that close in score need their distance
+    f, j = np.nonzero(sims > (s1 - cfg.ratio)[:, None])
+    diff = table.points[cand[f, j]] - table.points[r1[f]]
+    vetoed = np.zeros(len(fcells), bool)
+    vetoed[f[np.einsum("nd,nd->n", diff, diff) > cfg.ratio_distance ** 2]] = True
+    keep = (s1 >= cfg.min_similarity) & ~vetoed
     fcells, r1, s1 = fcells[keep], r1[keep], s1[keep]
     # one cell per row: the best-scoring claim wins
     order = np.lexsort((-s1, r1))

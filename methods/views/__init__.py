@@ -34,6 +34,7 @@ from methods.views.retrieve import (
     RetrieveOutcome,
     coarse_thumbnails,
     localize_by_views,
+    near_config,
     verify_poses,
 )
 
@@ -51,6 +52,7 @@ class ViewsConfig:
     seed: int = 0
     index: ViewIndexConfig = field(default_factory=ViewIndexConfig)
     retrieve: RetrieveConfig = field(default_factory=RetrieveConfig)
+    track: RetrieveConfig = field(default_factory=near_config)
 
 
 @dataclass
@@ -123,7 +125,7 @@ class Views(Method[ViewsConfig, ViewsState]):
     def track(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome | None:
         """The verification of the prior and a few poses around it, no retrieval."""
         state: ViewsState = scene.state(self.name)
-        return verify_near_prior(frame, state.target, state.full_target, self.config.retrieve, self.config.seed,
+        return verify_near_prior(frame, state.target, state.full_target, self.config.track, self.config.seed,
                                  clock, self.config.confidence_threshold, self.config.ambiguity_margin)
 
     def verify(self, frame: Frame, state: ViewsState, clock: StageClock, extra_poses: np.ndarray | None = None,
@@ -138,19 +140,22 @@ class Views(Method[ViewsConfig, ViewsState]):
 
 def verified_outcome(out: RetrieveOutcome, frame: Frame, clock: StageClock, correspondences: int,
                      threshold: float, ambiguity_margin: float) -> Outcome:
-    """The answer of a verified pose: the confidence model of its fit, capped when another
-    place fits about as well (`confidence.AMBIGUITY_MARGIN`), and the status."""
+    """The answer of a verified pose: the confidence model of its fit, capped when the fit
+    explains too little of the frame (`confidence.MIN_OK_FITNESS`) or another place fits about
+    as well (`confidence.AMBIGUITY_MARGIN`), and the status."""
     clock.merge(out.timing_ms)
     if out.world_from_camera is None:
         return failed("no_hypothesis", clock, 0, correspondences)
     feats = confidence.view_confidence_features(out.fitness, out.rmse, out.photometric, out.margin,
                                                 frame.depth_coverage, out.source_points, out.constraint)
     conf = clipped(float(confidence.stored().predict(feats)))
-    ambiguous = out.margin < ambiguity_margin
-    if ambiguous:
-        conf = min(conf, confidence.AMBIGUOUS_CONFIDENCE)
+    low_reason = "low_confidence"
+    if out.fitness < confidence.MIN_OK_FITNESS:
+        conf, low_reason = min(conf, confidence.POOR_FIT_CONFIDENCE), "poor_fit"
+    elif out.margin < ambiguity_margin:
+        conf, low_reason = min(conf, confidence.AMBIGUOUS_CONFIDENCE), "ambiguous"
     clock.lap("confidence")
-    status, reason = status_of(conf, threshold, "ambiguous" if ambiguous else "low_confidence")
+    status, reason = status_of(conf, threshold, low_reason)
     return Outcome(out.world_from_camera, conf, status, reason, out.inliers, clock.times, correspondences,
                    out.fitness, feats.tolist(), confidence.FEATURES)
 

@@ -26,6 +26,15 @@ PATH = os.path.join(os.path.dirname(__file__), "confidence.json")
 AMBIGUITY_MARGIN = 0.01
 AMBIGUOUS_CONFIDENCE = 0.5
 
+# An answer under which fewer than this share of the frame's points lie on the static mesh
+# explains too little of the frame to be 'ok', whatever its colour agreement and constraint say
+# (the logistic model adds them up, and a well-constrained, well-coloured view can outweigh a
+# fit of a seventh of the frame): its confidence is capped at POOR_FIT_CONFIDENCE, the reason
+# 'poor_fit'. Right answers of changed rooms keep well above it; moved furniture takes a share
+# of the frame, not most of it.
+MIN_OK_FITNESS = 0.4
+POOR_FIT_CONFIDENCE = 0.5
+
 
 def prior() -> ConfidenceModel:
     return ConfidenceModel([6.0, -2.0, 3.0, 4.0, 0.5, 0.3, 3.0], -7.0, False, {}, FEATURES)

@@ -62,6 +62,12 @@ VERIFY_SCHEDULE = (0.5, 0.5, 0.35, 0.35, 0.25)
 NARROW_SCHEDULE = (0.18, 0.12, 0.08, 0.06)
 COARSE_PIXELS = (THUMB_HEIGHT // COARSE_FACTOR) * (THUMB_WIDTH // COARSE_FACTOR)
 REFINE_ICP = IcpConfig(max_distances=(0.08, 0.06, 0.05, 0.04, 0.03, 0.03, 0.02, 0.02, 0.02), max_points=1200)
+# From poses known to be near the answer (a tracker's prior lags the camera by one frame's
+# motion, a few centimetres to a few decimetres): narrower gates from the start, fewer steps,
+# one full ICP from the best.
+NEAR_SCHEDULE = (0.3, 0.2, 0.12)
+NEAR_NARROW_SCHEDULE = (0.08, 0.05)
+NEAR_ICP = IcpConfig(max_distances=(0.05, 0.04, 0.03, 0.02, 0.02), max_points=1200)
 
 
 @dataclass
@@ -95,6 +101,12 @@ class RetrieveConfig:
     # costs a second score of every candidate
     movable_icp: bool = True
     movable_weight: float = 0.0
+
+
+def near_config() -> RetrieveConfig:
+    """The verification of poses near the answer (NEAR_SCHEDULE): a tracker's prior."""
+    return RetrieveConfig(verify_schedule=NEAR_SCHEDULE, narrow_keep=3, narrow_schedule=NEAR_NARROW_SCHEDULE,
+                          refine=1, icp=NEAR_ICP)
 
 
 @dataclass

@@ -179,3 +179,37 @@ def test_gate_groups_split_crowded_voxels():
         rows = members[g][members[g] >= 0]
         assert np.all(group_of[rows] == g)
     assert len(np.unique(np.concatenate([m[m >= 0] for m in members]))) == len(pts)
+
+
+def test_ratio_test_vetoes_only_far_rows_that_score_close():
+    """_finish keeps a fine cell when no candidate row more than ratio_distance from its best
+    scores within `ratio` of it: the same cells as the test written out over every candidate."""
+    from methods.gatsloc.match import _finish
+
+    rng = np.random.default_rng(3)
+    gi = grid_input(np.zeros((96, 128, 3), np.uint8), np.full((96, 128), 2.0, np.float32),
+                    Intrinsics(100.0, 100.0, 64.0, 48.0, 128, 96))
+    hf, wf = gi.grid_shape
+    m, k, f = 200, 12, hf * wf
+    table = VertexTable(np.zeros((m, 3, 4), np.int8), np.zeros((m, 3, 4), np.int8),
+                        rng.uniform(0, 1.0, (m, 3)).astype(np.float32), np.ones(m, np.int32), np.array([1.5, 3.0]))
+    fcells = np.arange(f)
+    cand = np.stack([rng.choice(m, k, replace=False) for _ in range(f)])
+    sims = rng.uniform(0.3, 0.9, (f, k)).astype(np.float32)
+    cfg = MatchConfig(ratio=0.05, ratio_distance=0.25, min_similarity=0.3, max_matches=10_000)
+    z = np.full(f, 2.0, np.float32)
+    out = _finish(gi, fcells, cand, sims, table, z, cfg, np.zeros(0, np.int64), np.zeros(0, np.int64))
+    best = np.argmax(sims, axis=1)
+    r1 = cand[fcells, best]
+    dist = np.linalg.norm(table.points[cand] - table.points[r1][:, None], axis=-1)
+    s2 = np.where(dist > cfg.ratio_distance, sims, -1.0).max(axis=1)
+    passing = set(np.flatnonzero(sims[fcells, best] - s2 >= cfg.ratio))
+    assert 0 < len(passing) < f
+    assert set(out.cell.tolist()) <= passing
+    # one cell per row: each passing row is kept by its best-scoring cell
+    claims = {}
+    for c in passing:
+        if r1[c] not in claims or sims[c, best[c]] > sims[claims[r1[c]], best[claims[r1[c]]]]:
+            claims[r1[c]] = c
+    assert sorted(out.cell.tolist()) == sorted(claims.values())
+    assert np.all(out.camera[:, 2] == 2.0)

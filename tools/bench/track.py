@@ -5,8 +5,8 @@ query frames go through the worker's own path (`Runtime.localize_sync`: decode, 
 the answer) in their recorded order, three times:
 1. global: no prior;
 2. tracked: each frame carries the previous frame's answer as its prior (none for the first
-   frame, nor after a frame without an 'ok' answer), as a client tracking at the frames' rate
-   sends it;
+   frame, nor after a frame without a pose), as a client tracking at the frames' rate sends
+   it: a 'limited' pose too, since a prior only says where to look first;
 3. wrong prior: each frame's true pose moved 1 m and turned 45 degrees as the prior, which
    must leave every answer the global one.
 With --http the same passes go through `reloc serve` (one worker) and `reloc.client`, timed at
@@ -105,7 +105,7 @@ def _passes(bench, ask: Ask, args: argparse.Namespace) -> tuple[dict[str, list[d
         previous: dict | None = None
         for i, f in enumerate(bench.frames):
             prior = None
-            if name == "tracked" and previous is not None and previous["status"] == "ok":
+            if name == "tracked" and previous is not None and previous["pose"] is not None:
                 prior = np.asarray(previous["pose"])
             elif name == "wrong_prior" and f.world_from_camera is not None:
                 prior = wrong_prior(f.world_from_camera, args.wrong_m, args.wrong_deg)

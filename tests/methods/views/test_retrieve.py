@@ -307,3 +307,22 @@ def test_constraint_tells_a_plane_from_a_corner(room):
     assert got["wall"] < 0.02 < 0.15 < got["corner"]
     assert constraint(wall, np.zeros((5, 3)), target, 0.03) == 0.0                     # too few points
 
+
+
+@pytest.mark.parametrize("fitness, status, reason", [(0.15, "limited", "poor_fit"), (0.9, "ok", None)])
+def test_a_fit_of_a_small_share_of_the_frame_is_never_ok(fitness, status, reason):
+    """A pose that colour and a well-constrained view would call 'ok' is 'limited', reason
+    'poor_fit', when under MIN_OK_FITNESS of the frame's points fit the mesh."""
+    from core.timing import StageClock
+    from methods.base import Frame
+    from methods.views import verified_outcome
+    from methods.views.confidence import MIN_OK_FITNESS
+    from methods.views.retrieve import RetrieveOutcome
+
+    assert MIN_OK_FITNESS > 0.15
+    out = RetrieveOutcome(np.eye(4), fitness, 0.012, 0.1, int(1200 * fitness), np.zeros(1, np.int64), 1200,
+                          photometric=0.8, margin=1.0, constraint=0.9)
+    frame = Frame(np.zeros((48, 64, 3), np.uint8), np.ones((48, 64), np.float32), Intrinsics(50, 50, 32, 24, 64, 48))
+    answer = verified_outcome(out, frame, StageClock(), 0, 0.8, 0.01)
+    assert (answer.status, answer.reason) == (status, reason)
+    assert (answer.confidence <= 0.5) == (reason == "poor_fit")
