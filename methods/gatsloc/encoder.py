@@ -115,6 +115,10 @@ class GridEncoder:
         if threads:
             opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
+        # idle pool threads that spin burn the core that routing, RANSAC and the decoder of
+        # the same localisation need next
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
         self.session = ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
         meta = self.session.get_modelmeta().custom_metadata_map
         self.meta: dict[str, Any] = json.loads(meta.get("reloc", "{}"))
