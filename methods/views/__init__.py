@@ -139,20 +139,25 @@ class Views(Method[ViewsConfig, ViewsState]):
 
 
 def verified_outcome(out: RetrieveOutcome, frame: Frame, clock: StageClock, correspondences: int,
-                     threshold: float, ambiguity_margin: float) -> Outcome:
+                     threshold: float, ambiguity_margin: float, local: bool = False) -> Outcome:
     """The answer of a verified pose: the confidence model of its fit, capped when the fit
     explains too little of the frame (`confidence.MIN_OK_FITNESS`) or another place fits about
     as well (`confidence.AMBIGUITY_MARGIN`), and the status."""
     clock.merge(out.timing_ms)
     if out.world_from_camera is None:
         return failed("no_hypothesis", clock, 0, correspondences)
-    feats = confidence.view_confidence_features(out.fitness, out.rmse, out.photometric, out.margin,
+    # a local search (`local`: the poses near a prior) has no candidates from the rest of the
+    # scene: where none of its own ended up elsewhere, its margin over other places is unknown,
+    # not large, and counts as none
+    unmeasured = local and out.margin >= 1.0
+    margin = 0.0 if unmeasured else out.margin
+    feats = confidence.view_confidence_features(out.fitness, out.rmse, out.photometric, margin,
                                                 frame.depth_coverage, out.source_points, out.constraint)
     conf = clipped(float(confidence.stored().predict(feats)))
     low_reason = "low_confidence"
     if out.fitness < confidence.MIN_OK_FITNESS:
         conf, low_reason = min(conf, confidence.POOR_FIT_CONFIDENCE), "poor_fit"
-    elif out.margin < ambiguity_margin:
+    elif not unmeasured and margin < ambiguity_margin:
         conf, low_reason = min(conf, confidence.AMBIGUOUS_CONFIDENCE), "ambiguous"
     clock.lap("confidence")
     status, reason = status_of(conf, threshold, low_reason)
@@ -162,12 +167,12 @@ def verified_outcome(out: RetrieveOutcome, frame: Frame, clock: StageClock, corr
 
 def verified_answer(poses: np.ndarray, frame: Frame, target: IcpTarget, full_target: IcpTarget | None,
                     cfg: RetrieveConfig, seed: int, clock: StageClock, correspondences: int, threshold: float,
-                    ambiguity_margin: float) -> Outcome:
+                    ambiguity_margin: float, local: bool = False) -> Outcome:
     """The answer of candidate poses (K, 4, 4) for the frame: the best after verification
     (`verify_poses`), with its confidence and status (`verified_outcome`)."""
     out = verify_poses(poses, target, frame.color, frame.depth, frame.intrinsics, np.random.default_rng(seed), cfg,
                        full_target, clock)
-    return verified_outcome(out, frame, clock, correspondences, threshold, ambiguity_margin)
+    return verified_outcome(out, frame, clock, correspondences, threshold, ambiguity_margin, local)
 
 
 def verify_near_prior(frame: Frame, target: IcpTarget, full_target: IcpTarget | None, cfg: RetrieveConfig, seed: int,
@@ -176,4 +181,4 @@ def verify_near_prior(frame: Frame, target: IcpTarget, full_target: IcpTarget | 
     as any candidates are."""
     assert frame.prior is not None, "verify_near_prior needs a frame with a prior"
     return verified_answer(frame.prior.candidates(), frame, target, full_target, cfg, seed, clock, 0, threshold,
-                           ambiguity_margin)
+                           ambiguity_margin, local=True)

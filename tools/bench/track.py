@@ -4,9 +4,10 @@ A scene is registered in process for the method flags (as `reloc bench stages` d
 query frames go through the worker's own path (`Runtime.localize_sync`: decode, the method,
 the answer) in their recorded order, three times:
 1. global: no prior;
-2. tracked: each frame carries the previous frame's answer as its prior (none for the first
-   frame, nor after a frame without a pose), as a client tracking at the frames' rate sends
-   it: a 'limited' pose too, since a prior only says where to look first;
+2. tracked: each frame carries the last 'ok' answer as its prior (none before the first),
+   as a client tracking at the frames' rate sends it: the previous frame's answer, or an
+   earlier one when the previous frame's was not 'ok' (a 'limited' pose may be wrong, and a
+   prior near a wrong pose can verify there);
 3. wrong prior: each frame's true pose moved 1 m and turned 45 degrees as the prior, which
    must leave every answer the global one.
 With --http the same passes go through `reloc serve` (one worker) and `reloc.client`, timed at
@@ -102,18 +103,19 @@ def _passes(bench, ask: Ask, args: argparse.Namespace) -> tuple[dict[str, list[d
     ask(0, None)   # the scene loaded, the caches warm
     prog.update()
     for name in PASSES:
-        previous: dict | None = None
+        last_ok: dict | None = None
         for i, f in enumerate(bench.frames):
             prior = None
-            if name == "tracked" and previous is not None and previous["pose"] is not None:
-                prior = np.asarray(previous["pose"])
+            if name == "tracked" and last_ok is not None:
+                prior = np.asarray(last_ok["pose"])
             elif name == "wrong_prior" and f.world_from_camera is not None:
                 prior = wrong_prior(f.world_from_camera, args.wrong_m, args.wrong_deg)
             t = time.perf_counter()
             out = ask(i, prior)
             times[name].append((time.perf_counter() - t) * 1000.0)
             answers[name].append(out)
-            previous = out
+            if out["status"] == "ok":
+                last_ok = out
             prog.update(1, name)
     return answers, times
 

@@ -326,3 +326,26 @@ def test_a_fit_of_a_small_share_of_the_frame_is_never_ok(fitness, status, reason
     answer = verified_outcome(out, frame, StageClock(), 0, 0.8, 0.01)
     assert (answer.status, answer.reason) == (status, reason)
     assert (answer.confidence <= 0.5) == (reason == "poor_fit")
+
+
+def test_a_local_search_claims_no_margin_it_did_not_measure():
+    """Near a prior, no candidate comes from elsewhere in the scene: a margin of 1 there (every
+    candidate agrees) is unknown, not large, so the answer gets the confidence of none; a
+    far candidate that fits as well still makes it 'ambiguous'."""
+    from core.timing import StageClock
+    from methods.base import Frame
+    from methods.views import verified_outcome
+    from methods.views.retrieve import RetrieveOutcome
+
+    frame = Frame(np.zeros((48, 64, 3), np.uint8), np.ones((48, 64), np.float32), Intrinsics(50, 50, 32, 24, 64, 48))
+
+    def answer(margin: float, local: bool):
+        out = RetrieveOutcome(np.eye(4), 0.8, 0.008, 0.1, 960, np.zeros(1, np.int64), 1200, photometric=0.7,
+                              margin=margin, constraint=0.03)
+        return verified_outcome(out, frame, StageClock(), 0, 0.8, 0.01, local=local)
+
+    global_, local = answer(1.0, False), answer(1.0, True)
+    assert global_.status == "ok" and local.confidence < global_.confidence
+    assert local.confidence_features[3] == 0.0 and local.reason != "ambiguous"
+    assert answer(0.5, True).confidence == answer(0.5, False).confidence
+    assert answer(0.005, True).reason == "ambiguous"
