@@ -21,6 +21,7 @@ from typing import Any, ClassVar, Generic, TypeVar
 import numpy as np
 
 from core.geometry import Intrinsics, rotation_error_deg
+from core.gravity import TOLERANCE_DEG, Gravity
 from core.mesh import MeshArrays
 from core.timing import StageClock
 
@@ -86,12 +87,15 @@ def _axis_rotation(axis: int, angle: float) -> np.ndarray:
 @dataclass
 class Frame:
     """One query. color: (H, W, 3) uint8; depth: (H, W) float32 metres registered to color,
-    0 = no measurement; intrinsics: of color; prior: where the camera probably is, or None."""
+    0 = no measurement; intrinsics: of color; prior: where the camera probably is, or None;
+    gravity: the client's direction of gravity with the scene's up, or None (every answer then
+    agrees with it within `core.gravity.TOLERANCE_DEG`)."""
 
     color: np.ndarray
     depth: np.ndarray
     intrinsics: Intrinsics
     prior: Prior | None = None
+    gravity: Gravity | None = None
 
     @property
     def depth_coverage(self) -> float:
@@ -238,7 +242,9 @@ class Method(abc.ABC, Generic[C, S]):
         it is 'ok' and near the prior; else the whole scene is searched (`answer`), unless the
         prior says only near it ('not_near_prior' when nothing fits there). A wrong prior
         costs a local search, and changes the answer only where a pose near it fits well
-        enough to be 'ok'."""
+        enough to be 'ok'. With gravity, a pose that disagrees with it by more than
+        `core.gravity.TOLERANCE_DEG` is at best 'limited' (reason 'gravity_mismatch'): the
+        methods search only poses that agree, and this check holds every method to it."""
         clock = StageClock()
         min_valid = float(getattr(self.config, "min_valid_depth", 0.0))
         prior = frame.prior
@@ -261,6 +267,11 @@ class Method(abc.ABC, Generic[C, S]):
                 out = self.answer(frame, scene, clock)
                 if prior.only and not prior.holds(out.world_from_camera):
                     out = failed("not_near_prior", clock)
+        gravity = frame.gravity
+        if gravity is not None and out.world_from_camera is not None \
+                and float(gravity.angle_deg(out.world_from_camera)) > TOLERANCE_DEG:
+            out.status, out.reason = "limited", "gravity_mismatch"
+            out.confidence = min(out.confidence, 0.5)
         out.method = self.name
         return out
 

@@ -207,6 +207,24 @@ def parse_prior(text: str | None, radius_m: float | None = None, angle_deg: floa
     return Prior(pose, radius, angle, bool(only))
 
 
+def parse_gravity(text: str | None) -> np.ndarray | None:
+    """The `gravity` field: JSON [x, y, z] in camera coordinates, any non-zero length -> (3,)
+    float64 unit vector, or None without it; DecodeError for anything else."""
+    if text is None or not text.strip():
+        return None
+    try:
+        value = np.array(json.loads(text), dtype=np.float64)
+    except (json.JSONDecodeError, ValueError, TypeError):
+        raise DecodeError("gravity must be a JSON array [x, y, z] of numbers (camera coordinates)") from None
+    if value.shape != (3,) or not np.all(np.isfinite(value)):
+        raise DecodeError("gravity must be a JSON array [x, y, z] of three finite numbers (camera coordinates)")
+    norm = float(np.linalg.norm(value))
+    if not norm > 1e-6:
+        raise DecodeError("gravity must not be the zero vector")
+    unit: np.ndarray = value / norm
+    return unit
+
+
 def parse_pose(text: str, what: str) -> np.ndarray:
     """JSON 4x4 camera-to-world -> (4, 4) float64, its rotation re-orthonormalised (what the
     methods start from is exactly rigid); DecodeError unless a finite rigid motion in metres."""

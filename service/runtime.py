@@ -26,6 +26,7 @@ from PIL import Image
 
 import methods as registry
 from core.geometry import Intrinsics
+from core.gravity import Gravity
 from core.render import MeshRenderer
 from methods.base import Frame, LoadedScene, Method, MethodUnavailable, Prior, Resources
 from scenes.plyio import binary_ply
@@ -223,9 +224,9 @@ class Runtime:
     # ------------------------------------------------------------------ localisation
     async def localize(self, scene_id: str, rgb: bytes, depth: bytes, fx: float, fy: float, cx: float,
                        cy: float, depth_scale: float, method: str | None = None,
-                       prior: Prior | None = None) -> dict[str, Any]:
+                       prior: Prior | None = None, gravity: np.ndarray | None = None) -> dict[str, Any]:
         return await self._on_localize_pool(self.localize_sync, scene_id, rgb, depth, fx, fy, cx, cy, depth_scale,
-                                            method, time.perf_counter(), prior)
+                                            method, time.perf_counter(), prior, gravity)
 
     async def _on_localize_pool(self, fn: Callable[..., T], *args: Any) -> T:
         """fn on the localisation pool behind its bounded queue; a rejection is counted."""
@@ -263,7 +264,8 @@ class Runtime:
 
     def localize_sync(self, scene_id: str, rgb: bytes, depth: bytes, fx: float, fy: float, cx: float,
                       cy: float, depth_scale: float, method: str | None = None,
-                      t_queued: float | None = None, prior: Prior | None = None) -> dict[str, Any]:
+                      t_queued: float | None = None, prior: Prior | None = None,
+                      gravity: np.ndarray | None = None) -> dict[str, Any]:
         t0 = time.perf_counter()
         timing: dict[str, float] = {}
         if t_queued is not None:
@@ -275,7 +277,8 @@ class Runtime:
         decoded = decode_frame(rgb, depth, fx, fy, cx, cy, depth_scale, self.settings.max_depth_m,
                                self.settings.max_image_pixels, self.decode_pool)
         timing["decode"] = round((time.perf_counter() - t1) * 1000.0, 3)
-        outcome = chosen.localize(Frame(decoded.color, decoded.depth, decoded.intrinsics, prior), scene)
+        outcome = chosen.localize(Frame(decoded.color, decoded.depth, decoded.intrinsics, prior,
+                                        Gravity.of(gravity, scene.mesh.up)), scene)
         timing.update(outcome.timing_ms)
         timing["total"] = round((time.perf_counter() - (t_queued or t0)) * 1000.0, 3)
         for stage, ms in outcome.timing_ms.items():

@@ -134,7 +134,8 @@ class Views(Method[ViewsConfig, ViewsState]):
         as candidates (a composition's own hypotheses)."""
         cfg = self.config
         out = localize_by_views(state.views, state.target, frame.color, frame.depth, frame.intrinsics,
-                                np.random.default_rng(cfg.seed), cfg.retrieve, extra_poses, state.full_target)
+                                np.random.default_rng(cfg.seed), cfg.retrieve, extra_poses, state.full_target,
+                                frame.gravity)
         return verified_outcome(out, frame, clock, correspondences, cfg.confidence_threshold, cfg.ambiguity_margin)
 
 
@@ -171,7 +172,7 @@ def verified_answer(poses: np.ndarray, frame: Frame, target: IcpTarget, full_tar
     """The answer of candidate poses (K, 4, 4) for the frame: the best after verification
     (`verify_poses`), with its confidence and status (`verified_outcome`)."""
     out = verify_poses(poses, target, frame.color, frame.depth, frame.intrinsics, np.random.default_rng(seed), cfg,
-                       full_target, clock)
+                       full_target, clock, frame.gravity)
     return verified_outcome(out, frame, clock, correspondences, threshold, ambiguity_margin, local)
 
 

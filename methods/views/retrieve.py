@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.geometry import Intrinsics, rotation_error_deg, transform_points
+from core.gravity import TOLERANCE_DEG, Gravity
 from core.icp import (
     IcpConfig,
     IcpResult,
@@ -101,6 +102,11 @@ class RetrieveConfig:
     # costs a second score of every candidate
     movable_icp: bool = True
     movable_weight: float = 0.0
+    # with the client's gravity: candidates verified (they all agree with it, so fewer are
+    # needed), and how far a view's gravity may be from the client's to be retrieved first
+    # (the index's pitches are 20 degrees apart)
+    gravity_candidates: int = 24
+    gravity_view_deg: float = 15.0
 
 
 def near_config() -> RetrieveConfig:
@@ -419,21 +425,29 @@ def _margin(pose: np.ndarray, candidates: np.ndarray, scores: np.ndarray, source
 
 def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray | None, depth: np.ndarray,
                       intr: Intrinsics, rng: np.random.Generator, config: RetrieveConfig | None = None,
-                      extra_poses: np.ndarray | None = None, full_target: IcpTarget | None = None) -> RetrieveOutcome:
+                      extra_poses: np.ndarray | None = None, full_target: IcpTarget | None = None,
+                      gravity: Gravity | None = None) -> RetrieveOutcome:
     """The pose of one RGB-D frame from the scene's views (and any extra candidate poses,
     (E, 4, 4), e.g. from correspondences), verified against the static mesh `target` and,
-    when given, the whole mesh `full_target` (module docstring, step 4)."""
+    when given, the whole mesh `full_target` (module docstring, step 4). With the client's
+    gravity, the views that agree with it come first and fewer candidates are verified, each
+    turned to agree exactly (`verify_poses`)."""
     cfg = config or RetrieveConfig()
     clock = StageClock()
     query = query_thumbnail(depth, color, intr)
     clock.lap("thumbnail")
     order = nearest_views(views, query, cfg)
-    chosen = distinct(views, order, cfg.candidates, cfg.separation)
+    count = cfg.candidates
+    if gravity is not None:
+        agrees = gravity.angle_deg(views.poses[order]) <= cfg.gravity_view_deg
+        order = np.concatenate([order[agrees], order[~agrees]])
+        count = cfg.gravity_candidates
+    chosen = distinct(views, order, count, cfg.separation)
     clock.lap("retrieve")
     init = views.poses[chosen]
     if extra_poses is not None and len(extra_poses):
         init = np.concatenate([init, np.asarray(extra_poses, np.float64).reshape(-1, 4, 4)])
-    out = verify_poses(init, target, color, depth, intr, rng, cfg, full_target, clock)
+    out = verify_poses(init, target, color, depth, intr, rng, cfg, full_target, clock, gravity)
     ranked = out.views
     out.views = chosen if out.world_from_camera is None else chosen[ranked[ranked < len(chosen)]]
     return out
@@ -441,11 +455,15 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
 
 def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, depth: np.ndarray,
                  intr: Intrinsics, rng: np.random.Generator, cfg: RetrieveConfig,
-                 full_target: IcpTarget | None = None, clock: StageClock | None = None) -> RetrieveOutcome:
+                 full_target: IcpTarget | None = None, clock: StageClock | None = None,
+                 gravity: Gravity | None = None) -> RetrieveOutcome:
     """The best of candidate poses init (K, 4, 4) for one RGB-D frame: each refined by a batched
     ICP on a few hundred of its points and scored, the best `narrow_keep` refined further, the
     best `refine` given the full ICP, the lowest score the answer (module docstring, step 4).
-    The outcome's `views` are indices into init, best first."""
+    The outcome's `views` are indices into init, best first. With the client's gravity, the
+    candidates are turned to agree with it before each batched ICP, and an answer that ICP
+    turned further than `core.gravity.TOLERANCE_DEG` from it is turned back: only poses that
+    agree are searched."""
     score = Scorer(target, full_target, cfg)
     fit = score.fit
     clock = clock or StageClock()
@@ -461,10 +479,14 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
     pick = np.arange(len(source)) if len(source) <= cfg.verify_points else \
         np.sort(rng.choice(len(source), cfg.verify_points, replace=False))
     small, small_luma = source[pick], None if source_luma is None else source_luma[pick]
-    verified = batch_icp(init, small, fit, cfg.verify_schedule)
+
+    def agreeing(poses: np.ndarray) -> np.ndarray:
+        return poses if gravity is None else gravity.align(poses)
+
+    verified = agreeing(batch_icp(agreeing(init), small, fit, cfg.verify_schedule))
     costs = score(verified, small, small_luma, 2.0 * cfg.icp.fit_threshold)
     keep = np.argsort(costs, kind="stable")[: cfg.narrow_keep]
-    verified = batch_icp(verified[keep], small, fit, cfg.narrow_schedule)
+    verified = agreeing(batch_icp(verified[keep], small, fit, cfg.narrow_schedule))
     costs = score(verified, small, small_luma, cfg.icp.fit_threshold)
     lap("verify")
     best: tuple[int, IcpResult, float] | None = None
@@ -478,6 +500,8 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
     pose = res.world_from_camera
     if source_luma is not None and cfg.photometric > 0 and cfg.slide_steps:
         pose = slide_search(pose, source, source_luma, score, cfg)
+    if gravity is not None and float(gravity.angle_deg(pose)) > TOLERANCE_DEG:
+        pose = gravity.align(pose)
     lap("refine")
     cost, fitness, rmse = fit_cost(pose, source, target, cfg.icp.fit_threshold, cfg.icp.search_radius, exact=True)
     agree = 0.0 if source_luma is None else \

@@ -8,7 +8,7 @@ from fastapi.concurrency import run_in_threadpool
 
 from service.api.deps import ApiKeyAuth, RuntimeDep, SceneId
 from service.api.errors import error_responses
-from service.decode import MAX_RENDER_SIZE, parse_prior, render_request
+from service.decode import MAX_RENDER_SIZE, parse_gravity, parse_prior, render_request
 from service.errors import SceneNotFound
 from service.schemas import LocalizeResult, SceneInfo, SceneList
 
@@ -56,11 +56,15 @@ async def localize(
                                                               "(default 30)")] = None,
     prior_only: Annotated[bool, Form(description="true: answer only near prior (failed, reason not_near_prior, "
                                                  "when nothing fits there)")] = False,
+    gravity: Annotated[str | None, Form(description="JSON [x, y, z] in camera coordinates: the direction of gravity "
+                                                    "as the device's IMU measures it (any length); only poses that "
+                                                    "agree with it within 5 degrees are searched and answered")] = None,
 ) -> LocalizeResult:
     near = parse_prior(prior, prior_radius_m, prior_angle_deg, prior_only)
+    down = parse_gravity(gravity)
     rgb_bytes, depth_bytes = await rgb.read(), await depth.read()
     result = await runtime.localize(scene_id, rgb_bytes, depth_bytes, fx, fy, cx, cy, depth_scale, method or None,
-                                    near)
+                                    near, down)
     return LocalizeResult(**result, request_id=request.scope.get("state", {}).get("request_id"))
 
 

@@ -477,6 +477,49 @@ def test_bad_prior_is_422(make_client, room, frame, form, contains):
     assert_error(localize(c, frame, **form), 422, contains)
 
 
+def _turned(v: np.ndarray, degrees: float) -> np.ndarray:
+    """v turned by `degrees` about an axis perpendicular to it."""
+    from scipy.spatial.transform import Rotation
+
+    axis = np.cross(v, [1.0, 0.0, 0.0] if abs(v[0]) < 0.9 else [0.0, 1.0, 0.0])
+    return Rotation.from_rotvec(np.radians(degrees) * axis / np.linalg.norm(axis)).apply(v)
+
+
+def test_localize_honours_gravity(make_client, room, frame):
+    """The frame's true gravity (camera coordinates, any length) 2 degrees off: the same right
+    answer; a gravity 20 degrees off the truth: whatever the answer, it agrees with the gravity
+    sent within 5 degrees, and it is not 'ok'."""
+    from core.geometry import rotation_error_deg
+    from core.gravity import Gravity
+
+    c = make_client()
+    register(c, room)
+    up = np.array([0.0, 0.0, 1.0])
+    true = frame.world_from_camera[:3, :3].T @ -up
+    near = localize(c, frame, gravity=json.dumps((9.81 * _turned(true, 2.0)).tolist()))
+    assert near.status_code == 200, near.text
+    body = near.json()
+    assert body["status"] == "ok"
+    pose = np.array(body["pose"])
+    assert np.linalg.norm(pose[:3, 3] - frame.world_from_camera[:3, 3]) < 0.05
+    assert rotation_error_deg(pose[:3, :3], frame.world_from_camera[:3, :3]) < 5.0
+    off = _turned(true, 20.0)
+    far = localize(c, frame, gravity=json.dumps(off.tolist())).json()
+    assert far["status"] != "ok"
+    if far["pose"] is not None:
+        assert float(Gravity.of(off, up).angle_deg(np.array(far["pose"]))) <= 5.0 + 1e-6
+
+
+@pytest.mark.parametrize("gravity, contains", [
+    ("[0, 1]", "three"), ("down", "json"), ("[0, 0, 0]", "zero"), ('[0, "a", 1]', "json"),
+    (json.dumps([0.0, float("nan"), 1.0]), "finite"),
+])
+def test_bad_gravity_is_422(make_client, room, frame, gravity, contains):
+    c = make_client()
+    register(c, room)
+    assert_error(localize(c, frame, gravity=gravity), 422, contains)
+
+
 def test_render_draws_the_mesh_at_a_pose(make_client, room, frame):
     """The mesh rendered at the frame's own pose and intrinsics is the frame (a render of it)."""
     c = make_client()

@@ -95,23 +95,33 @@ def run(args: argparse.Namespace) -> int:
         runtime.store.put(shipped)
         prog = Progress(2 * len(tests), "bench fuse")
         right: dict[str, list[bool]] = {"fused": [], "shipped": []}
+        missed: dict[str, list[dict]] = {"fused": [], "shipped": []}
         for name in right:
-            for f in tests:
+            for k, f in enumerate(tests):
                 rgb, depth = common.frame_bytes(f)
                 i = f.intrinsics
                 out = runtime.localize_sync(name, rgb, depth, i.fx, i.fy, i.cx, i.cy, 1000.0)
                 pose, gt = out["pose"], f.world_from_camera
-                ok = pose is not None and np.linalg.norm(np.asarray(pose)[:3, 3] - gt[:3, 3]) <= 0.05 and \
-                    rotation_error_deg(np.asarray(pose)[:3, :3], gt[:3, :3]) <= 5.0
-                right[name].append(bool(ok))
+                t_err = r_err = float("inf")
+                if pose is not None:
+                    t_err = float(np.linalg.norm(np.asarray(pose)[:3, 3] - gt[:3, 3]))
+                    r_err = rotation_error_deg(np.asarray(pose)[:3, :3], gt[:3, :3])
+                right[name].append(t_err <= 0.05 and r_err <= 5.0)
+                if not right[name][-1]:
+                    missed[name].append({"test_frame": k, "translation_m": t_err, "rotation_deg": r_err,
+                                         "status": out["status"]})
                 prog.update(1, name)
     finally:
         runtime.close()
     figures = {"machine": info, "scene": scene, "scan_frames": len(scan), "archive_mib": len(blob) / 2 ** 20,
                "register_s": register_s, "fused_vertices": int(fused["vertices"]), "fused_faces": int(fused["faces"]),
                "test_frames": len(tests), "method": args.method,
-               "pose_5cm_5deg": {k: float(np.mean(v)) for k, v in right.items()}}
+               "pose_5cm_5deg": {k: float(np.mean(v)) for k, v in right.items()}, "missed": missed}
     print(f"Pose(5 cm, 5 deg) over {len(tests)} test frames: fused {figures['pose_5cm_5deg']['fused']:.3f}, "
           f"shipped mesh {figures['pose_5cm_5deg']['shipped']:.3f}")
+    for name, frames in missed.items():
+        for m in frames:
+            print(f"  {name} misses test frame {m['test_frame']}: {100 * m['translation_m']:.1f} cm, "
+                  f"{m['rotation_deg']:.1f} deg, {m['status']}")
     common.write_json(args.out, figures)
     return 0

@@ -131,10 +131,13 @@ def solve_and_refine(camera_points: np.ndarray, world_points: np.ndarray, static
 class OursMethod:
     """A method of the service (`methods.REGISTRY`), registered and localised exactly as the
     HTTP service does it; `pipeline` names it ('views', the default method, is named 'ours')
-    and `preset` its algorithm preset (RELOC_PRESET syntax)."""
+    and `preset` its algorithm preset (RELOC_PRESET syntax). gravity_noise: when not None,
+    each query carries its true gravity turned by this many degrees in a direction drawn per
+    frame, as a client's IMU reports it (`gravity_reading`)."""
 
     def __init__(self, model: str | None = None, models_root: str = "models", seed: int = 0,
-                 pipeline: str = "views", keyframes: str = "", preset: str = "") -> None:
+                 pipeline: str = "views", keyframes: str = "", preset: str = "",
+                 gravity_noise: float | None = None) -> None:
         import methods as registry
         from methods.base import DEFAULT_MODEL, Resources
         from methods.paper.encoders import ModelBundle, available_models
@@ -161,7 +164,9 @@ class OursMethod:
         self.method = self.methods[-1]
         self.pipeline = pipeline
         self.keyframes = keyframes    # e.g. 'train/5': every 5th frame of the train split as views
-        self.name = {"views": "ours"}.get(pipeline, pipeline) + ("+keyframes" if keyframes else "")
+        self.gravity_noise = gravity_noise
+        self.name = {"views": "ours"}.get(pipeline, pipeline) + ("+keyframes" if keyframes else "") + \
+            ("+gravity" if gravity_noise is not None else "")
         self._prepare, self._load = prepare_record, load_record
         self.scene = None
         self.seed = seed
@@ -190,6 +195,7 @@ class OursMethod:
         configs = json.dumps({m.name: describe(m.config) for m in self.methods}, sort_keys=True, default=str)
         presets = ",".join(f"{k}={v}" for k, v in sorted(self.presets.items()))
         return (f"{self.name}:preset={presets}{stamp}:seed={self.seed}:keyframes={self.keyframes}"
+                f":gravity={self.gravity_noise}"
                 f":config={hashlib.sha1(configs.encode()).hexdigest()[:10]}")
 
     def prepare(self, assets: SceneAssets) -> None:
@@ -199,9 +205,15 @@ class OursMethod:
         self.scene = self._load(record, self.methods)
 
     def localize(self, frame: Frame) -> dict:
+        from core.gravity import Gravity
         from methods.base import Frame as Query
 
-        out = self.method.localize(Query(frame.color, frame.depth, frame.intrinsics), self.scene)
+        gravity = None
+        if self.gravity_noise is not None and frame.world_from_camera is not None:
+            up = self.scene.mesh.up
+            reading = gravity_reading(frame.world_from_camera, up, self.gravity_noise, frame_seed(frame))
+            gravity = Gravity.of(reading, up)
+        out = self.method.localize(Query(frame.color, frame.depth, frame.intrinsics, None, gravity), self.scene)
         result = {"world_from_camera": out.world_from_camera, "confidence": float(out.confidence),
                   "reason": out.reason, "inliers": int(out.inliers), "status": out.status,
                   "timing_ms": dict(out.timing_ms), "icp_fitness": out.icp_fitness}
@@ -209,6 +221,24 @@ class OursMethod:
             result["features"] = [float(x) for x in out.confidence_features]
             result["feature_names"] = list(out.feature_names)
         return result
+
+
+def gravity_reading(world_from_camera: np.ndarray, up: np.ndarray, noise_deg: float, seed: int) -> np.ndarray:
+    """(3,) the true direction of gravity in camera coordinates, turned by noise_deg about an
+    axis perpendicular to it drawn from seed."""
+    true = world_from_camera[:3, :3].T @ -(up / np.linalg.norm(up))
+    rng = np.random.default_rng(seed)
+    axis = np.cross(true, rng.normal(size=3))
+    axis /= np.linalg.norm(axis)
+    a = np.radians(noise_deg)
+    # Rodrigues, the axis perpendicular to the vector turned
+    out: np.ndarray = true * np.cos(a) + np.cross(axis, true) * np.sin(a)
+    return out
+
+
+def frame_seed(frame: Frame) -> int:
+    """A seed of the frame's pose: the same frame draws the same noise in every run."""
+    return zlib.crc32(np.ascontiguousarray(frame.world_from_camera).tobytes())
 
 
 class FpfhMethod:

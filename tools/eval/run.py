@@ -71,6 +71,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mesh-vertices", type=int, default=0, metavar="N",
                    help="register each scene's mesh decimated to about N vertices (quadric decimation, colours from "
                         "the nearest source vertex), as a coarser scan or a simplified model would be; 0 = as stored")
+    p.add_argument("--gravity-noise", type=float, metavar="DEG",
+                   help="the service methods' queries carry their true gravity turned by DEG degrees (a "
+                        "direction drawn per frame), as a client's IMU reports it; the methods are named "
+                        "'+gravity'")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cache-dir", default="data/cache", help="render-and-retrieve databases")
     p.add_argument("--fresh", action="store_true", help="ignore cached per-frame results")
@@ -91,7 +95,8 @@ def _make_methods(args: argparse.Namespace) -> list:
         if name in SERVICE_METHODS:
             try:
                 methods.append(OursMethod(args.model, args.models_root, args.seed,
-                                          {"ours": "views"}.get(name, name), preset=args.preset))
+                                          {"ours": "views"}.get(name, name), preset=args.preset,
+                                          gravity_noise=args.gravity_noise))
             except RuntimeError as exc:
                 if explicit or args.model:
                     raise
