@@ -102,11 +102,9 @@ class RetrieveConfig:
     # costs a second score of every candidate
     movable_icp: bool = True
     movable_weight: float = 0.0
-    # with the client's gravity: candidates verified (they all agree with it, so fewer are
-    # needed), and how far a view's gravity may be from the client's to be retrieved first
-    # (the index's pitches are 20 degrees apart)
+    # candidates verified with the client's gravity: each is turned to agree with it, so two
+    # of its three rotational degrees of freedom start right and fewer are needed
     gravity_candidates: int = 24
-    gravity_view_deg: float = 15.0
 
 
 def near_config() -> RetrieveConfig:
@@ -430,19 +428,16 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
     """The pose of one RGB-D frame from the scene's views (and any extra candidate poses,
     (E, 4, 4), e.g. from correspondences), verified against the static mesh `target` and,
     when given, the whole mesh `full_target` (module docstring, step 4). With the client's
-    gravity, the views that agree with it come first and fewer candidates are verified, each
-    turned to agree exactly (`verify_poses`)."""
+    gravity, fewer candidates are verified, each turned to agree with it (`verify_poses`).
+    The retrieval itself ignores it: the index's pitches are 20 degrees apart and it has no
+    roll, so the views nearest a right answer may disagree with the client by more than any
+    useful tolerance until they are turned."""
     cfg = config or RetrieveConfig()
     clock = StageClock()
     query = query_thumbnail(depth, color, intr)
     clock.lap("thumbnail")
     order = nearest_views(views, query, cfg)
-    count = cfg.candidates
-    if gravity is not None:
-        agrees = gravity.angle_deg(views.poses[order]) <= cfg.gravity_view_deg
-        order = np.concatenate([order[agrees], order[~agrees]])
-        count = cfg.gravity_candidates
-    chosen = distinct(views, order, count, cfg.separation)
+    chosen = distinct(views, order, cfg.candidates if gravity is None else cfg.gravity_candidates, cfg.separation)
     clock.lap("retrieve")
     init = views.poses[chosen]
     if extra_poses is not None and len(extra_poses):
