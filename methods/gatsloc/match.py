@@ -121,12 +121,21 @@ def _unit(q: np.ndarray) -> np.ndarray:
 
 
 def _scores(q: np.ndarray, bins: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """(n, M) similarities of query rows q (n, D), each against its own bin's rows (B, M, D)."""
+    """(n, M) similarities of query rows q (n, D), each against its own bin's rows (B, M, D).
+    The queries of one bin are multiplied together straight into their block of the output
+    (sorted by bin, then put back in order)."""
+    order = np.argsort(bins, kind="stable")
+    sorted_bins = bins[order]
     out = np.empty((len(q), rows.shape[1]), np.float32)
-    for b in np.unique(bins):
-        sel = bins == b
-        out[sel] = q[sel] @ rows[b].T
-    return out
+    qs = q[order]
+    for b in np.unique(sorted_bins):
+        lo, hi = np.searchsorted(sorted_bins, [b, b + 1])
+        np.matmul(qs[lo:hi], rows[b].T, out=out[lo:hi])
+    if np.all(order[1:] > order[:-1]):
+        return out
+    back = np.empty_like(out)
+    back[order] = out
+    return back
 
 
 def cell_depths(gi: GridInput, stride: int) -> np.ndarray:
@@ -197,7 +206,7 @@ def route(gi: GridInput, fine_q: np.ndarray, coarse_q: np.ndarray, table: Vertex
     sg, kept = _gate(coarse_q[ccells], bin_coarse, mats, cfg.gate_rows)
     kg = min(cfg.coarse_groups, len(kept))
     sk = sg[:, kept]
-    top = np.argpartition(-sk, kg - 1, axis=1)[:, :kg] if kg < len(kept) else \
+    top = np.argpartition(sk, len(kept) - kg, axis=1)[:, len(kept) - kg:] if kg < len(kept) else \
         np.tile(np.arange(len(kept)), (len(ccells), 1))
     rows = mats.members[kept[top]].reshape(len(ccells), -1)             # (C, kg * group_rows), -1 padded
     sims = _fine_scores(fine_q[fcells], bin_fine[fcells], slot, _child_index(fcells, wf), rows, bin_coarse, mats)
