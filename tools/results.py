@@ -69,6 +69,13 @@ def full_plan(work: str, data: str) -> list[Step]:
              f"{w}/eval-heldout-paper-protocol.json"),
         Step("eval-envelope", [*ev, f"{d}/envelope", "--split", "val", "--methods", "ours", "gatsloc", "hybrid",
                                "--fresh", "--out", f"{w}/eval-envelope.json"], f"{w}/eval-envelope.json"),
+        # the client's gravity (the true one turned 2 degrees), against the same sets without it
+        Step("eval-heldout-gravity", [*ev, f"{d}/heldout", "--split", "test", "--methods", "ours", "--stride", "3",
+                                      "--gravity-noise", "2", "--fresh", "--out", f"{w}/eval-heldout-gravity.json"],
+             f"{w}/eval-heldout-gravity.json"),
+        Step("eval-envelope-gravity", [*ev, f"{d}/envelope", "--split", "val", "--methods", "ours",
+                                       "--gravity-noise", "2", "--fresh", "--out", f"{w}/eval-envelope-gravity.json"],
+             f"{w}/eval-envelope-gravity.json"),
         Step("routing-heldout", ["routing", f"{d}/heldout", "--split", "test", "--stride", "6",
                                  "--out", f"{w}/routing-heldout.json", "--figure", f"{w}/routing-heldout.png"],
              f"{w}/routing-heldout.json"),
@@ -81,6 +88,10 @@ def full_plan(work: str, data: str) -> list[Step]:
         Step("eval-kitchen-learned", [*ev, os.path.relpath(KITCHEN), "--split", "test", "--methods", "gatsloc",
                                       "hybrid", "--stride", "3", "--fresh", "--out", f"{w}/eval-kitchen-learned.json"],
              f"{w}/eval-kitchen-learned.json", needs=_kitchen_missing),
+        Step("eval-kitchen-gravity", [*ev, os.path.relpath(KITCHEN), "--split", "test", "--methods", "ours",
+                                      "--stride", "1", "--gravity-noise", "2", "--fresh",
+                                      "--out", f"{w}/eval-kitchen-gravity.json"], f"{w}/eval-kitchen-gravity.json",
+             needs=_kitchen_missing),
         Step("bench-stages", ["bench", "stages", *bench_scene, "--out", f"{w}/bench-stages.json"],
              f"{w}/bench-stages.json"),
         Step("bench-stages-paper", ["bench", "stages", *bench_scene, "--fpfh-runs", "0", "--method", "paper",
@@ -297,9 +308,12 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None) -> 
               ("the same, learning also from configuration 01's frames (the paper's protocol)",
                "eval-heldout-paper-protocol"),
               ("the same rooms decimated to 30k vertices", "eval-heldout-30k"),
+              ("the same, each query with its gravity (the true one turned 2 deg)", "eval-heldout-gravity"),
               ("unseen rooms, cameras anywhere (0.25 m over the floor to under the ceiling, pitch and roll to "
                "60 deg), `envelope` val", "eval-envelope"),
+              ("the same, each query with its gravity (the true one turned 2 deg)", "eval-envelope-gravity"),
               ("7-Scenes redkitchen, real Kinect frames, test half", "eval-kitchen"),
+              ("the same, each query with its gravity (the true one turned 2 deg)", "eval-kitchen-gravity"),
               ("the same, every 3rd frame, learned methods", "eval-kitchen-learned"),
               ("tiny synthetic set", "eval-tiny")]
     rows = [(label, by_key[key]) for label, key in labels if key in by_key]
