@@ -98,6 +98,20 @@ def post_localize(url: str, frame, scene_id: str = "shared") -> httpx.Response:
     return httpx.post(f"{url}/scenes/{scene_id}/localize", files=frame.files(), data=frame.form(), timeout=60)
 
 
+def wait_for_inflight(url: str, result: dict, seconds: float = 30.0) -> bool:
+    """Whether the worker's localisation queue (/metrics' reloc_localize_queue_depth) showed a
+    request before `result` got its answer."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline and "r" not in result:
+        text = httpx.get(f"{url}/metrics", timeout=5).text
+        depth = [float(line.split()[-1]) for line in text.splitlines()
+                 if line.startswith("reloc_localize_queue_depth")]
+        if depth and max(depth) >= 1:
+            return True
+        time.sleep(0.002)
+    return False
+
+
 @pytest.mark.slow
 def test_register_through_one_localize_through_other(two_servers, room, frame):
     a, b = two_servers
@@ -169,7 +183,9 @@ def test_graceful_shutdown_finishes_inflight_request(model_root, room, frame, tm
 
         t = threading.Thread(target=call)
         t.start()
-        time.sleep(0.05)
+        # SIGTERM once the worker holds the request (a fixed sleep loses the race on a loaded
+        # machine: the signal then comes before the connection is accepted)
+        assert wait_for_inflight(s.url, result), "the localisation never showed in the worker's queue"
         s.proc.send_signal(signal.SIGTERM)
         t.join(30)
         assert result["r"].status_code == 200
