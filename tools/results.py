@@ -235,7 +235,7 @@ def speed_rows(steps: dict[str, Step]) -> list[str]:
             step = fig.get("step", {})
             out.append(f"| {what}{where} ({fig['scene']['frames']} frames, {100 * step.get('m', float('nan')):.0f} cm "
                        f"and {step.get('deg', float('nan')):.1f} deg apart) | no prior: {_ms(g['ms'])}, Pose(5 cm, "
-                       f"5 deg) {_f(g['pose_5cm_5deg'])}; the previous answer as prior: {_ms(t['ms'])} "
+                       f"5 deg) {_f(g['pose_5cm_5deg'])}; the last `ok` answer as prior: {_ms(t['ms'])} "
                        f"({_f(t['from_prior'])} from the prior: {_ms(t['ms_from_prior'])}), {_f(t['pose_5cm_5deg'])}; "
                        f"a prior 1 m and 45 deg off: {wr['answers_changed']} answers changed | {command(key)} |")
     fig = _load(steps["bench-fuse"].out) if "bench-fuse" in steps else None
