@@ -485,6 +485,7 @@ def _turned(v: np.ndarray, degrees: float) -> np.ndarray:
     return Rotation.from_rotvec(np.radians(degrees) * axis / np.linalg.norm(axis)).apply(v)
 
 
+@pytest.mark.slow
 def test_localize_honours_gravity(make_client, room, frame):
     """The frame's true gravity (camera coordinates, any length) 2 degrees off: the same right
     answer; a gravity 20 degrees off the truth: whatever the answer, it agrees with the gravity
