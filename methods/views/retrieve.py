@@ -456,9 +456,10 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
     ICP on a few hundred of its points and scored, the best `narrow_keep` refined further, the
     best `refine` given the full ICP, the lowest score the answer (module docstring, step 4).
     The outcome's `views` are indices into init, best first. With the client's gravity, the
-    candidates are turned to agree with it before each batched ICP, and an answer that ICP
-    turned further than `core.gravity.TOLERANCE_DEG` from it is turned back: only poses that
-    agree are searched."""
+    candidates start turned to agree with it, and an answer that ICP turned further than
+    `core.gravity.TOLERANCE_DEG` from it is turned back. ICP is left free in between: turning
+    the candidates back after each batched ICP as well pins them to the client's error (a
+    degree or two) and loses right answers."""
     score = Scorer(target, full_target, cfg)
     fit = score.fit
     clock = clock or StageClock()
@@ -475,13 +476,11 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
         np.sort(rng.choice(len(source), cfg.verify_points, replace=False))
     small, small_luma = source[pick], None if source_luma is None else source_luma[pick]
 
-    def agreeing(poses: np.ndarray) -> np.ndarray:
-        return poses if gravity is None else gravity.align(poses)
-
-    verified = agreeing(batch_icp(agreeing(init), small, fit, cfg.verify_schedule))
+    start = init if gravity is None else gravity.align(init)
+    verified = batch_icp(start, small, fit, cfg.verify_schedule)
     costs = score(verified, small, small_luma, 2.0 * cfg.icp.fit_threshold)
     keep = np.argsort(costs, kind="stable")[: cfg.narrow_keep]
-    verified = agreeing(batch_icp(verified[keep], small, fit, cfg.narrow_schedule))
+    verified = batch_icp(verified[keep], small, fit, cfg.narrow_schedule)
     costs = score(verified, small, small_luma, cfg.icp.fit_threshold)
     lap("verify")
     best: tuple[int, IcpResult, float] | None = None
