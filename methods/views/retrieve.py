@@ -475,7 +475,6 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
     pick = np.arange(len(source)) if len(source) <= cfg.verify_points else \
         np.sort(rng.choice(len(source), cfg.verify_points, replace=False))
     small, small_luma = source[pick], None if source_luma is None else source_luma[pick]
-
     start = init if gravity is None else gravity.align(init)
     verified = batch_icp(start, small, fit, cfg.verify_schedule)
     costs = score(verified, small, small_luma, 2.0 * cfg.icp.fit_threshold)

@@ -104,7 +104,7 @@ def _make_methods(args: argparse.Namespace) -> list:
         elif name.endswith("+keyframes"):
             base = name.removesuffix("+keyframes")
             methods.append(OursMethod(args.model, args.models_root, args.seed, {"ours": "views"}.get(base, base),
-                                      args.keyframes, args.preset))
+                                      args.keyframes, args.preset, args.gravity_noise))
         elif name == "oracle":
             from core.ransac import RansacConfig
 
