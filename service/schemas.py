@@ -99,7 +99,9 @@ class LocalizeResult(BaseModel):
     reason: str | None = Field(
         ..., description="machine-readable cause for limited and failed, e.g. too_few_correspondences, "
                          "no_hypothesis, low_inliers, depth_mostly_missing, low_confidence, ambiguous (another place "
-                         "in the scene fits the frame about as well)")
+                         "in the scene fits the frame about as well), poor_fit (the pose explains too little of "
+                         "the frame), underconstrained (the surfaces seen leave the pose free to slide or turn: "
+                         "one or two planes), gravity_mismatch, not_near_prior")
     confidence: float = Field(..., ge=0.0, le=1.0)
     inliers: int = Field(..., ge=0)
     timing_ms: dict[str, float] = Field(..., description="milliseconds per stage, and total")

@@ -35,6 +35,7 @@ from methods.views.retrieve import (
     coarse_thumbnails,
     localize_by_views,
     near_config,
+    rolled_candidates,
     verify_poses,
 )
 
@@ -78,6 +79,10 @@ class Views(Method[ViewsConfig, ViewsState]):
         # a sparse view index: registration in a fraction of the time, for small rooms and
         # for services that register many scenes quickly (tests, demos)
         "sparse": {"index": {"positions": 24}},
+        # views from near the floor to near the ceiling, pitched from steeply down to up: for
+        # cameras anywhere (robots, ceiling mounts, drones); about 2.5 times the memory and the
+        # retrieval time of the default index
+        "envelope": {"index": {"positions": 240, "height_range": [0.3, 2.4], "pitches_deg": [-60, -40, -20, 0, 20]}},
     }
     format = 1
 
@@ -136,14 +141,31 @@ class Views(Method[ViewsConfig, ViewsState]):
         out = localize_by_views(state.views, state.target, frame.color, frame.depth, frame.intrinsics,
                                 np.random.default_rng(cfg.seed), cfg.retrieve, extra_poses, state.full_target,
                                 frame.gravity)
-        return verified_outcome(out, frame, clock, correspondences, cfg.confidence_threshold, cfg.ambiguity_margin)
+        first = verified_outcome(out, frame, clock, correspondences, cfg.confidence_threshold, cfg.ambiguity_margin)
+        if first.status == "ok" or frame.gravity is not None or not cfg.retrieve.rolls_deg:
+            return first
+        # not 'ok' and no gravity: the frame may be rolled, which the index's views are not. The
+        # rolled candidates are verified with the answer and the first search's best views, so
+        # that a place the first search found about as good still counts against the new answer
+        rolls = StageClock()
+        poses = np.concatenate([state.views.poses[out.views],
+                                rolled_candidates(state.views, frame.depth, frame.color, frame.intrinsics,
+                                                  cfg.retrieve)])
+        if first.world_from_camera is not None:
+            poses = np.concatenate([first.world_from_camera[None], poses])
+        second = verified_answer(poses, frame, state.target, state.full_target, cfg.retrieve, cfg.seed, rolls,
+                                 correspondences, cfg.confidence_threshold, cfg.ambiguity_margin)
+        best = second if second.confidence > first.confidence else first
+        best.timing_ms = {**first.timing_ms, "rolls": round(sum(rolls.times.values()), 3)}
+        return best
 
 
 def verified_outcome(out: RetrieveOutcome, frame: Frame, clock: StageClock, correspondences: int,
                      threshold: float, ambiguity_margin: float, local: bool = False) -> Outcome:
     """The answer of a verified pose: the confidence model of its fit, capped when the fit
-    explains too little of the frame (`confidence.MIN_OK_FITNESS`) or another place fits about
-    as well (`confidence.AMBIGUITY_MARGIN`), and the status."""
+    explains too little of the frame (`confidence.MIN_OK_FITNESS`), its surfaces leave it free
+    to slide or turn (`confidence.MIN_OK_CONSTRAINT`) or another place fits about as well
+    (`confidence.AMBIGUITY_MARGIN`), and the status."""
     clock.merge(out.timing_ms)
     if out.world_from_camera is None:
         return failed("no_hypothesis", clock, 0, correspondences)
@@ -158,6 +180,8 @@ def verified_outcome(out: RetrieveOutcome, frame: Frame, clock: StageClock, corr
     low_reason = "low_confidence"
     if out.fitness < confidence.MIN_OK_FITNESS:
         conf, low_reason = min(conf, confidence.POOR_FIT_CONFIDENCE), "poor_fit"
+    elif out.constraint < confidence.MIN_OK_CONSTRAINT:
+        conf, low_reason = min(conf, confidence.UNDERCONSTRAINED_CONFIDENCE), "underconstrained"
     elif not unmeasured and margin < ambiguity_margin:
         conf, low_reason = min(conf, confidence.AMBIGUOUS_CONFIDENCE), "ambiguous"
     clock.lap("confidence")

@@ -35,6 +35,16 @@ AMBIGUOUS_CONFIDENCE = 0.5
 MIN_OK_FITNESS = 0.4
 POOR_FIT_CONFIDENCE = 0.5
 
+# An answer whose matched surfaces leave it free to slide or turn (one plane, two planes, a
+# plane and a little clutter: the smallest eigenvalue of the matched normals' scatter below
+# this share of the largest) is pinned down by colour alone; a wall, a floor or a ceiling of
+# one colour fits a frame of it in many places, so such an answer is at best 'limited' (its
+# confidence capped at UNDERCONSTRAINED_CONFIDENCE, the reason 'underconstrained'). Views of
+# furnished rooms from a standing height keep well above it; cameras close to a wall, the
+# floor or the ceiling fall below.
+MIN_OK_CONSTRAINT = 0.015
+UNDERCONSTRAINED_CONFIDENCE = 0.5
+
 
 def prior() -> ConfidenceModel:
     return ConfidenceModel([6.0, -2.0, 3.0, 4.0, 0.5, 0.3, 3.0], -7.0, False, {}, FEATURES)

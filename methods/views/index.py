@@ -257,22 +257,51 @@ class QueryThumbnail:
     known: np.ndarray
 
 
-def query_thumbnail(depth: np.ndarray, color: np.ndarray | None, intr: Intrinsics) -> QueryThumbnail:
+def query_thumbnail(depth: np.ndarray, color: np.ndarray | None, intr: Intrinsics,
+                    rotation: np.ndarray | None = None) -> QueryThumbnail:
     """Resample a (H, W) metric depth (0 = invalid) and (H, W, 3) uint8 colour of camera
-    `intr` into the canonical view camera, box-filtered: about 4 x 4 query samples per pixel."""
+    `intr` into the canonical view camera, box-filtered: about 4 x 4 query samples per pixel.
+    rotation: (3, 3) canonical-from-query camera rotation about the shared centre, or None for
+    the same axes; the query then appears as a camera turned by it would see the scene (its
+    z-depths those of the turned camera), and the canonical pixels it does not reach are not
+    `known`."""
     view = VIEW_INTRINSICS
     step = max(1, int(min(intr.fx, intr.fy) / view.fx / 4))
     d = np.asarray(depth, np.float32)[::step, ::step]
     h, w = d.shape
-    x = ((np.arange(w, dtype=np.float32) * step + 0.5 * step - intr.cx) / intr.fx) * view.fx + view.cx
-    y = ((np.arange(h, dtype=np.float32) * step + 0.5 * step - intr.cy) / intr.fy) * view.fy + view.cy
-    col = np.floor(x).astype(np.int64)
-    row = np.floor(y).astype(np.int64)
-    cin, rin = (col >= 0) & (col < view.width), (row >= 0) & (row < view.height)
-    cell = (row[rin][:, None] * view.width + col[cin][None, :]).reshape(-1)
-    dsub = d[np.ix_(rin, cin)].reshape(-1)
-    valid = np.isfinite(dsub) & (dsub > 0)
+    xq = (np.arange(w, dtype=np.float32) * step + 0.5 * step - intr.cx) / intr.fx
+    yq = (np.arange(h, dtype=np.float32) * step + 0.5 * step - intr.cy) / intr.fy
     p = view.width * view.height
+    if rotation is None:
+        # the same axes: columns and rows map separately
+        x, y = xq * view.fx + view.cx, yq * view.fy + view.cy
+        col, row = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+        cin, rin = (col >= 0) & (col < view.width), (row >= 0) & (row < view.height)
+        cell = (row[rin][:, None] * view.width + col[cin][None, :]).reshape(-1)
+        dsub = d[np.ix_(rin, cin)].reshape(-1)
+
+        def pixels(a: np.ndarray) -> np.ndarray:
+            out: np.ndarray = a[np.ix_(rin, cin)].reshape(-1, *a.shape[2:])
+            return out
+    else:
+        r = np.asarray(rotation, np.float32)
+        rays = np.empty((h, w, 3), np.float32)
+        rays[..., 0], rays[..., 1], rays[..., 2] = xq[None, :], yq[:, None], 1.0
+        turned = rays.reshape(-1, 3) @ r.T
+        z = turned[:, 2]
+        ahead = z > 1e-3
+        safe = np.where(ahead, z, 1.0)
+        col = np.floor(turned[:, 0] / safe * view.fx + view.cx).astype(np.int64)
+        row = np.floor(turned[:, 1] / safe * view.fy + view.cy).astype(np.int64)
+        inside = ahead & (col >= 0) & (col < view.width) & (row >= 0) & (row < view.height)
+        cell = (row * view.width + col)[inside]
+        # the turned camera's z-depth of the query's point: its ray's z times the query's z-depth
+        dsub = (d.reshape(-1) * z)[inside]
+
+        def pixels(a: np.ndarray) -> np.ndarray:
+            out: np.ndarray = a.reshape(h * w, *a.shape[2:])[inside]
+            return out
+    valid = np.isfinite(dsub) & (dsub > 0)
     total = np.bincount(cell, minlength=p).astype(np.float32)
     nvalid = np.bincount(cell, weights=valid, minlength=p)
     dsum = np.bincount(cell, weights=np.where(valid, dsub, 0.0), minlength=p)
@@ -282,7 +311,7 @@ def query_thumbnail(depth: np.ndarray, color: np.ndarray | None, intr: Intrinsic
     qd = np.where(has, dsum / np.maximum(nvalid, 1), 0.0).astype(np.float32)
     qc = None
     if color is not None:
-        c = np.asarray(color)[::step, ::step][np.ix_(rin, cin)].reshape(-1, 3).astype(np.float64)
+        c = pixels(np.asarray(color)[::step, ::step]).reshape(-1, 3).astype(np.float64)
         csum = np.stack([np.bincount(cell, weights=c[:, k] * valid, minlength=p) for k in range(3)], axis=1)
         mean = (csum / np.maximum(nvalid, 1)[:, None]).astype(np.float32)
         qc = (normalised_color(mean, has) * COLOR_SCALE).astype(np.float32)

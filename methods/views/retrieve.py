@@ -20,7 +20,7 @@
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -102,9 +102,18 @@ class RetrieveConfig:
     # costs a second score of every candidate
     movable_icp: bool = True
     movable_weight: float = 0.0
-    # candidates verified with the client's gravity: each is turned to agree with it, so two
-    # of its three rotational degrees of freedom start right and fewer are needed
-    gravity_candidates: int = 24
+    # candidates verified with the client's gravity, each turned to agree with it, so that two of
+    # its three rotational degrees of freedom start right: the views nearest the frame turned to
+    # the index's nearest gravity (`turned_query`), and a few nearest the frame as it is, from a
+    # shorter shortlist of all the views
+    gravity_candidates: int = 32
+    gravity_shortlist: int = 150
+    gravity_plain_candidates: int = 8
+    gravity_plain_shortlist: int = 100
+    # without gravity, a frame whose answer is not 'ok' is retrieved again turned about its
+    # optical axis by each of these (degrees): the index holds no rolled views
+    rolls_deg: tuple[float, ...] = (-40.0, 40.0)
+    roll_candidates: int = 32
 
 
 def near_config() -> RetrieveConfig:
@@ -151,6 +160,10 @@ class CoarseTerms:
         return cls(mask, depth, depth * depth, np.ascontiguousarray(color.reshape(len(color), 3 * color.shape[1])),
                    (color * color).sum(axis=2))
 
+    def rows(self, idx: np.ndarray) -> CoarseTerms:
+        """The terms of the views idx (K,) only."""
+        return CoarseTerms(self.mask[idx], self.depth[idx], self.depth2[idx], self.color[idx], self.color2[idx])
+
 
 @dataclass
 class PreparedViews:
@@ -163,6 +176,10 @@ class PreparedViews:
     coarse: CoarseTerms        # of the 8 x 6 thumbnails, float32
     centers: np.ndarray        # (V, 3) camera centres
     forward: np.ndarray        # (V, 3) viewing directions
+    # (the up it was computed for, (V, 3) gravity in each view's camera), made on first use
+    _gravity: tuple[tuple[float, ...], np.ndarray] | None = field(default=None, repr=False)
+    # the coarse terms of the subsets retrieval was restricted to (a few: one per pitch), by subset
+    _subsets: dict[bytes, CoarseTerms] = field(default_factory=dict, repr=False)
 
     @classmethod
     def from_index(cls, index: ViewIndex, coarse: tuple[np.ndarray, np.ndarray] | None = None) -> PreparedViews:
@@ -177,6 +194,24 @@ class PreparedViews:
 
     def __len__(self) -> int:
         return len(self.poses)
+
+    def gravity_in_camera(self, up: np.ndarray) -> np.ndarray:
+        """(V, 3) unit direction of gravity (-up) in each view's camera coordinates."""
+        key = tuple(np.round(np.asarray(up, np.float64), 9))
+        if self._gravity is None or self._gravity[0] != key:
+            down = -np.asarray(up, np.float64) / np.linalg.norm(up)
+            self._gravity = (key, np.einsum("vji,j->vi", self.poses[:, :3, :3], down))
+        return self._gravity[1]
+
+    def subset_terms(self, idx: np.ndarray) -> CoarseTerms:
+        """The coarse terms of the views idx (K,), kept for the next query of the same subset."""
+        key = np.ascontiguousarray(idx, np.int64).tobytes()
+        terms = self._subsets.get(key)
+        if terms is None:
+            if len(self._subsets) >= 16:
+                self._subsets.clear()
+            terms = self._subsets[key] = self.coarse.rows(idx)
+        return terms
 
     @property
     def nbytes(self) -> int:
@@ -275,17 +310,79 @@ def view_cost(db_depth: np.ndarray, db_color: np.ndarray | None, q_depth: np.nda
     return cost
 
 
-def nearest_views(views: PreparedViews, query: QueryThumbnail, cfg: RetrieveConfig) -> np.ndarray:
-    """Indices of the shortlisted views ordered by full distance, nearest first."""
-    if len(views) == 0:
+def nearest_views(views: PreparedViews, query: QueryThumbnail, cfg: RetrieveConfig,
+                  subset: np.ndarray | None = None) -> np.ndarray:
+    """Indices of the shortlisted views (of `subset`, indices into views, when given) ordered
+    by full distance, nearest first."""
+    if len(views) == 0 or (subset is not None and len(subset) == 0):
         return np.zeros(0, np.int64)
     qcd, qcc = _coarse(query.depth[None], None if query.color is None else query.color[None])
-    coarse = coarse_cost(views.coarse, qcd[0], None if qcc is None else qcc[0], _coarse_known(query.known), cfg)
+    terms = views.coarse if subset is None else views.subset_terms(subset)
+    coarse = coarse_cost(terms, qcd[0], None if qcc is None else qcc[0], _coarse_known(query.known), cfg)
     n = min(cfg.shortlist, len(coarse))
     short = np.argpartition(coarse, n - 1)[:n]
+    if subset is not None:
+        short = subset[short]
     fine = view_cost(views.depth[short].astype(np.float32), views.color[short] if query.color is not None else None,
                      query.depth, query.color, query.known, cfg)
     return short[np.argsort(fine, kind="stable")]
+
+
+def turned_query(views: PreparedViews, gravity: Gravity, depth: np.ndarray, color: np.ndarray | None,
+                 intr: Intrinsics, tolerance_deg: float = 2.0) -> tuple[QueryThumbnail, np.ndarray, np.ndarray]:
+    """The query as the index's views of the nearest gravity see the scene: the index renders
+    a few pitches and no roll, so a frame rolled or pitched between them is turned about its
+    centre (`query_thumbnail`'s rotation) until its gravity is that of the index views whose
+    gravity is nearest the frame's with its roll taken out. Returns the turned thumbnail, the
+    (3, 3) view-from-query rotation R (a view's pose times R is a pose of the query) and the
+    indices of the views of that gravity (within tolerance_deg)."""
+    g = gravity.camera
+    # the frame's gravity without its roll: the same pitch, the camera's x axis level
+    pitch_sin = float(np.clip(-g[2], -1.0, 1.0))
+    level = np.array([0.0, np.sqrt(max(1.0 - pitch_sin ** 2, 0.0)), -pitch_sin])
+    view_g = views.gravity_in_camera(gravity.up)
+    nearest = view_g[int(np.argmax(view_g @ level))]
+    subset = np.flatnonzero(view_g @ nearest >= np.cos(np.radians(tolerance_deg)))
+    rotation = _rotation_between(g, nearest)
+    return query_thumbnail(depth, color, intr, rotation), rotation, subset
+
+
+def rolled_candidates(views: PreparedViews, depth: np.ndarray, color: np.ndarray | None, intr: Intrinsics,
+                      cfg: RetrieveConfig) -> np.ndarray:
+    """(K, 4, 4) candidate poses of a frame that may be rolled: for each of cfg.rolls_deg, the
+    views nearest the frame turned about its optical axis by it, each turned back (a view's
+    pose times the turn is a pose of the frame)."""
+    per = max(1, cfg.roll_candidates // max(len(cfg.rolls_deg), 1))
+    out = []
+    for roll in cfg.rolls_deg:
+        a = np.radians(roll)
+        turn = np.eye(4)
+        turn[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+        query = query_thumbnail(depth, color, intr, turn[:3, :3])
+        out.append(views.poses[distinct(views, nearest_views(views, query, cfg), per, cfg.separation)] @ turn)
+    return np.concatenate(out) if out else np.zeros((0, 4, 4))
+
+
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(3, 3) the smallest rotation taking unit vector a onto unit vector b (Rodrigues)."""
+    axis = np.cross(a, b)
+    s, c = float(np.linalg.norm(axis)), float(np.dot(a, b))
+    if s < 1e-9:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])
+        axis, s, c = perp / np.linalg.norm(perp), 1.0, -1.0
+        k = _skew(axis)
+        out: np.ndarray = np.eye(3) + 2.0 * (k @ k)
+        return out
+    k = _skew(axis / s)
+    angle = np.arctan2(s, c)
+    turned: np.ndarray = np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+    return turned
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def distinct(views: PreparedViews, order: np.ndarray, k: int, separation: tuple[float, float]) -> np.ndarray:
@@ -428,18 +525,32 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
     """The pose of one RGB-D frame from the scene's views (and any extra candidate poses,
     (E, 4, 4), e.g. from correspondences), verified against the static mesh `target` and,
     when given, the whole mesh `full_target` (module docstring, step 4). With the client's
-    gravity, fewer candidates are verified, each turned to agree with it (`verify_poses`).
-    The retrieval itself ignores it: the index's pitches are 20 degrees apart and it has no
-    roll, so the views nearest a right answer may disagree with the client by more than any
-    useful tolerance until they are turned."""
+    gravity, the views are retrieved for the frame turned to the index's nearest pitch and no
+    roll as well as for the frame as it is (`turned_query`), and fewer candidates are
+    verified, each turned to agree with it (`verify_poses`)."""
     cfg = config or RetrieveConfig()
     clock = StageClock()
-    query = query_thumbnail(depth, color, intr)
-    clock.lap("thumbnail")
-    order = nearest_views(views, query, cfg)
-    chosen = distinct(views, order, cfg.candidates if gravity is None else cfg.gravity_candidates, cfg.separation)
+    if gravity is None:
+        query = query_thumbnail(depth, color, intr)
+        clock.lap("thumbnail")
+        chosen = distinct(views, nearest_views(views, query, cfg), cfg.candidates, cfg.separation)
+        init = views.poses[chosen]
+    else:
+        # the views of the index's gravity nearest the frame's against the frame turned to it,
+        # and a few of all the views against the frame as it is (the views of the next pitch,
+        # and a registration's real frames, of any roll)
+        turned, rotation, subset = turned_query(views, gravity, depth, color, intr)
+        query = query_thumbnail(depth, color, intr)
+        clock.lap("thumbnail")
+        near = nearest_views(views, turned, replace(cfg, shortlist=cfg.gravity_shortlist), subset)
+        chosen = distinct(views, near, cfg.gravity_candidates, cfg.separation)
+        turn = np.eye(4)
+        turn[:3, :3] = rotation
+        plain = distinct(views, nearest_views(views, query, replace(cfg, shortlist=cfg.gravity_plain_shortlist)),
+                         cfg.gravity_plain_candidates, cfg.separation)
+        init = np.concatenate([views.poses[chosen] @ turn, views.poses[plain]])
+        chosen = np.concatenate([chosen, plain])
     clock.lap("retrieve")
-    init = views.poses[chosen]
     if extra_poses is not None and len(extra_poses):
         init = np.concatenate([init, np.asarray(extra_poses, np.float64).reshape(-1, 4, 4)])
     out = verify_poses(init, target, color, depth, intr, rng, cfg, full_target, clock, gravity)

@@ -8,6 +8,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from core.geometry import Intrinsics, look_at, rotation_error_deg
+from core.gravity import Gravity
 from core.icp import IcpTarget, NearestGrid, batch_score, icp_source_points
 from core.render import MeshRenderer
 from methods.views.index import THUMB_HEIGHT, THUMB_WIDTH, VIEW_INTRINSICS, ViewIndexConfig, build_view_index
@@ -18,6 +19,7 @@ from methods.views.retrieve import (
     localize_by_views,
     nearest_views,
     query_thumbnail,
+    turned_query,
     view_cost,
 )
 
@@ -86,6 +88,78 @@ def test_query_thumbnail_resamples_any_intrinsics(room):
     both = q.known & (q.depth > 0) & (view_depth > 0)
     assert both.sum() > 300
     assert np.median(np.abs(q.depth[both] - view_depth[both])) < 0.02
+
+
+def _rolled(pose: np.ndarray, roll_deg: float) -> np.ndarray:
+    """pose turned about its own optical axis by roll_deg."""
+    a = np.radians(roll_deg)
+    out = pose.copy()
+    out[:3, :3] = pose[:3, :3] @ np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    return out
+
+
+def _gravity_of(pose: np.ndarray) -> Gravity:
+    g = Gravity.of(pose[:3, :3].T @ -UP, UP)
+    assert g is not None
+    return g
+
+
+def test_a_turned_query_sees_what_the_level_view_sees(room):
+    """A frame rolled 40 degrees and pitched between the index's pitches, turned to the
+    gravity of the nearest index views: its thumbnail has the depths of the canonical render
+    from the frame's centre with that gravity (the pose the rotation gives), and the views it
+    is compared with all have that gravity."""
+    v, f, c, renderer, index, views, _ = room
+    level = look_at(np.array([0.8, -0.6, 0.3]), np.array([-2.4, 1.0, -0.1]), UP)
+    pose = _rolled(level, 40.0)
+    intr = Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
+    r = renderer.render(pose, intr)
+    gravity = _gravity_of(pose)
+    turned, rotation, subset = turned_query(views, gravity, r.depth, r.color, intr)
+    np.testing.assert_allclose(rotation @ rotation.T, np.eye(3), atol=1e-9)
+    view_gravity = views.gravity_in_camera(UP)[subset]
+    np.testing.assert_allclose(view_gravity, np.broadcast_to(rotation @ gravity.camera, view_gravity.shape), atol=0.04)
+    assert np.abs(view_gravity[:, 0]).max() < 1e-6                # the index's views have no roll
+    virtual = pose.copy()
+    virtual[:3, :3] = pose[:3, :3] @ rotation.T                  # world_from_view = world_from_query R^T
+    expected = renderer.render(virtual, VIEW_INTRINSICS).depth.reshape(-1)
+    both = turned.known & (turned.depth > 0) & (expected > 0)
+    assert both.sum() > 250
+    assert np.median(np.abs(turned.depth[both] - expected[both])) < 0.02
+    # the same frame not turned is far from that render: the comparison would not match
+    plain = query_thumbnail(r.depth, r.color, intr)
+    both_plain = plain.known & (plain.depth > 0) & (expected > 0)
+    assert np.median(np.abs(plain.depth[both_plain] - expected[both_plain])) > 0.05
+
+
+def test_query_thumbnail_without_a_turn_is_the_plain_one(room):
+    v, f, c, renderer, index, views, _ = room
+    intr = Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
+    r = renderer.render(index.world_from_camera[7].astype(np.float64), intr)
+    a, b = query_thumbnail(r.depth, r.color, intr), query_thumbnail(r.depth, r.color, intr, np.eye(3))
+    np.testing.assert_array_equal(a.depth, b.depth)
+    np.testing.assert_array_equal(a.known, b.known)
+    np.testing.assert_allclose(a.color, b.color, atol=1e-4)
+
+
+def test_gravity_finds_rolled_cameras(room):
+    """Cameras rolled 50-60 degrees, which the index (no roll) does not hold: with their
+    gravity the turned retrieval localises them, without it fewer are found."""
+    v, f, c, renderer, index, views, target = room
+    intr = Intrinsics(300.0, 300.0, 160.0, 120.0, 320, 240)
+    rng = np.random.default_rng(5)
+    found = {True: 0, False: 0}
+    poses = [_rolled(look_at(np.array([x, y, 0.2]), np.array([tx, ty, -0.6]), UP), roll)
+             for x, y, tx, ty, roll in rng.uniform([-1.8, -1.4, -2.4, -1.9, 50], [1.8, 1.4, 2.4, 1.9, 60], (8, 5))]
+    for pose in poses:
+        r = renderer.render(pose, intr)
+        for with_gravity in (True, False):
+            out = localize_by_views(views, target, r.color, r.depth, intr, np.random.default_rng(0), None, None, None,
+                                    _gravity_of(pose) if with_gravity else None)
+            p = out.world_from_camera
+            found[with_gravity] += p is not None and (np.linalg.norm(p[:3, 3] - pose[:3, 3]) < 0.05
+                                                      and rotation_error_deg(p[:3, :3], pose[:3, :3]) < 5)
+    assert found[True] >= 6 and found[True] >= found[False] + 2
 
 
 def test_a_rendered_view_retrieves_itself(room):
