@@ -5,6 +5,9 @@ lands under `--work` (default data/results/), and a step whose output is there i
 so an interrupted run resumes where it stopped (`--fresh` runs everything again). The page is
 then written from those outputs alone: every table carries the commands that made its rows.
 `--quick` runs a small plan on a tiny synthetic set (the test of this script uses it).
+`--keep PAGE` takes the rows of steps whose output is not here from an earlier page (each row
+is known by the command beside it) and says on the new page which they are, so that a run of
+a few steps rewrites the page without dropping the rest.
 """
 from __future__ import annotations
 
@@ -76,6 +79,10 @@ def full_plan(work: str, data: str) -> list[Step]:
         Step("eval-envelope-gravity", [*ev, f"{d}/envelope", "--split", "val", "--methods", "ours",
                                        "--gravity-noise", "2", "--fresh", "--out", f"{w}/eval-envelope-gravity.json"],
              f"{w}/eval-envelope-gravity.json"),
+        # the same with the views method's 'envelope' preset: views from near the floor to near the ceiling
+        Step("eval-envelope-preset", [*ev, f"{d}/envelope", "--split", "val", "--methods", "ours",
+                                      "--preset", "views=envelope", "--gravity-noise", "2", "--fresh",
+                                      "--out", f"{w}/eval-envelope-preset.json"], f"{w}/eval-envelope-preset.json"),
         Step("routing-heldout", ["routing", f"{d}/heldout", "--split", "test", "--stride", "6",
                                  "--out", f"{w}/routing-heldout.json", "--figure", f"{w}/routing-heldout.png"],
              f"{w}/routing-heldout.json"),
@@ -159,13 +166,77 @@ def _flags(s: dict[str, Any]) -> str:
             f"wrong but `ok`: {f.get('wrong_ok', 0)}")
 
 
-def accuracy_table(rows: list[tuple[str, Step]]) -> list[str]:
+@dataclass
+class Kept:
+    """Rows of an earlier page by the `--out` path of the step that made them: `accuracy`, the
+    step's rows of the accuracy table; `speed`, its rows of the speed table. `used` collects the
+    keys of the steps whose rows went into the new page."""
+
+    accuracy: dict[str, list[str]] = field(default_factory=dict)
+    speed: dict[str, list[str]] = field(default_factory=dict)
+    used: list[str] = field(default_factory=list)
+
+    @classmethod
+    def of_page(cls, text: str) -> Kept:
+        """The rows of a page this script wrote. Accuracy rows come in the order of the
+        commands below the table, a step's rows one run of the same data label (neighbouring
+        steps have different labels); a speed row carries its step's command, or 'same' for
+        the step of the row above it."""
+        kept = cls()
+        section = ""
+        rows: list[str] = []
+        commands: list[str] = []
+        in_code = False
+        current: str | None = None
+        for line in text.splitlines():
+            if line.startswith("## "):
+                section = line[3:].strip()
+                continue
+            if line.startswith("```"):
+                in_code = not in_code
+                continue
+            if section == "Accuracy":
+                if in_code and line.startswith("reloc "):
+                    commands.append(line)
+                elif line.startswith("| ") and not line.startswith(("| data |", "| --- |")):
+                    rows.append(line)
+            elif section.startswith("Speed") and line.startswith("| ") and not line.startswith(("| what |", "| --- |")):
+                out = _out_of(line)
+                if out is not None:
+                    current = out
+                if current is not None:
+                    kept.speed.setdefault(current, []).append(line)
+        groups: list[list[str]] = []
+        for row in rows:
+            label = row.split(" | ")[0]
+            if groups and groups[-1][0].split(" | ")[0] == label:
+                groups[-1].append(row)
+            else:
+                groups.append([row])
+        for command, group in zip(commands, groups, strict=False):
+            out = _out_of(command)
+            if out is not None:
+                kept.accuracy[out] = group
+        return kept
+
+
+def _out_of(text: str) -> str | None:
+    """The path after --out in a command (or a table row holding one), or None."""
+    words = text.replace("`", " ").split()
+    return words[words.index("--out") + 1] if "--out" in words[:-1] else None
+
+
+def accuracy_table(rows: list[tuple[str, Step]], kept: Kept | None = None) -> list[str]:
     out = ["| data | method | Pose(5 cm, 5 deg) | median error | flagged `limited` | s a frame | frames |",
            "| --- | --- | --- | --- | --- | --- | --- |"]
     commands = []
     for label, step in rows:
         report = _load(step.out)
         if report is None:
+            if kept is not None and step.out in kept.accuracy:
+                out.extend(kept.accuracy[step.out])
+                commands.append(step.command())
+                kept.used.append(step.key)
             continue
         for name, s in report["methods"].items():
             out.append(f"| {label} | {name} | **{_f(s.get('pose_5cm_5deg'))}** | "
@@ -179,9 +250,20 @@ def _ms(s: dict[str, Any] | None) -> str:
     return "" if not s else f"median {s['median']:.1f} ms, p95 {s['p95']:.1f} ms"
 
 
-def speed_rows(steps: dict[str, Step]) -> list[str]:
+def speed_rows(steps: dict[str, Step], kept: Kept | None = None) -> list[str]:
     out = ["| what | figure | command |", "| --- | --- | --- |"]
     shown: set[str] = set()
+
+    def load(path: str | None) -> dict[str, Any] | None:
+        """The step's output; where it is missing, the earlier page's rows of the step go in
+        its place (`kept`)."""
+        fig = _load(path)
+        if fig is None and kept is not None and path in kept.speed:
+            step = next(k for k, st in steps.items() if st.out == path)
+            if step not in kept.used:
+                out.extend(kept.speed[path])
+                kept.used.append(step)
+        return fig
 
     def command(key: str) -> str:
         """The step's command on its first row, 'same' on the rows after it."""
@@ -193,29 +275,29 @@ def speed_rows(steps: dict[str, Step]) -> list[str]:
     for key, label in (("bench-stages", "one localisation in process, default method"),
                        ("bench-stages-gatsloc", "one localisation in process, `gatsloc`"),
                        ("bench-stages-paper", "one localisation in process, `paper`")):
-        fig = _load(steps[key].out) if key in steps else None
+        fig = load(steps[key].out) if key in steps else None
         if fig:
             stages = ", ".join(f"{k} {v['median']:.1f}" for k, v in fig.get("stages_ms", {}).items())
             out.append(f"| {label} ({fig.get('frames')} frames) | {_ms(fig.get('total_ms'))}; stages (median ms): "
                        f"{stages} | {command(key)} |")
-    fig = _load(steps["bench-http"].out) if "bench-http" in steps else None
+    fig = load(steps["bench-http"].out) if "bench-http" in steps else None
     for r in (fig or {}).get("runs", []):
         if "latency_ms" in r:
             out.append(f"| HTTP, {r['workers']} worker(s), concurrency {r['concurrency']} | {_ms(r['latency_ms'])}; "
                        f"{r['requests_per_s']:.1f} localisations/s, errors {sum((r.get('errors') or {}).values())} | "
                        f"{command('bench-http')} |")
     for key, what in (("bench-registration", "registration"), ("bench-learn", "`gatsloc` learning (its whole record)")):
-        fig = _load(steps[key].out) if key in steps else None
+        fig = load(steps[key].out) if key in steps else None
         for r in (fig or {}).get("sizes", []):
             held = r.get("rss_held_mb")
             out.append(f"| {what}, {r['vertices']} vertices | {r['total_ms'] / 1000:.1f} s; a worker holds "
                        f"{_f(held, 0)} MB; {_f(r.get('record_arrays_mb'), 0)} MB in the store | {command(key)} |")
-    fig = _load(steps["bench-scenes"].out) if "bench-scenes" in steps else None
+    fig = load(steps["bench-scenes"].out) if "bench-scenes" in steps else None
     for name, p in (fig or {}).get("phases", {}).items():
         out.append(f"| {fig['scenes']} scenes in Redis, {fig['workers']} workers, phase {name} | "
                    f"{_ms(p['latency_ms'])}; scene lookup {_ms(p.get('server_scene_ms'))}; cache misses "
                    f"{p.get('cache_misses')} | {command('bench-scenes')} |")
-    fig = _load(steps["bench-jobs"].out) if "bench-jobs" in steps else None
+    fig = load(steps["bench-jobs"].out) if "bench-jobs" in steps else None
     for name, p in (fig or {}).get("phases", {}).items():
         regs = p.get("registrations_completed")
         during = f"; {regs} registrations ended during it, {p['registration_run_s_mean']:.1f} s each" if regs else ""
@@ -228,7 +310,7 @@ def speed_rows(steps: dict[str, Step]) -> list[str]:
     for key, what in (("bench-track", "tracking, a generated room's walk (synth --cameras tracked)"),
                       ("bench-track-http", "tracking over HTTP (reloc.client), the same walk"),
                       ("bench-track-kitchen", "tracking, the kitchen's test frames at 10 Hz")):
-        fig = _load(steps[key].out) if key in steps else None
+        fig = load(steps[key].out) if key in steps else None
         if fig:
             g, t, wr = fig["global"], fig["tracked"], fig["wrong_prior"]
             where = "" if fig.get("http") else ", in process"
@@ -238,7 +320,7 @@ def speed_rows(steps: dict[str, Step]) -> list[str]:
                        f"5 deg) {_f(g['pose_5cm_5deg'])}; the last `ok` answer as prior: {_ms(t['ms'])} "
                        f"({_f(t['from_prior'])} from the prior: {_ms(t['ms_from_prior'])}), {_f(t['pose_5cm_5deg'])}; "
                        f"a prior 1 m and 45 deg off: {wr['answers_changed']} answers changed | {command(key)} |")
-    fig = _load(steps["bench-fuse"].out) if "bench-fuse" in steps else None
+    fig = load(steps["bench-fuse"].out) if "bench-fuse" in steps else None
     if fig:
         out.append(f"| registration from a scan archive (no mesh), the kitchen's {fig['scan_frames']} frames "
                    f"({fig['archive_mib']:.0f} MiB) | {fig['register_s']:.1f} s, {fig['fused_vertices']} vertices; "
@@ -251,9 +333,13 @@ def speed_rows(steps: dict[str, Step]) -> list[str]:
 ACCURACY_PNG, STAGES_PNG = "results-accuracy.png", "results-stages.png"
 
 
-def plots(steps: list[Step], folder: Path) -> list[str]:
+def plots(steps: list[Step], folder: Path, redraw: bool = True) -> list[str]:
     """Draw what reads better as a picture beside the page: Pose(5 cm, 5 deg) per set and
-    method, and where a localisation's time goes per method. Returns the files drawn."""
+    method, and where a localisation's time goes per method. Returns the files drawn; with
+    redraw False (some outputs are missing and their rows kept from an earlier page), the
+    pictures already in the folder, which a part of the outputs would draw short."""
+    if not redraw:
+        return [name for name in (ACCURACY_PNG, STAGES_PNG) if (folder / name).exists()]
     import matplotlib
 
     matplotlib.use("Agg")
@@ -301,7 +387,7 @@ def plots(steps: list[Step], folder: Path) -> list[str]:
     return drawn
 
 
-def page(steps: list[Step], machine: str, pictures: list[str] | None = None) -> str:
+def page(steps: list[Step], machine: str, pictures: list[str] | None = None, kept: Kept | None = None) -> str:
     by_key = {s.key: s for s in steps}
     labels = [("48 unseen rooms, `calib48` val, changed configuration", "eval-calib48"),
               ("unseen rooms, `heldout` test, every 3rd frame", "eval-heldout"),
@@ -312,6 +398,8 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None) -> 
               ("unseen rooms, cameras anywhere (0.25 m over the floor to under the ceiling, pitch and roll to "
                "60 deg), `envelope` val", "eval-envelope"),
               ("the same, each query with its gravity (the true one turned 2 deg)", "eval-envelope-gravity"),
+              ("the same with gravity, the views method's `envelope` preset (views from 0.3 to 2.4 m over the "
+               "floor, five pitches)", "eval-envelope-preset"),
               ("7-Scenes redkitchen, real Kinect frames, test half", "eval-kitchen"),
               ("the same, each query with its gravity (the true one turned 2 deg)", "eval-kitchen-gravity"),
               ("the same, every 3rd frame, learned methods", "eval-kitchen-learned"),
@@ -330,16 +418,19 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None) -> 
              "test half are used for neither training nor fitting. `gatsloc` and `hybrid` learn each scene from "
              "renders of its mesh in the learn job (`models/gatsloc-grid/MODEL_CARD.md`). Pose(5 cm, 5 deg) is the "
              "share of frames within both; `flagged` counts the answers that are `limited`.", "",
-             "## Accuracy", "", *accuracy_table(rows), ""]
+             "## Accuracy", "", *accuracy_table(rows, kept), ""]
     pictures = pictures or []
     if ACCURACY_PNG in pictures:
         lines += [f"![Pose(5 cm, 5 deg) per set and method]({ACCURACY_PNG})", ""]
-    speed = speed_rows(by_key)
+    speed = speed_rows(by_key, kept)
     if speed:
         lines += ["## Speed and scale", "", "640x480 RGB-D frames (JPEG + 16-bit PNG), the held-out room seq02 "
                   "resampled to 60k vertices.", "", *speed, ""]
     if STAGES_PNG in pictures:
         lines += [f"![where a localisation's time goes]({STAGES_PNG})", ""]
+    if kept is not None and kept.used:
+        lines[2] += (f" The rows of {', '.join(kept.used)} are those of the page this one replaced: their outputs "
+                     "were not on this machine.")
     return "\n".join(lines)
 
 
@@ -369,6 +460,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fresh", action="store_true", help="run every step again")
     p.add_argument("--quick", action="store_true", help="a small plan on a tiny synthetic set")
     p.add_argument("--list", action="store_true", help="print the plan and exit")
+    p.add_argument("--keep", help="an earlier page: the rows of steps whose output is not here are taken from it")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -399,6 +491,8 @@ def run(args: argparse.Namespace) -> int:
         progress.update()
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(page(steps, _machine(), plots(steps, out.parent)))
+    kept = Kept.of_page(Path(args.keep).read_text()) if args.keep else None
+    drawn = plots(steps, out.parent, redraw=kept is None or all(_done(s) for s in steps if s.out))
+    out.write_text(page(steps, _machine(), drawn, kept))
     print(f"wrote {args.out}" + (f"; failed: {', '.join(failed)}" if failed else ""))
     return 1 if failed else 0
