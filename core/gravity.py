@@ -50,12 +50,12 @@ class Gravity:
         one = p.ndim == 2
         p = p.reshape(-1, 4, 4)
         a = p[:, :3, :3] @ self.camera                      # where each pose puts gravity
-        q = _rotations_between(a, np.broadcast_to(-self.up, a.shape))
+        q = rotations_between(a, np.broadcast_to(-self.up, a.shape))
         p[:, :3, :3] = q @ p[:, :3, :3]
         return p[0] if one else p
 
 
-def _rotations_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def rotations_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(K, 3, 3) the smallest rotations taking unit vectors a (K, 3) onto b (K, 3) (Rodrigues;
     half a turn about a perpendicular axis where they are opposite)."""
     axis = np.cross(a, b)

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from core.geometry import Intrinsics, rotation_error_deg, transform_points
-from core.gravity import TOLERANCE_DEG, Gravity
+from core.gravity import TOLERANCE_DEG, Gravity, rotations_between
 from core.icp import (
     IcpConfig,
     IcpResult,
@@ -343,7 +343,7 @@ def turned_query(views: PreparedViews, gravity: Gravity, depth: np.ndarray, colo
     view_g = views.gravity_in_camera(gravity.up)
     nearest = view_g[int(np.argmax(view_g @ level))]
     subset = np.flatnonzero(view_g @ nearest >= np.cos(np.radians(tolerance_deg)))
-    rotation = _rotation_between(g, nearest)
+    rotation = rotations_between(g[None], nearest[None])[0]
     return query_thumbnail(depth, color, intr, rotation), rotation, subset
 
 
@@ -361,28 +361,6 @@ def rolled_candidates(views: PreparedViews, depth: np.ndarray, color: np.ndarray
         query = query_thumbnail(depth, color, intr, turn[:3, :3])
         out.append(views.poses[distinct(views, nearest_views(views, query, cfg), per, cfg.separation)] @ turn)
     return np.concatenate(out) if out else np.zeros((0, 4, 4))
-
-
-def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(3, 3) the smallest rotation taking unit vector a onto unit vector b (Rodrigues)."""
-    axis = np.cross(a, b)
-    s, c = float(np.linalg.norm(axis)), float(np.dot(a, b))
-    if s < 1e-9:
-        if c > 0:
-            return np.eye(3)
-        perp = np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])
-        axis, s, c = perp / np.linalg.norm(perp), 1.0, -1.0
-        k = _skew(axis)
-        out: np.ndarray = np.eye(3) + 2.0 * (k @ k)
-        return out
-    k = _skew(axis / s)
-    angle = np.arctan2(s, c)
-    turned: np.ndarray = np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
-    return turned
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def distinct(views: PreparedViews, order: np.ndarray, k: int, separation: tuple[float, float]) -> np.ndarray:
