@@ -142,9 +142,12 @@ class Views(Method[ViewsConfig, ViewsState]):
                                 np.random.default_rng(cfg.seed), cfg.retrieve, extra_poses, state.full_target,
                                 frame.gravity)
         first = verified_outcome(out, frame, clock, correspondences, cfg.confidence_threshold, cfg.ambiguity_margin)
-        if first.status == "ok" or frame.gravity is not None or not cfg.retrieve.rolls_deg:
+        if first.status == "ok" or first.reason in ("ambiguous", "underconstrained") or frame.gravity is not None \
+                or not cfg.retrieve.rolls_deg:
             return first
-        # not 'ok' and no gravity: the frame may be rolled, which the index's views are not. The
+        # no answer that fits well and no gravity: the frame may be rolled, which the index's views
+        # are not (an answer that fits but is ambiguous or underconstrained was found, and a
+        # search of more candidates would only find its twins). The
         # rolled candidates are verified with the answer and the first search's best views, so
         # that a place the first search found about as good still counts against the new answer
         rolls = StageClock()
@@ -180,7 +183,7 @@ def verified_outcome(out: RetrieveOutcome, frame: Frame, clock: StageClock, corr
     low_reason = "low_confidence"
     if out.fitness < confidence.MIN_OK_FITNESS:
         conf, low_reason = min(conf, confidence.POOR_FIT_CONFIDENCE), "poor_fit"
-    elif out.constraint < confidence.MIN_OK_CONSTRAINT:
+    elif not local and out.constraint < confidence.MIN_OK_CONSTRAINT:
         conf, low_reason = min(conf, confidence.UNDERCONSTRAINED_CONFIDENCE), "underconstrained"
     elif not unmeasured and margin < ambiguity_margin:
         conf, low_reason = min(conf, confidence.AMBIGUOUS_CONFIDENCE), "ambiguous"

@@ -41,7 +41,8 @@ POOR_FIT_CONFIDENCE = 0.5
 # one colour fits a frame of it in many places, so such an answer is at best 'limited' (its
 # confidence capped at UNDERCONSTRAINED_CONFIDENCE, the reason 'underconstrained'). Views of
 # furnished rooms from a standing height keep well above it; cameras close to a wall, the
-# floor or the ceiling fall below.
+# floor or the ceiling fall below. A local search near a prior is not capped: the prior's
+# radius bounds where such an answer can slide, and a tracker's next frame sees more.
 MIN_OK_CONSTRAINT = 0.015
 UNDERCONSTRAINED_CONFIDENCE = 0.5
 

@@ -402,6 +402,26 @@ def test_a_fit_of_a_small_share_of_the_frame_is_never_ok(fitness, status, reason
     assert (answer.confidence <= 0.5) == (reason == "poor_fit")
 
 
+@pytest.mark.parametrize("constraint, local, status, reason", [(0.005, False, "limited", "underconstrained"),
+                                                              (0.3, False, "ok", None), (0.005, True, "ok", None)])
+def test_a_view_of_a_plane_is_never_ok_from_a_global_search(constraint, local, status, reason):
+    """A pose that fits the whole frame well is 'limited', reason 'underconstrained', when the
+    normals it matches leave it free to slide (MIN_OK_CONSTRAINT), unless it comes from the
+    local search near a prior, whose radius bounds the slide."""
+    from core.timing import StageClock
+    from methods.base import Frame
+    from methods.views import verified_outcome
+    from methods.views.confidence import MIN_OK_CONSTRAINT
+    from methods.views.retrieve import RetrieveOutcome
+
+    assert 0.005 < MIN_OK_CONSTRAINT < 0.3
+    out = RetrieveOutcome(np.eye(4), 0.95, 0.008, 0.05, 1140, np.zeros(1, np.int64), 1200, photometric=0.9,
+                          margin=0.5, constraint=constraint)
+    frame = Frame(np.zeros((48, 64, 3), np.uint8), np.ones((48, 64), np.float32), Intrinsics(50, 50, 32, 24, 64, 48))
+    answer = verified_outcome(out, frame, StageClock(), 0, 0.8, 0.01, local)
+    assert (answer.status, answer.reason) == (status, reason)
+
+
 def test_a_local_search_claims_no_margin_it_did_not_measure():
     """Near a prior, no candidate comes from elsewhere in the scene: a margin of 1 there (every
     candidate agrees) is unknown, not large, so the answer gets the confidence of none; a
