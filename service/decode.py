@@ -143,15 +143,20 @@ def resize_nearest(image: np.ndarray, width: int, height: int) -> np.ndarray:
     return image[rows[:, None], cols[None, :]]
 
 
-def decode_frame(rgb: bytes, depth: bytes, fx: float, fy: float, cx: float, cy: float,
+def decode_frame(rgb: bytes, depth: bytes | None, fx: float, fy: float, cx: float, cy: float,
                  depth_scale: float = 1000.0, max_depth_m: float = 10.0,
                  max_pixels: int = 40_000_000, executor: Executor | None = None) -> DecodedFrame:
     """Both images and the intrinsics of `rgb` -> a DecodedFrame with depth on rgb's pixel grid.
+    depth None (a colour-only frame): a depth of no measurements, depth_size (0, 0).
 
     executor: when given, rgb is decoded on it while this thread decodes depth (Pillow lets go
     of the GIL while it decodes, so the two decodes overlap). The errors are
     the same either way and come in the same order: rgb's, the intrinsics', depth's.
     """
+    if depth is None:
+        color = decode_color(rgb, max_pixels)
+        intr = _color_intrinsics(color, fx, fy, cx, cy)
+        return DecodedFrame(color, np.zeros(color.shape[:2], np.float32), intr, (0, 0))
     pending = executor.submit(decode_color, rgb, max_pixels) if executor is not None else None
     if pending is None:
         color = decode_color(rgb, max_pixels)

@@ -222,7 +222,7 @@ class Runtime:
         return removed
 
     # ------------------------------------------------------------------ localisation
-    async def localize(self, scene_id: str, rgb: bytes, depth: bytes, fx: float, fy: float, cx: float,
+    async def localize(self, scene_id: str, rgb: bytes, depth: bytes | None, fx: float, fy: float, cx: float,
                        cy: float, depth_scale: float, method: str | None = None,
                        prior: Prior | None = None, gravity: np.ndarray | None = None) -> dict[str, Any]:
         return await self._on_localize_pool(self.localize_sync, scene_id, rgb, depth, fx, fy, cx, cy, depth_scale,
@@ -262,7 +262,7 @@ class Runtime:
             raise SceneNotFound(scene_id)
         return found
 
-    def localize_sync(self, scene_id: str, rgb: bytes, depth: bytes, fx: float, fy: float, cx: float,
+    def localize_sync(self, scene_id: str, rgb: bytes, depth: bytes | None, fx: float, fy: float, cx: float,
                       cy: float, depth_scale: float, method: str | None = None,
                       t_queued: float | None = None, prior: Prior | None = None,
                       gravity: np.ndarray | None = None) -> dict[str, Any]:

@@ -38,12 +38,14 @@ async def localize(
     runtime: RuntimeDep,
     request: Request,
     rgb: Annotated[UploadFile, File(description="PNG or JPEG, 8-bit colour")],
-    depth: Annotated[UploadFile, File(description="PNG, 16-bit, one channel, 0 = no measurement; "
-                                                  "registered to rgb, same field of view, any resolution")],
     fx: Annotated[float, Form(description="focal length in rgb pixels")],
     fy: Annotated[float, Form(description="focal length in rgb pixels")],
     cx: Annotated[float, Form(description="principal point, rgb pixels")],
     cy: Annotated[float, Form(description="principal point, rgb pixels")],
+    depth: Annotated[UploadFile | None, File(description="PNG, 16-bit, one channel, 0 = no measurement; registered "
+                                                         "to rgb, same field of view, any resolution. Optional: a "
+                                                         "frame without it gets no pose from the methods of this "
+                                                         "service (failed, reason depth_mostly_missing)")] = None,
     depth_scale: Annotated[float, Form(description="depth units per metre")] = 1000.0,
     method: Annotated[str | None, Form(description="a name from the scene's methods (default: the service's "
                                                    "configured method); another name is 422")] = None,
@@ -62,7 +64,7 @@ async def localize(
 ) -> LocalizeResult:
     near = parse_prior(prior, prior_radius_m, prior_angle_deg, prior_only)
     down = parse_gravity(gravity)
-    rgb_bytes, depth_bytes = await rgb.read(), await depth.read()
+    rgb_bytes, depth_bytes = await rgb.read(), None if depth is None else await depth.read()
     result = await runtime.localize(scene_id, rgb_bytes, depth_bytes, fx, fy, cx, cy, depth_scale, method or None,
                                     near, down)
     return LocalizeResult(**result, request_id=request.scope.get("state", {}).get("request_id"))

@@ -169,6 +169,22 @@ def test_all_zero_depth_is_failed_not_error(make_client, room, frame):
     assert body["reason"] == "depth_mostly_missing"
 
 
+def test_a_frame_without_depth_is_failed_not_error(make_client, room, frame):
+    """The contract makes depth optional: a colour-only frame is valid input, and until a method
+    localises from colour alone it gets no pose (a 200 with status failed), never a 422. A bad
+    rgb without depth is still a 422."""
+    c = make_client()
+    register(c, room)
+    r = c.post("/scenes/room/localize", files={"rgb": ("rgb.png", frame.color_png, "image/png")}, data=frame.form())
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["status"] == "failed" and body["nan"] and body["pose"] is None
+    assert body["reason"] == "depth_mostly_missing"
+    bad = c.post("/scenes/room/localize", files={"rgb": ("rgb.png", b"not a png", "image/png")}, data=frame.form())
+    assert bad.status_code == 422
+    assert localize(c, frame).json()["status"] == "ok"     # the scene still answers RGB-D frames
+
+
 def test_depth_beyond_range_is_no_measurement(make_client, room, frame):
     c = make_client()
     register(c, room)
@@ -269,8 +285,8 @@ def test_bad_intrinsics_are_422(make_client, room, frame, form):
 def test_missing_fields_and_wrong_content_type_are_422(make_client, room, frame):
     c = make_client()
     register(c, room)
-    assert_error(c.post("/scenes/room/localize", files={"rgb": ("a.png", frame.color_png)}, data=frame.form()),
-                 422, "'depth' is required")
+    assert_error(c.post("/scenes/room/localize", files={"depth": ("d.png", frame.depth_png)}, data=frame.form()),
+                 422, "'rgb' is required")
     assert_error(c.post("/scenes/room/localize", files=frame.files(), data={"fx": "1"}), 422, "required")
     assert_error(c.post("/scenes/room/localize", json={"rgb": "x"}), 422)
     assert_error(c.put("/admin/scenes/room", headers=ADMIN, data={"up": "[0,0,1]"}), 422,

@@ -34,7 +34,8 @@ def test_openapi_lists_contract_and_errors():
             assert ref.endswith("/ErrorResponse")
     form = doc["components"]["schemas"]
     localize_body = next(v for k, v in form.items() if "localize" in k.lower())
-    assert {"rgb", "depth", "fx", "fy", "cx", "cy"} <= set(localize_body["required"])
+    assert {"rgb", "fx", "fy", "cx", "cy"} <= set(localize_body["required"])
+    assert "depth" in localize_body["properties"] and "depth" not in localize_body["required"]  # optional
     assert "depth_scale" in localize_body["properties"]
     scene_id = paths["/scenes/{scene_id}"]["get"]["parameters"][0]["schema"]
     assert scene_id["pattern"].startswith("^[A-Za-z0-9_\\-]") and scene_id["maxLength"] == 64
