@@ -42,10 +42,12 @@ async def localize(
     fy: Annotated[float, Form(description="focal length in rgb pixels")],
     cx: Annotated[float, Form(description="principal point, rgb pixels")],
     cy: Annotated[float, Form(description="principal point, rgb pixels")],
-    depth: Annotated[UploadFile | None, File(description="PNG, 16-bit, one channel, 0 = no measurement; registered "
+    # UploadFile, not UploadFile | None: the schema then says a binary part (an optional one),
+    # not "binary or null", which multipart clients and fuzzers read as a text field
+    depth: Annotated[UploadFile, File(description="PNG, 16-bit, one channel, 0 = no measurement; registered "
                                                          "to rgb, same field of view, any resolution. Optional: a "
                                                          "frame without it gets no pose from the methods of this "
-                                                         "service (failed, reason depth_mostly_missing)")] = None,
+                                                         "service (failed, reason depth_mostly_missing)")] = None,  # type: ignore[assignment]
     depth_scale: Annotated[float, Form(description="depth units per metre")] = 1000.0,
     method: Annotated[str | None, Form(description="a name from the scene's methods (default: the service's "
                                                    "configured method); another name is 422")] = None,

@@ -212,12 +212,16 @@ def test_real_bomb_under_configured_pixel_limit(make_app, room, frame, tally):
 
 def test_missing_fields(localize_client, frame, tally):
     c = localize_client
-    for missing in ("rgb", "depth", "fx", "fy", "cx", "cy"):
+    for missing in ("rgb", "fx", "fy", "cx", "cy"):
         files = {k: v for k, v in frame.files().items() if k != missing}
         data = {k: v for k, v in frame.form().items() if k != missing}
         r = c.post("/scenes/room/localize", files=files, data=data)
         tally.add("missing fields", LOCALIZE, r.status_code)
         assert_clean_error(r, 422, f"'{missing}' is required")
+    # depth is optional (a colour-only frame): no pose, not an error
+    r = c.post("/scenes/room/localize", files={"rgb": frame.files()["rgb"]}, data=frame.form())
+    tally.add("missing fields", LOCALIZE, r.status_code)
+    assert r.status_code == 200 and r.json()["status"] == "failed", r.text
     r = c.post("/scenes/room/localize")
     tally.add("missing fields", LOCALIZE, r.status_code)
     assert_clean_error(r, 422, "required")
