@@ -247,6 +247,15 @@ def level_slices() -> list[slice]:
     return out
 
 
+def axis_rotation(axis: int, angle: float) -> np.ndarray:
+    """(3, 3) rotation by angle (radians) about coordinate axis 0, 1 or 2 (x, y, z)."""
+    c, s = np.cos(angle), np.sin(angle)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    r = np.eye(3)
+    r[i, i], r[i, j], r[j, i], r[j, j] = c, -s, s, c
+    return r
+
+
 def rotation_error_deg(r_a: np.ndarray, r_b: np.ndarray) -> float:
     """Angle of r_a^T r_b in degrees."""
     cos = (np.trace(r_a.T @ r_b) - 1.0) / 2.0

@@ -20,7 +20,7 @@ from typing import Any, ClassVar, Generic, TypeVar
 
 import numpy as np
 
-from core.geometry import Intrinsics, rotation_error_deg
+from core.geometry import Intrinsics, axis_rotation, rotation_error_deg
 from core.gravity import TOLERANCE_DEG, Gravity
 from core.mesh import MeshArrays
 from core.timing import StageClock
@@ -69,19 +69,11 @@ class Prior:
                 out.append(moved)
         for axis in range(3):
             for sign in (-1.0, 1.0):
-                r = _axis_rotation(axis, sign * turn)
+                r = axis_rotation(axis, sign * turn)
                 turned = self.world_from_camera.copy()
                 turned[:3, :3] = self.world_from_camera[:3, :3] @ r
                 out.append(turned)
         return np.stack(out)
-
-
-def _axis_rotation(axis: int, angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    r = np.eye(3)
-    r[i, i], r[i, j], r[j, i], r[j, j] = c, -s, s, c
-    return r
 
 
 @dataclass

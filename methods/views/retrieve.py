@@ -24,7 +24,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from core.geometry import Intrinsics, rotation_error_deg, transform_points
+from core.geometry import Intrinsics, axis_rotation, rotation_error_deg, transform_points
 from core.gravity import TOLERANCE_DEG, Gravity, rotations_between
 from core.icp import (
     IcpConfig,
@@ -355,9 +355,8 @@ def rolled_candidates(views: PreparedViews, depth: np.ndarray, color: np.ndarray
     per = max(1, cfg.roll_candidates // max(len(cfg.rolls_deg), 1))
     out = []
     for roll in cfg.rolls_deg:
-        a = np.radians(roll)
         turn = np.eye(4)
-        turn[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+        turn[:3, :3] = axis_rotation(2, np.radians(roll))
         query = query_thumbnail(depth, color, intr, turn[:3, :3])
         out.append(views.poses[distinct(views, nearest_views(views, query, cfg), per, cfg.separation)] @ turn)
     return np.concatenate(out) if out else np.zeros((0, 4, 4))
