@@ -254,15 +254,16 @@ def speed_rows(steps: dict[str, Step], kept: Kept | None = None) -> list[str]:
     out = ["| what | figure | command |", "| --- | --- | --- |"]
     shown: set[str] = set()
 
-    def load(path: str | None) -> dict[str, Any] | None:
-        """The step's output; where it is missing, the earlier page's rows of the step go in
-        its place (`kept`)."""
+    def load(key: str) -> dict[str, Any] | None:
+        """The output of step `key` (None when the plan has no such step); where it is
+        missing, the earlier page's rows of the step go in its place (`kept`)."""
+        if key not in steps:
+            return None
+        path = steps[key].out
         fig = _load(path)
-        if fig is None and kept is not None and path in kept.speed:
-            step = next(k for k, st in steps.items() if st.out == path)
-            if step not in kept.used:
-                out.extend(kept.speed[path])
-                kept.used.append(step)
+        if fig is None and kept is not None and path in kept.speed and key not in kept.used:
+            out.extend(kept.speed[path])
+            kept.used.append(key)
         return fig
 
     def command(key: str) -> str:
@@ -275,29 +276,29 @@ def speed_rows(steps: dict[str, Step], kept: Kept | None = None) -> list[str]:
     for key, label in (("bench-stages", "one localisation in process, default method"),
                        ("bench-stages-gatsloc", "one localisation in process, `gatsloc`"),
                        ("bench-stages-paper", "one localisation in process, `paper`")):
-        fig = load(steps[key].out) if key in steps else None
+        fig = load(key)
         if fig:
             stages = ", ".join(f"{k} {v['median']:.1f}" for k, v in fig.get("stages_ms", {}).items())
             out.append(f"| {label} ({fig.get('frames')} frames) | {_ms(fig.get('total_ms'))}; stages (median ms): "
                        f"{stages} | {command(key)} |")
-    fig = load(steps["bench-http"].out) if "bench-http" in steps else None
+    fig = load("bench-http")
     for r in (fig or {}).get("runs", []):
         if "latency_ms" in r:
             out.append(f"| HTTP, {r['workers']} worker(s), concurrency {r['concurrency']} | {_ms(r['latency_ms'])}; "
                        f"{r['requests_per_s']:.1f} localisations/s, errors {sum((r.get('errors') or {}).values())} | "
                        f"{command('bench-http')} |")
     for key, what in (("bench-registration", "registration"), ("bench-learn", "`gatsloc` learning (its whole record)")):
-        fig = load(steps[key].out) if key in steps else None
+        fig = load(key)
         for r in (fig or {}).get("sizes", []):
             held = r.get("rss_held_mb")
             out.append(f"| {what}, {r['vertices']} vertices | {r['total_ms'] / 1000:.1f} s; a worker holds "
                        f"{_f(held, 0)} MB; {_f(r.get('record_arrays_mb'), 0)} MB in the store | {command(key)} |")
-    fig = load(steps["bench-scenes"].out) if "bench-scenes" in steps else None
+    fig = load("bench-scenes")
     for name, p in (fig or {}).get("phases", {}).items():
         out.append(f"| {fig['scenes']} scenes in Redis, {fig['workers']} workers, phase {name} | "
                    f"{_ms(p['latency_ms'])}; scene lookup {_ms(p.get('server_scene_ms'))}; cache misses "
                    f"{p.get('cache_misses')} | {command('bench-scenes')} |")
-    fig = load(steps["bench-jobs"].out) if "bench-jobs" in steps else None
+    fig = load("bench-jobs")
     for name, p in (fig or {}).get("phases", {}).items():
         regs = p.get("registrations_completed")
         during = f"; {regs} registrations ended during it, {p['registration_run_s_mean']:.1f} s each" if regs else ""
@@ -310,7 +311,7 @@ def speed_rows(steps: dict[str, Step], kept: Kept | None = None) -> list[str]:
     for key, what in (("bench-track", "tracking, a generated room's walk (synth --cameras tracked)"),
                       ("bench-track-http", "tracking over HTTP (reloc.client), the same walk"),
                       ("bench-track-kitchen", "tracking, the kitchen's test frames at 10 Hz")):
-        fig = load(steps[key].out) if key in steps else None
+        fig = load(key)
         if fig:
             g, t, wr = fig["global"], fig["tracked"], fig["wrong_prior"]
             where = "" if fig.get("http") else ", in process"
@@ -320,7 +321,7 @@ def speed_rows(steps: dict[str, Step], kept: Kept | None = None) -> list[str]:
                        f"5 deg) {_f(g['pose_5cm_5deg'])}; the last `ok` answer as prior: {_ms(t['ms'])} "
                        f"({_f(t['from_prior'])} from the prior: {_ms(t['ms_from_prior'])}), {_f(t['pose_5cm_5deg'])}; "
                        f"a prior 1 m and 45 deg off: {wr['answers_changed']} answers changed | {command(key)} |")
-    fig = load(steps["bench-fuse"].out) if "bench-fuse" in steps else None
+    fig = load("bench-fuse")
     if fig:
         out.append(f"| registration from a scan archive (no mesh), the kitchen's {fig['scan_frames']} frames "
                    f"({fig['archive_mib']:.0f} MiB) | {fig['register_s']:.1f} s, {fig['fused_vertices']} vertices; "
