@@ -57,10 +57,6 @@ def map_case(_context, case):
                 body["semantic_mesh"] = _file("semantic.ply")
         case.body = body
     elif case.method.upper() == "POST" and "rgb" in body and _pick(body.get("rgb"), 3):
-        # the real frame, without the optional fields whose fuzzed text is never valid JSON or a
-        # method's name (they would make every swapped case a 422 before the frame is read)
-        body = {k: v for k, v in body.items() if k not in ("prior", "gravity", "method", "prior_radius_m",
-                                                             "prior_angle_deg", "prior_only", "depth_scale")}
         body = {**body, "rgb": _file("rgb.png"), "depth": _file("depth.png")}
         if _pick(body.get("fx"), 2):  # the frame's own intrinsics, else the fuzzed ones stay
             body.update(json.loads((_FILES / "intrinsics.json").read_text()))
