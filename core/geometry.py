@@ -158,8 +158,15 @@ def backproject_depth(depth: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, 
     Returns points (M, 3) float32 in the camera frame and the (H, W) bool mask of valid pixels.
     """
     valid = np.isfinite(depth) & (depth > 0)
-    rays = pixel_rays(intr)
-    pts = rays[valid] * depth[valid][:, None].astype(np.float32)
+    rows, cols = np.nonzero(valid)
+    z = depth[rows, cols].astype(np.float32)
+    # the rays of the valid pixels only, one coordinate at a time (as `pixel_rays` computes them)
+    u = (np.arange(intr.width, dtype=np.float32) + 0.5 - intr.cx) / intr.fx
+    v = (np.arange(intr.height, dtype=np.float32) + 0.5 - intr.cy) / intr.fy
+    pts = np.empty((len(z), 3), np.float32)
+    np.multiply(u[cols], z, out=pts[:, 0])
+    np.multiply(v[rows], z, out=pts[:, 1])
+    pts[:, 2] = z
     return pts, valid
 
 

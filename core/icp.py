@@ -445,13 +445,19 @@ def icp_source_points(depth: np.ndarray, intr: Intrinsics, config: IcpConfig | N
 
 def voxel_downsample(points: np.ndarray, voxel: float, max_points: int, rng: np.random.Generator) -> np.ndarray:
     """(N, 3) -> sorted indices of the points kept: one (the first) per voxel, then a random
-    subset of max_points."""
+    subset of max_points. The voxel keys are built one coordinate at a time (see
+    `coordinate_dot`)."""
     if len(points) == 0:
         return np.zeros(0, np.int64)
-    keys = np.floor(points / voxel).astype(np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    flat = None
+    for axis in range(3):
+        key = np.floor(points[:, axis] / voxel).astype(np.int64)
+        key -= key.min()
+        if flat is None:
+            flat = key
+        else:
+            flat *= int(key.max()) + 1
+            flat += key
     _, first = np.unique(flat, return_index=True)
     keep = np.sort(first)
     if len(keep) > max_points:

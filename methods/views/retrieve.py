@@ -587,10 +587,11 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
     cost, fitness, rmse = fit_cost(pose, source, target, cfg.icp.fit_threshold, cfg.icp.search_radius, exact=True)
     agree = 0.0 if source_luma is None else \
         photometric_agreement(pose, source, source_luma, target, cfg.icp.fit_threshold)
+    margin = _margin(pose, verified, costs, small, small_luma, cfg, score)
+    bound = constraint(pose, source, target, cfg.icp.fit_threshold)
+    lap("confidence")   # the confidence model's features of the answer
     return RetrieveOutcome(pose, fitness, rmse, cost, int(round(fitness * len(source))),
-                           keep[np.argsort(costs, kind="stable")], len(source),
-                           agree, _margin(pose, verified, costs, small, small_luma, cfg, score),
-                           constraint(pose, source, target, cfg.icp.fit_threshold), times)
+                           keep[np.argsort(costs, kind="stable")], len(source), agree, margin, bound, times)
 
 
 def constraint(pose: np.ndarray, source: np.ndarray, target: IcpTarget, threshold: float) -> float:
