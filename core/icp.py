@@ -449,15 +449,12 @@ def voxel_downsample(points: np.ndarray, voxel: float, max_points: int, rng: np.
     `coordinate_dot`)."""
     if len(points) == 0:
         return np.zeros(0, np.int64)
-    flat = None
+    flat = np.zeros(len(points), np.int64)
     for axis in range(3):
         key = np.floor(points[:, axis] / voxel).astype(np.int64)
         key -= key.min()
-        if flat is None:
-            flat = key
-        else:
-            flat *= int(key.max()) + 1
-            flat += key
+        flat *= int(key.max()) + 1
+        flat += key
     _, first = np.unique(flat, return_index=True)
     keep = np.sort(first)
     if len(keep) > max_points:

@@ -133,13 +133,16 @@ class Registration:
     """What a scene is registered from. mesh: the validated mesh; model: the installed model
     the scene is registered with (methods that read networks use it); keyframes: real frames of
     the scene with known poses, [(colour or None, depth, intrinsics, world_from_camera)], that
-    methods may learn from; progress: called by a method's `prepare` with the fraction of its
-    own work done (0..1), as often as it likes: a job's progress and ETA come from it, and a
-    cancelled job stops there (the callback raises)."""
+    methods may learn from; scan_poses: (S, 4, 4) world_from_camera of the scan that came with
+    the mesh or that it was fused from (none: (0, 4, 4)), where cameras are known to go;
+    progress: called by a method's `prepare` with the fraction of its own work done (0..1), as
+    often as it likes: a job's progress and ETA come from it, and a cancelled job stops there
+    (the callback raises)."""
 
     mesh: MeshArrays
     model: str = ""
     keyframes: list[tuple[np.ndarray | None, np.ndarray, Intrinsics, np.ndarray]] = field(default_factory=list)
+    scan_poses: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
     progress: Callable[[float], None] = field(default=lambda _fraction: None, repr=False)
 
 

@@ -143,9 +143,10 @@ def fast_registration(monkeypatch):
 
     real = service.jobs.work.prepare_record
 
-    def prepare_record(mesh, methods, scene_id="scene", model="", keyframes=None, timing_ms=None, progress=None):
-        if keyframes:
-            return real(mesh, methods, scene_id, model, keyframes, timing_ms, progress)
+    def prepare_record(mesh, methods, scene_id="scene", model="", keyframes=None, timing_ms=None, progress=None,
+                       scan_poses=None):
+        if keyframes or scan_poses is not None:
+            return real(mesh, methods, scene_id, model, keyframes, timing_ms, progress, scan_poses)
         digest = hashlib.sha1()
         for arr in (mesh.vertices, mesh.faces, mesh.colors, mesh.semantic_colors, mesh.movable, mesh.up):
             a = np.ascontiguousarray(arr) if arr is not None else np.zeros(0)

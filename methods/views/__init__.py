@@ -90,7 +90,8 @@ class Views(Method[ViewsConfig, ViewsState]):
         mesh = registration.mesh
         # rendering the views is most of the work; the nearest-point tables the rest
         index = build_view_index(mesh.vertices, mesh.faces, mesh.colors, mesh.up, self.config.index,
-                                 progress=lambda f: registration.progress(0.8 * f))
+                                 progress=lambda f: registration.progress(0.8 * f),
+                                 scan_poses=registration.scan_poses)
         if registration.keyframes:
             index = concatenate(index, keyframe_index(registration.keyframes))
         coarse_depth, coarse_color = coarse_thumbnails(index)

@@ -22,6 +22,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from core.geometry import Intrinsics, look_along, pixel_rays
+from core.icp import voxel_downsample
 from core.render import MeshRenderer
 
 THUMB_WIDTH, THUMB_HEIGHT = 32, 24
@@ -39,6 +40,9 @@ class ViewIndexConfig:
     pitches_deg: tuple[float, ...] = (-30.0, -12.0, 8.0)
     height_range: tuple[float, float] = (0.8, 1.8)
     min_clearance: float = 0.3
+    # the centres of a scan's cameras (`Registration.scan_poses`), one per cube of this side
+    # (metres) and at most `positions` of them, are eyes too: where cameras are known to go
+    scan_eye_spacing: float = 0.25
     min_valid: float = 0.6      # fraction of a view's pixels that must hit the mesh
     batch_views: int = 256      # views per ray-casting call
     seed: int = 0
@@ -175,10 +179,10 @@ def up_basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def virtual_poses(vertices: np.ndarray, up: np.ndarray, renderer: MeshRenderer, positions: int, yaws: int,
                   pitches_deg: tuple[float, ...], height_range: tuple[float, float], margin: float = 1.0,
-                  min_clearance: float = 0.3, seed: int = 0) -> np.ndarray:
+                  min_clearance: float = 0.3, seed: int = 0, extra_eyes: np.ndarray | None = None) -> np.ndarray:
     """(P, 4, 4) world_from_camera of virtual views of a mesh: `positions` camera centres x
-    `yaws` headings x the pitches (degrees), eye-major. Shared by the view index and the
-    render-and-retrieve baseline.
+    `yaws` headings x the pitches (degrees), eye-major, after the `extra_eyes` (E, 3) given
+    (taken as they are). Shared by the view index and the render-and-retrieve baseline.
 
     Positions: uniform in the horizontal extent of the mesh plus a margin, height above the
     floor (1st percentile along up) in height_range, at least min_clearance from every
@@ -216,6 +220,8 @@ def virtual_poses(vertices: np.ndarray, up: np.ndarray, renderer: MeshRenderer, 
         if len(eyes) >= positions:
             break
     eyes_arr = np.asarray(eyes[: positions]).reshape(-1, 3)
+    if extra_eyes is not None and len(extra_eyes):
+        eyes_arr = np.concatenate([np.asarray(extra_eyes, np.float64).reshape(-1, 3), eyes_arr])
     yaw = np.linspace(0, 2 * np.pi, yaws, endpoint=False)
     pitch = np.radians(np.asarray(pitches_deg, np.float64))
     horiz = np.cos(yaw)[:, None] * e1 + np.sin(yaw)[:, None] * e2                      # (Y, 3)
@@ -225,15 +231,29 @@ def virtual_poses(vertices: np.ndarray, up: np.ndarray, renderer: MeshRenderer, 
     return look_along(np.repeat(eyes_arr, n_dir, axis=0), np.tile(fwd.reshape(-1, 3), (len(eyes_arr), 1)), u)
 
 
+def scan_eyes(scan_poses: np.ndarray | None, spacing: float, most: int, seed: int = 0) -> np.ndarray:
+    """(E, 3) centres of a scan's cameras (S, 4, 4), one per cube of side `spacing` (the
+    first), at most `most` of them (a random subset); (0, 3) without a scan or a spacing."""
+    if scan_poses is None or len(scan_poses) == 0 or spacing <= 0:
+        return np.zeros((0, 3))
+    centres = np.asarray(scan_poses, np.float64).reshape(-1, 4, 4)[:, :3, 3]
+    centres = centres[np.isfinite(centres).all(axis=1)]
+    kept: np.ndarray = centres[voxel_downsample(centres, spacing, most, np.random.default_rng(seed))]
+    return kept
+
+
 def build_view_index(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None, up: np.ndarray,
                      config: ViewIndexConfig | None = None, renderer: MeshRenderer | None = None,
-                     progress: Callable[[float], None] | None = None) -> ViewIndex:
+                     progress: Callable[[float], None] | None = None,
+                     scan_poses: np.ndarray | None = None) -> ViewIndex:
     """Render the view index of a mesh (world frame, metres; up (3,) against gravity);
-    progress: as render_views'."""
+    progress: as render_views'; scan_poses: (S, 4, 4) cameras of a scan of the scene, whose
+    centres join the eyes (`ViewIndexConfig.scan_eye_spacing`)."""
     cfg = config or ViewIndexConfig()
     renderer = renderer or MeshRenderer(vertices, faces, colors)
     poses = virtual_poses(vertices, up, renderer, cfg.positions, cfg.yaws, cfg.pitches_deg, cfg.height_range,
-                          min_clearance=cfg.min_clearance, seed=cfg.seed)
+                          min_clearance=cfg.min_clearance, seed=cfg.seed,
+                          extra_eyes=scan_eyes(scan_poses, cfg.scan_eye_spacing, cfg.positions, cfg.seed))
     if len(poses) == 0:
         return ViewIndex.empty()
     depth, color = render_views(renderer, poses, cfg.batch_views, progress)

@@ -22,7 +22,7 @@ from core.timing import StageClock
 from methods.base import DEFAULT_MODEL, Method, MethodUnavailable, Registration
 from service.errors import NotReady, UnknownModel
 from service.jobs.base import Cancelled, Failure, JobFinished, JobNotFound, JobQueue, Tracker
-from service.scene.frames import ArchiveError, read_scan
+from service.scene.frames import ArchiveError, Scan, read_scan
 from service.scene.load import MeshError, load_scene_mesh, parse_up
 from service.scene.registration import prepare_artifacts, prepare_record
 from service.settings import Settings
@@ -106,7 +106,9 @@ class Registrar:
         written unless every step succeeded. Returns (SceneInfo, replaced)."""
         t0 = time.perf_counter()
         model_name = self.model_name(upload.model)
-        scene_mesh, keyframes = self._mesh(upload, progress)
+        scene_mesh, scan = self._mesh(upload, progress)
+        keyframes = scan.keyframes() if scan is not None and upload.mesh is not None else []
+        scan_poses = None if scan is None else np.stack([f.world_from_camera for f in scan.frames])
         # a scan's reading and fusion take the first 30 % of the job, a mesh's parsing 5 %
         start = 0.3 if upload.frames is not None else 0.05
         progress(start)
@@ -115,7 +117,7 @@ class Registrar:
         now = [m for name, m in self.methods.items() if name not in self.learned]
         try:
             record = prepare_record(scene_mesh, now, upload.scene_id, model_name, keyframes, timing_ms=steps,
-                                    progress=progress.part(start, 0.95))
+                                    progress=progress.part(start, 0.95), scan_poses=scan_poses)
         except MethodUnavailable as exc:
             raise NotReady(str(exc)) from exc
         version, replaced = self.store.put(record, if_absent=upload.if_absent, claim=claim)
@@ -126,16 +128,18 @@ class Registrar:
             "total_ms": round((time.perf_counter() - t0) * 1000, 1)})
         return record.info(), replaced
 
-    def _mesh(self, upload: Upload, progress: Tracker) -> tuple[SceneMesh, list[Any]]:
-        """The upload's mesh, and its scan's frames as keyframes; with a scan and no mesh, the
-        mesh fused from the scan (its up from the cameras unless `up` is given), no keyframes."""
+    def _mesh(self, upload: Upload, progress: Tracker) -> tuple[SceneMesh, Scan | None]:
+        """The upload's mesh and its scan (None without frames); with a scan and no mesh, the
+        mesh fused from the scan (its up from the cameras unless `up` is given). The scan's
+        frames are keyframes only beside a mesh of its own: the frames that fused a mesh are
+        the mesh's appearance already, while their poses tell every registration where cameras go."""
         scan = None
         if upload.frames is not None:
             scan = read_scan(upload.frames, progress=progress.part(0.0, 0.1))
         if upload.mesh is not None:
             mesh = load_scene_mesh(upload.mesh, upload.mesh_name, upload.semantic, upload.semantic_name,
                                    upload.dynamic_classes, upload.up, self.settings.max_vertices)
-            return mesh, scan.keyframes() if scan is not None else []
+            return mesh, scan
         if scan is None:
             raise MeshError("a registration needs a mesh or frames")
         poses = np.stack([f.world_from_camera for f in scan.frames])
@@ -147,7 +151,7 @@ class Registrar:
             raise ArchiveError(f"the fused mesh has {len(vertices)} vertices, more than the "
                                f"{self.settings.max_vertices} allowed")
         up = parse_up(upload.up) if upload.up else up_from_poses(poses)
-        return SceneMesh(vertices, faces, colors, np.zeros_like(colors), np.zeros(len(vertices), bool), up), []
+        return SceneMesh(vertices, faces, colors, np.zeros_like(colors), np.zeros(len(vertices), bool), up), scan
 
     def learn(self, scene_id: str, version: int, progress: Tracker, claim: str | None = None) -> dict[str, Any]:
         """Prepare the methods that learn for `version` and add their artifacts to it; its

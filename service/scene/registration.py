@@ -21,17 +21,19 @@ log = logging.getLogger("reloc.registration")
 
 def prepare_record(mesh: SceneMesh, methods: list[Method[Any, Any]], scene_id: str = "scene", model: str = "",
                    keyframes: list[Any] | None = None, timing_ms: dict[str, float] | None = None,
-                   progress: Callable[[float], None] | None = None) -> SceneRecord:
+                   progress: Callable[[float], None] | None = None,
+                   scan_poses: np.ndarray | None = None) -> SceneRecord:
     """Everything the store keeps of one scene version: the mesh with its normals, static mask
     and semantic colours, and the artifacts of each of `methods` (in order: a composition after
     its parts). timing_ms, when given, receives the time per step; progress, the fraction of
-    the whole done (each method an equal share)."""
+    the whole done (each method an equal share); keyframes and scan_poses: see Registration."""
     clock = StageClock(timing_ms)
     arrays = MeshArrays.of(mesh)
     if arrays.semantic_colors is not None:
         arrays = dataclasses.replace(arrays, semantic_colors=np.ascontiguousarray(arrays.semantic_colors, np.uint8))
     clock.lap("normals")
-    artifacts = prepare_artifacts(Registration(arrays, model, list(keyframes or [])), methods, clock, progress)
+    poses = np.zeros((0, 4, 4)) if scan_poses is None else np.asarray(scan_poses, np.float64).reshape(-1, 4, 4)
+    artifacts = prepare_artifacts(Registration(arrays, model, list(keyframes or []), poses), methods, clock, progress)
     record = SceneRecord(scene_id, model, arrays, datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ"), artifacts)
     record.check()
     return record

@@ -11,7 +11,14 @@ from core.geometry import Intrinsics, look_at, rotation_error_deg
 from core.gravity import Gravity
 from core.icp import IcpTarget, NearestGrid, batch_score, icp_source_points
 from core.render import MeshRenderer
-from methods.views.index import THUMB_HEIGHT, THUMB_WIDTH, VIEW_INTRINSICS, ViewIndexConfig, build_view_index
+from methods.views.index import (
+    THUMB_HEIGHT,
+    THUMB_WIDTH,
+    VIEW_INTRINSICS,
+    ViewIndexConfig,
+    build_view_index,
+    scan_eyes,
+)
 from methods.views.retrieve import (
     PreparedViews,
     RetrieveConfig,
@@ -64,6 +71,37 @@ def _normals(v, f):
     m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v.astype(np.float64)), o3d.utility.Vector3iVector(f))
     m.compute_vertex_normals()
     return np.asarray(m.vertex_normals)
+
+
+def test_scan_eyes_keep_one_camera_per_cube_and_at_most_the_cap():
+    # a walk of 81 cameras 2.5 cm apart along x: 2 m, so 9 cubes of 0.25 m
+    poses = np.tile(np.eye(4), (81, 1, 1))
+    poses[:, 0, 3] = np.linspace(-1.0, 1.0, 81)
+    poses[:, 2, 3] = 1.2
+    eyes = scan_eyes(poses, 0.25, 100)
+    assert 8 <= len(eyes) <= 9
+    assert np.isin(eyes[:, 0], poses[:, 0, 3]).all()
+    assert len(np.unique(np.floor(eyes[:, 0] / 0.25))) == len(eyes)
+    assert len(scan_eyes(poses, 0.25, 4)) == 4
+    poses[3, :3, 3] = np.nan
+    assert np.isfinite(scan_eyes(poses, 0.05, 100)).all()
+    assert scan_eyes(None, 0.25, 10).shape == (0, 3) and scan_eyes(poses, 0.0, 10).shape == (0, 3)
+
+
+def test_the_cameras_of_a_scan_are_eyes_of_the_index(room):
+    v, f, c, renderer = room[:4]
+    # two cameras where a sparse index of random eyes has none: near the red wall, low down
+    scan = np.stack([look_at(np.array([1.9, 1.4, -0.9]), np.array([0.0, 0.0, -0.9]), UP),
+                     look_at(np.array([-1.9, -1.4, 0.8]), np.array([0.0, 0.0, 0.0]), UP)])
+    cfg = ViewIndexConfig(positions=4)
+    plain = build_view_index(v, f, c, UP, cfg, renderer)
+    index = build_view_index(v, f, c, UP, cfg, renderer, scan_poses=scan)
+    for eye in scan[:, :3, 3]:
+        assert np.linalg.norm(plain.world_from_camera[:, :3, 3] - eye, axis=1).min() > 0.3
+        at_eye = np.linalg.norm(index.world_from_camera[:, :3, 3] - eye, axis=1) < 1e-4
+        # every heading of the index at the camera (those that see enough of the room)
+        assert at_eye.sum() >= cfg.yaws
+    assert len(index) >= len(plain) + 2 * cfg.yaws
 
 
 def test_view_index_matches_single_renders(room):
