@@ -129,3 +129,30 @@ def roc_auc(scores: Sequence[float], labels: Sequence[bool]) -> float:
         i = j + 1
     ranks[order] = r
     return float((ranks[: len(pos)].sum() - len(pos) * (len(pos) + 1) / 2.0) / (len(pos) * len(neg)))
+
+
+def precision_coverage_auc(scores: Sequence[float], labels: Sequence[bool]) -> float:
+    """Area under the precision-against-coverage curve, as the map-free benchmark scores a
+    confidence: frames ranked by score, highest first; at each coverage k / N the precision
+    is the share of the k best-ranked frames that are right, and the area is its mean over
+    k = 1..N. Frames of equal score count in random order (the expected precision). It is
+    highest, for a given share of right frames, when every right frame outranks every wrong
+    one, and that share when the score says nothing; nan without frames."""
+    s = np.asarray(scores, dtype=np.float64)
+    y = np.asarray(labels, dtype=np.float64)
+    if len(s) == 0:
+        return float("nan")
+    s = np.where(np.isfinite(s), s, -np.inf)
+    order = np.argsort(-s, kind="mergesort")
+    s, y = s[order], y[order]
+    # tie groups: [start, end) of each run of equal scores
+    starts = np.flatnonzero(np.r_[True, s[1:] != s[:-1]])
+    ends = np.r_[starts[1:], len(s)]
+    right_before = np.r_[0.0, np.cumsum(y)][starts]
+    right_in = np.add.reduceat(y, starts)
+    size = (ends - starts).astype(np.float64)
+    k = np.arange(1, len(s) + 1, dtype=np.float64)
+    group = np.repeat(np.arange(len(starts)), (ends - starts))
+    within = k - starts[group]                      # 1..n inside each group
+    expected_right = right_before[group] + within * right_in[group] / size[group]
+    return float(np.mean(expected_right / k))

@@ -162,8 +162,12 @@ def _flags(s: dict[str, Any]) -> str:
         return ""
     wrong = f.get("wrong_ok", 0) + f.get("wrong_limited", 0)
     right = f.get("right_ok", 0) + f.get("right_limited", 0)
+    frames = s.get("frames") or 0
+    share = f" ({100.0 * f.get('wrong_ok', 0) / frames:.1f} % of the frames)" if frames else ""
+    auc = s.get("precision_coverage_auc")
     return (f"{f.get('wrong_limited', 0)} of {wrong} wrong, {f.get('right_limited', 0)} of {right} right; "
-            f"wrong but `ok`: {f.get('wrong_ok', 0)}")
+            f"wrong but `ok`: {f.get('wrong_ok', 0)}{share}"
+            + ("" if auc is None else f"; precision-coverage AUC {auc:.3f}"))
 
 
 @dataclass
@@ -227,7 +231,7 @@ def _out_of(text: str) -> str | None:
 
 
 def accuracy_table(rows: list[tuple[str, Step]], kept: Kept | None = None) -> list[str]:
-    out = ["| data | method | Pose(5 cm, 5 deg) | median error | flagged `limited` | s a frame | frames |",
+    out = ["| data | method | Pose(5 cm, 5 deg) | median error | flagged `limited`; trust | s a frame | frames |",
            "| --- | --- | --- | --- | --- | --- | --- |"]
     commands = []
     for label, step in rows:
@@ -418,7 +422,9 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None, kep
              "views method's confidence model (`reloc eval ... --calibrate`); the held-out rooms and the kitchen's "
              "test half are used for neither training nor fitting. `gatsloc` and `hybrid` learn each scene from "
              "renders of its mesh in the learn job (`models/gatsloc-grid/MODEL_CARD.md`). Pose(5 cm, 5 deg) is the "
-             "share of frames within both; `flagged` counts the answers that are `limited`.", "",
+             "share of frames within both; `flagged` counts the answers that are `limited`; the precision-coverage "
+             "AUC ranks the frames by confidence and averages the share right among the k most confident over "
+             "every k (the map-free benchmark's score of a confidence; 1 only when every frame is right).", "",
              "## Accuracy", "", *accuracy_table(rows, kept), ""]
     pictures = pictures or []
     if ACCURACY_PNG in pictures:

@@ -21,6 +21,19 @@ def test_roc_auc_known_values():
     assert np.isnan(C.roc_auc([0.1, 0.2], [True, True]))
 
 
+def test_precision_coverage_auc_known_values():
+    # ranked right, right, wrong: precision 1, 1, 2/3 at the three coverages
+    assert C.precision_coverage_auc([0.9, 0.8, 0.1], [True, True, False]) == pytest.approx(8 / 9)
+    # the wrong frame first: 0, 1/2, 2/3
+    assert C.precision_coverage_auc([0.1, 0.8, 0.9], [True, True, False]) == pytest.approx(7 / 18)
+    # a score that says nothing: the share of right frames at every coverage
+    assert C.precision_coverage_auc([0.5] * 4, [True, True, False, False]) == pytest.approx(0.5)
+    # a tie in the middle counts at its expected precision: 1, 3/4, 2/3, 1/2
+    assert C.precision_coverage_auc([0.9, 0.5, 0.5, 0.1], [True, False, True, False]) == pytest.approx(35 / 48)
+    assert C.precision_coverage_auc([1.0, 1.0], [True, True]) == 1.0
+    assert np.isnan(C.precision_coverage_auc([], []))
+
+
 def test_predict_is_a_bounded_sigmoid():
     model = C.ConfidenceModel([1.0, -1.0], 0.0, False, {}, NAMES)
     assert float(model.predict(np.zeros(2))) == pytest.approx(0.5)

@@ -14,11 +14,13 @@ def test_page_has_a_row_per_method_and_the_command_beside_it(tmp_path):
     out = tmp_path / "eval-heldout.json"
     summary = {"pose_5cm_5deg": 0.9875, "median_translation_m": 0.0089, "median_rotation_deg": 0.27,
                "median_seconds_per_frame": 0.031, "frames": 80,
-               "flags": {"right_ok": 74, "right_limited": 5, "wrong_ok": 1, "wrong_limited": 0}}
+               "flags": {"right_ok": 74, "right_limited": 5, "wrong_ok": 1, "wrong_limited": 0},
+               "precision_coverage_auc": 0.9931}
     out.write_text(json.dumps({"methods": {"ours": summary, "paper": {**summary, "pose_5cm_5deg": 0.0}}}))
     step = Step("eval-heldout", ["eval", "data/heldout", "--out", str(out)], str(out))
     text = page([step], "2 cores")
-    assert "| ours | **0.988** | 0.9 cm, 0.27 deg | 0 of 1 wrong, 5 of 79 right; wrong but `ok`: 1 |" in text
+    assert ("| ours | **0.988** | 0.9 cm, 0.27 deg | 0 of 1 wrong, 5 of 79 right; wrong but `ok`: 1 "
+            "(1.2 % of the frames); precision-coverage AUC 0.993 |") in text
     assert "| paper | **0.000** |" in text
     assert f"reloc eval data/heldout --out {out}" in text
 

@@ -18,9 +18,10 @@ def method_summary(records: list[dict]) -> dict:
     out["median_stage_ms"] = median_timings(records)
     confs = [(r.get("confidence", 0.0), r.get("correct", False)) for r in records]
     if confs:
-        from core.confidence import roc_auc
+        from core.confidence import precision_coverage_auc, roc_auc
 
         out["confidence_auc"] = roc_auc([c for c, _ in confs], [y for _, y in confs])
+        out["precision_coverage_auc"] = precision_coverage_auc([c for c, _ in confs], [y for _, y in confs])
         out["flags"] = flag_counts(records)
     return out
 
@@ -54,7 +55,8 @@ def flags_line(name: str, s: dict) -> str | None:
     def part(kind: str) -> str:
         return f"{f[kind + '_limited']} of {f[kind + '_limited'] + f[kind + '_ok']}"
 
-    return (f"  {name}: confidence AUC {_f(s.get('confidence_auc', float('nan')))}; flagged 'limited': "
+    return (f"  {name}: confidence AUC {_f(s.get('confidence_auc', float('nan')))}, precision-coverage AUC "
+            f"{_f(s.get('precision_coverage_auc', float('nan')))}; flagged 'limited': "
             f"{part('wrong')} wrong answers ({part('gross')} off by more than {GROSS_M} m), {part('right')} right ones")
 
 
