@@ -97,17 +97,29 @@ class MeshRenderer:
         return {"depth": t_hit, "triangle": tri, "uv": ans["primitive_uvs"].numpy(),
                 "normal": ans["primitive_normals"].numpy()}
 
-    def cast_many(self, world_from_camera: np.ndarray, rays_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Many small views in one ray-casting call: poses (V, 4, 4), camera rays (P, 3) with
-        z = 1 -> z-depth (V, P) float32 (0 = miss) and colour (V, P, 3) float32 0-255
-        (barycentric mix of the vertex colours; 0 without colours)."""
+    def _cast_views(self, world_from_camera: np.ndarray, rays_camera: np.ndarray) -> dict[str, o3d.core.Tensor]:
+        """open3d's answer for the camera rays (P, 3) of each of the poses (V, 4, 4), V * P rays."""
         poses = np.asarray(world_from_camera, np.float32)
         v, p = len(poses), len(rays_camera)
         rays = np.empty((v, p, 6), np.float32)
         rays[:, :, :3] = poses[:, None, :3, 3]
         # batched matmul, not einsum: a (V, P, 3) einsum here costs as much as the ray cast
         np.matmul(np.asarray(rays_camera, np.float32)[None], poses[:, :3, :3].transpose(0, 2, 1), out=rays[:, :, 3:])
-        ans = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays.reshape(-1, 6)))
+        ans: dict[str, o3d.core.Tensor] = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays.reshape(-1, 6)))
+        return ans
+
+    def depths(self, world_from_camera: np.ndarray, rays_camera: np.ndarray) -> np.ndarray:
+        """`cast_many`'s z-depth (V, P) float32 (0 = miss) alone."""
+        t_hit = self._cast_views(world_from_camera, rays_camera)["t_hit"].numpy()
+        out: np.ndarray = np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)
+        return out.reshape(len(world_from_camera), -1)
+
+    def cast_many(self, world_from_camera: np.ndarray, rays_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Many small views in one ray-casting call: poses (V, 4, 4), camera rays (P, 3) with
+        z = 1 -> z-depth (V, P) float32 (0 = miss) and colour (V, P, 3) float32 0-255
+        (barycentric mix of the vertex colours; 0 without colours)."""
+        v, p = len(world_from_camera), len(rays_camera)
+        ans = self._cast_views(world_from_camera, rays_camera)
         t_hit = ans["t_hit"].numpy()
         hit = np.isfinite(t_hit)
         depth = np.where(hit, t_hit, 0.0).astype(np.float32).reshape(v, p)  # z = 1 rays: t is z

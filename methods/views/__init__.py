@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.icp import NO_GRID, IcpTarget, packed_grid, target_with_grid
+from core.render import MeshRenderer
 from core.timing import StageClock
 from methods.base import (
     DEFAULT_THRESHOLD,
@@ -59,12 +60,13 @@ class ViewsConfig:
 @dataclass
 class ViewsState:
     """What a worker holds of a scene for this method: the view index ready for comparison,
-    the static surfaces' ICP target, and the whole mesh's (None when no vertex is movable:
-    `target` is then the whole mesh)."""
+    the static surfaces' ICP target, the whole mesh's (None when no vertex is movable:
+    `target` is then the whole mesh), and the whole mesh's ray caster (`DepthCheck`)."""
 
     views: PreparedViews
     target: IcpTarget
     full_target: IcpTarget | None
+    renderer: MeshRenderer | None = None
 
 
 class Views(Method[ViewsConfig, ViewsState]):
@@ -123,7 +125,9 @@ class Views(Method[ViewsConfig, ViewsState]):
         a = art.arrays
         index = ViewIndex(a["view_poses"], a["view_depth"], a["view_color"])
         views = PreparedViews.from_index(index, (a["coarse_depth"], a["coarse_color"]))
-        return ViewsState(views, static, full)
+        renderer = scene.shared("renderer", lambda: MeshRenderer(mesh.vertices, mesh.faces, mesh.colors)) \
+            if self.config.retrieve.projective > 0 else None
+        return ViewsState(views, static, full, renderer)
 
     def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
         return self.verify(frame, scene.state(self.name), clock)
@@ -141,7 +145,7 @@ class Views(Method[ViewsConfig, ViewsState]):
         cfg = self.config
         out = localize_by_views(state.views, state.target, frame.color, frame.depth, frame.intrinsics,
                                 np.random.default_rng(cfg.seed), cfg.retrieve, extra_poses, state.full_target,
-                                frame.gravity)
+                                frame.gravity, state.renderer)
         first = verified_outcome(out, frame, clock, correspondences, cfg.confidence_threshold, cfg.ambiguity_margin)
         if first.status == "ok" or first.reason in ("ambiguous", "underconstrained") or frame.gravity is not None \
                 or not cfg.retrieve.rolls_deg:
@@ -158,7 +162,8 @@ class Views(Method[ViewsConfig, ViewsState]):
         if first.world_from_camera is not None:
             poses = np.concatenate([first.world_from_camera[None], poses])
         second = verified_answer(poses, frame, state.target, state.full_target, cfg.retrieve, cfg.seed, rolls,
-                                 correspondences, cfg.confidence_threshold, cfg.ambiguity_margin)
+                                 correspondences, cfg.confidence_threshold, cfg.ambiguity_margin,
+                                 renderer=state.renderer)
         best = second if second.confidence > first.confidence else first
         best.timing_ms = {**first.timing_ms, "rolls": round(sum(rolls.times.values()), 3)}
         return best
@@ -196,11 +201,12 @@ def verified_outcome(out: RetrieveOutcome, frame: Frame, clock: StageClock, corr
 
 def verified_answer(poses: np.ndarray, frame: Frame, target: IcpTarget, full_target: IcpTarget | None,
                     cfg: RetrieveConfig, seed: int, clock: StageClock, correspondences: int, threshold: float,
-                    ambiguity_margin: float, local: bool = False) -> Outcome:
+                    ambiguity_margin: float, local: bool = False, renderer: MeshRenderer | None = None) -> Outcome:
     """The answer of candidate poses (K, 4, 4) for the frame: the best after verification
-    (`verify_poses`), with its confidence and status (`verified_outcome`)."""
+    (`verify_poses`, along the frame's rays too with the scene's `renderer`), with its
+    confidence and status (`verified_outcome`)."""
     out = verify_poses(poses, target, frame.color, frame.depth, frame.intrinsics, np.random.default_rng(seed), cfg,
-                       full_target, clock, frame.gravity)
+                       full_target, clock, frame.gravity, renderer)
     return verified_outcome(out, frame, clock, correspondences, threshold, ambiguity_margin, local)
 
 

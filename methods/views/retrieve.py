@@ -24,7 +24,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from core.geometry import Intrinsics, axis_rotation, rotation_error_deg, transform_points
+from core.geometry import Intrinsics, axis_rotation, pixel_rays, rotation_error_deg, transform_points
 from core.gravity import TOLERANCE_DEG, Gravity, rotations_between
 from core.icp import (
     IcpConfig,
@@ -43,6 +43,7 @@ from core.icp import (
     refine_icp,
     transform_columns,
 )
+from core.render import MeshRenderer
 from core.timing import StageClock
 from methods.views.index import (
     COARSE_FACTOR,
@@ -87,6 +88,10 @@ class RetrieveConfig:
     separation: tuple[float, float] = (0.3, 20.0)
     refine: int = 2
     photometric: float = 0.5   # weight of (1 - luminance correlation) / 2 beside the fit cost
+    # weight of (1 - projective agreement) beside the fit cost of the candidates that reach the
+    # narrow stage (`DepthCheck`), and the width of the grid it compares (pixels)
+    projective: float = 1.0
+    projective_width: int = 40
     verify_points: int = 300
     verify_schedule: tuple[float, ...] = VERIFY_SCHEDULE
     # metres, see slide_search; the long steps catch answers that slid far along a plane
@@ -117,9 +122,10 @@ class RetrieveConfig:
 
 
 def near_config() -> RetrieveConfig:
-    """The verification of poses near the answer (NEAR_SCHEDULE): a tracker's prior."""
+    """The verification of poses near the answer (NEAR_SCHEDULE): a tracker's prior. No
+    projective term: its candidates are all near one place, where the fit tells them apart."""
     return RetrieveConfig(verify_schedule=NEAR_SCHEDULE, narrow_keep=3, narrow_schedule=NEAR_NARROW_SCHEDULE,
-                          refine=1, icp=NEAR_ICP)
+                          refine=1, icp=NEAR_ICP, projective=0.0)
 
 
 @dataclass
@@ -407,15 +413,73 @@ def batch_icp(poses: np.ndarray, source: np.ndarray, target: IcpTarget, schedule
     return pose
 
 
+# A rendered depth agrees with the frame's where it lies within max(metres, share * depth)
+PROJECTIVE_TOLERANCE = (0.05, 0.03)
+
+
+@dataclass
+class DepthCheck:
+    """The frame's depth on a coarse pixel grid, against the mesh rendered along the same rays
+    from candidate poses. The fit cost asks whether each point of the frame lies near some
+    surface, which a view of a floor and a wall passes at every corner of a box-like room;
+    along the rays, the render also shows what the mesh puts in front of or beyond the frame's
+    points (furniture here but not there, a wall nearer or further), and the wrong corner's
+    render disagrees with the frame where the true pose's does not.
+    rays: (P, 3) camera rays with z = 1; depth: (P,) the frame's z-depth there, 0 = none."""
+
+    renderer: MeshRenderer
+    rays: np.ndarray
+    depth: np.ndarray
+    _known: dict[bytes, float] = field(default_factory=dict, repr=False)   # agreement by pose
+
+    @classmethod
+    def of(cls, renderer: MeshRenderer, depth: np.ndarray, intr: Intrinsics, width: int) -> DepthCheck:
+        h, w = depth.shape
+        height = max(2, int(round(width * h / w)))
+        grid = intr.scaled(width, height)
+        rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
+        cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
+        sampled = np.asarray(depth, np.float32)[rows[:, None], cols[None, :]].reshape(-1)
+        return cls(renderer, pixel_rays(grid).reshape(-1, 3), np.where(np.isfinite(sampled), sampled, 0.0))
+
+    def agreement(self, poses: np.ndarray) -> np.ndarray:
+        """(K,) share of the frame's measured grid pixels where the mesh rendered from each of
+        poses (K, 4, 4) lies within PROJECTIVE_TOLERANCE of the measurement; 0 when the frame
+        measured none."""
+        poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
+        seen = self.depth > 0
+        if not seen.any() or len(poses) == 0:
+            return np.zeros(len(poses))
+        keys = [p.tobytes() for p in poses]
+        new = [k for k, key in enumerate(keys) if key not in self._known]
+        if new:   # the answer's own score (the margin) renders a pose the refinement did
+            d = self.depth[seen]
+            rendered = self.renderer.depths(poses[new], self.rays[seen])
+            tol = np.maximum(PROJECTIVE_TOLERANCE[0], PROJECTIVE_TOLERANCE[1] * d)
+            close = ((rendered > 0) & (np.abs(rendered - d) < tol)).mean(axis=1)
+            self._known.update((keys[k], float(c)) for k, c in zip(new, close, strict=True))
+        return np.array([self._known[key] for key in keys])
+
+
 class Scorer:
     """Scores of candidate poses, lower is better (`batch_score` of the static surfaces,
-    weighed with the whole mesh's by cfg.movable_weight when there is a whole mesh), and the
-    target ICP fits (`fit`)."""
+    weighed with the whole mesh's by cfg.movable_weight when there is a whole mesh), the
+    target ICP fits (`fit`), and the projective term of the candidates that reach the narrow
+    stage (`projective`, with a DepthCheck)."""
 
-    def __init__(self, static: IcpTarget, full: IcpTarget | None, cfg: RetrieveConfig) -> None:
+    def __init__(self, static: IcpTarget, full: IcpTarget | None, cfg: RetrieveConfig,
+                 check: DepthCheck | None = None) -> None:
         self.static, self.cfg = static, cfg
         self.full = full if full is not None and cfg.movable_weight > 0 else None
         self.fit = full if full is not None and cfg.movable_icp else static
+        self.check = check if cfg.projective > 0 else None
+
+    def projective(self, poses: np.ndarray) -> np.ndarray:
+        """(K,) cfg.projective * (1 - DepthCheck.agreement) of poses (K, 4, 4); 0 without a check."""
+        if self.check is None:
+            return np.zeros(len(poses))
+        out: np.ndarray = self.cfg.projective * (1.0 - self.check.agreement(poses))
+        return out
 
     def __call__(self, poses: np.ndarray, source: np.ndarray, luma: np.ndarray | None, threshold: float) -> np.ndarray:
         cfg = self.cfg
@@ -491,14 +555,14 @@ def _margin(pose: np.ndarray, candidates: np.ndarray, scores: np.ndarray, source
            or rotation_error_deg(c[:3, :3], pose[:3, :3]) > cfg.separation[1]]
     if not far:
         return 1.0
-    own = score(pose[None], source, luma, cfg.icp.fit_threshold)[0]
+    own = score(pose[None], source, luma, cfg.icp.fit_threshold)[0] + score.projective(pose[None])[0]
     return float(np.clip(np.min(scores[far]) - own, 0.0, 1.0))
 
 
 def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray | None, depth: np.ndarray,
                       intr: Intrinsics, rng: np.random.Generator, config: RetrieveConfig | None = None,
                       extra_poses: np.ndarray | None = None, full_target: IcpTarget | None = None,
-                      gravity: Gravity | None = None) -> RetrieveOutcome:
+                      gravity: Gravity | None = None, renderer: MeshRenderer | None = None) -> RetrieveOutcome:
     """The pose of one RGB-D frame from the scene's views (and any extra candidate poses,
     (E, 4, 4), e.g. from correspondences), verified against the static mesh `target` and,
     when given, the whole mesh `full_target` (module docstring, step 4). With the client's
@@ -530,7 +594,7 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
     clock.lap("retrieve")
     if extra_poses is not None and len(extra_poses):
         init = np.concatenate([init, np.asarray(extra_poses, np.float64).reshape(-1, 4, 4)])
-    out = verify_poses(init, target, color, depth, intr, rng, cfg, full_target, clock, gravity)
+    out = verify_poses(init, target, color, depth, intr, rng, cfg, full_target, clock, gravity, renderer)
     ranked = out.views
     out.views = chosen if out.world_from_camera is None else chosen[ranked[ranked < len(chosen)]]
     return out
@@ -539,7 +603,7 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
 def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, depth: np.ndarray,
                  intr: Intrinsics, rng: np.random.Generator, cfg: RetrieveConfig,
                  full_target: IcpTarget | None = None, clock: StageClock | None = None,
-                 gravity: Gravity | None = None) -> RetrieveOutcome:
+                 gravity: Gravity | None = None, renderer: MeshRenderer | None = None) -> RetrieveOutcome:
     """The best of candidate poses init (K, 4, 4) for one RGB-D frame: each refined by a batched
     ICP on a few hundred of its points and scored, the best `narrow_keep` refined further, the
     best `refine` given the full ICP, the lowest score the answer (module docstring, step 4).
@@ -547,8 +611,11 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
     candidates start turned to agree with it, and an answer that ICP turned further than
     `core.gravity.TOLERANCE_DEG` from it is turned back. ICP is left free in between: turning
     the candidates back after each batched ICP as well pins them to the client's error (a
-    degree or two) and loses right answers."""
-    score = Scorer(target, full_target, cfg)
+    degree or two) and loses right answers. With the scene's `renderer`, the candidates of the
+    narrow stage on are scored along the frame's rays as well (`DepthCheck`)."""
+    check = None if renderer is None or cfg.projective <= 0 else \
+        DepthCheck.of(renderer, depth, intr, cfg.projective_width)
+    score = Scorer(target, full_target, cfg, check)
     fit = score.fit
     clock = clock or StageClock()
     lap, times = clock.lap, clock.times
@@ -568,16 +635,14 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
     costs = score(verified, small, small_luma, 2.0 * cfg.icp.fit_threshold)
     keep = np.argsort(costs, kind="stable")[: cfg.narrow_keep]
     verified = batch_icp(verified[keep], small, fit, cfg.narrow_schedule)
-    costs = score(verified, small, small_luma, cfg.icp.fit_threshold)
+    costs = score(verified, small, small_luma, cfg.icp.fit_threshold) + score.projective(verified)
     lap("verify")
-    best: tuple[int, IcpResult, float] | None = None
-    for i in np.argsort(costs, kind="stable")[: cfg.refine]:
-        res = refine_icp(verified[i], source, fit, cfg.icp)
-        value = score.refined(res, source, source_luma)
-        if best is None or value < best[2]:
-            best = (int(i), res, value)
-    assert best is not None, "RetrieveConfig.refine must be at least 1"
-    i, res, _ = best
+    chosen = np.argsort(costs, kind="stable")[: cfg.refine]
+    assert len(chosen), "RetrieveConfig.refine must be at least 1"
+    refined = [refine_icp(verified[i], source, fit, cfg.icp) for i in chosen]
+    values = np.array([score.refined(res, source, source_luma) for res in refined]) \
+        + score.projective(np.stack([res.world_from_camera for res in refined]))
+    res = refined[int(np.argmin(values))]   # the first of equal values, as candidates are ranked
     pose = res.world_from_camera
     if source_luma is not None and cfg.photometric > 0 and cfg.slide_steps:
         pose = slide_search(pose, source, source_luma, score, cfg)

@@ -11,6 +11,7 @@ import argparse  # noqa: E402
 import sys
 import time
 
+from scenes.synth.rooms import KINDS
 from scenes.synth.writer import write_dataset
 
 
@@ -27,12 +28,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="envelope: the changed configurations' frames are poses anywhere in the room (low, "
                              "high, pitched, rolled) instead of a handheld walk; tracked: a handheld walk sampled "
                              "densely, as a tracking client sends frames (12 frames between its key poses)")
+    parser.add_argument("--kind", choices=KINDS, default="room",
+                        help="room: 3 x 3 m up to 36 m^2; hall: an open-plan hall of 150 m^2 or more "
+                             "(12.5-16 x 8-12 m, 3-4.5 m high)")
 
 
 def run(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     write_dataset(args.out, args.scenes, args.configs, args.frames, args.seed, args.width, args.height,
-                  args.held_out, log=lambda s: print(s, file=sys.stderr, flush=True), cameras=args.cameras)
+                  args.held_out, log=lambda s: print(s, file=sys.stderr, flush=True), cameras=args.cameras,
+                  kind=args.kind)
     print(f"wrote {args.out}: {args.scenes} scenes x {args.configs} configurations x {args.frames} frames "
           f"in {time.monotonic() - t0:.1f} s")
     return 0

@@ -277,20 +277,36 @@ def random_movable_class(rng: np.random.Generator) -> str:
     return str(rng.choice(names, p=p / p.sum()))
 
 
+# What `generate_layout` makes of each kind: a room of 3 x 3 m to 36 m^2, 2.4-3.0 m high;
+# an open-plan hall of 150 m^2 or more (12.5-16 x 8-12 m), 3.0-4.5 m high
+KINDS = ("room", "hall")
+HALL_MIN_AREA = 150.0
+
+
 def generate_layout(rng: np.random.Generator, max_vertices: int = 150_000, min_vertices: int = 30_000,
                     target_vertices: float | None = None, max_size: tuple[float, float] = (7.0, 6.5),
-                    max_spacing: float = 0.042) -> Layout:
-    """A furnished room: size, spacing, shell, static furniture, movable clutter. The mesh
-    density aims at `target_vertices` (random in 50k..115k by default)."""
-    width, depth = rng.uniform(3.0, max_size[0]), rng.uniform(3.0, max_size[1])
-    if width * depth > 36.0:
-        depth = 36.0 / width
-    height = rng.uniform(2.4, 3.0)
+                    max_spacing: float = 0.042, kind: str = "room") -> Layout:
+    """A furnished room (or hall, `KINDS`): size, spacing, shell, static furniture, movable
+    clutter, as many pieces of each as the floor area calls for. The mesh density aims at
+    `target_vertices` (random in 50k..115k by default) within the vertex bounds; a hall's
+    spacing may grow past `max_spacing` to stay within them."""
+    if kind == "hall":
+        width = rng.uniform(12.5, 16.0)
+        depth = rng.uniform(max(8.0, HALL_MIN_AREA / width), 12.0)
+        height = rng.uniform(3.0, 4.5)
+    elif kind == "room":
+        width, depth = rng.uniform(3.0, max_size[0]), rng.uniform(3.0, max_size[1])
+        if width * depth > 36.0:
+            depth = 36.0 / width
+        height = rng.uniform(2.4, 3.0)
+    else:
+        raise ValueError(f"unknown layout kind {kind!r}; one of {', '.join(KINDS)}")
     shell_area = 2 * width * depth + 2 * (width + depth) * height
     target = rng.uniform(50_000, 115_000)
     if target_vertices is not None:
         target = target_vertices
-    spacing = float(np.clip(np.sqrt(1.45 * shell_area / target), 0.025, max_spacing))
+    top = max_spacing if kind == "room" else max(max_spacing, float(np.sqrt(1.45 * shell_area / max_vertices)))
+    spacing = float(np.clip(np.sqrt(1.45 * shell_area / target), 0.025, top))
     state = rng.bit_generator.state
     for _ in range(6):
         rng.bit_generator.state = state  # same layout, different density

@@ -40,10 +40,13 @@ from scenes.synth.configurations import (
 from scenes.synth.objects import CLASSES, dynamic_colors
 from scenes.synth.renderer import FrameRenderer, SensorModel
 from scenes.synth.rooms import Layout, generate_layout, occupancy
-from scenes.synth.trajectories import densified, envelope_poses, handheld_trajectory, interest_points
+from scenes.synth.trajectories import ViewCheck, densified, envelope_poses, handheld_trajectory, interest_points
 
 # frames between two key poses of a 'tracked' walk
 TRACKED_STEP = 12
+# the views a camera keeps, by layout kind: across a hall, far walls lie past a depth sensor's
+# range, so half of a frame with depth in range will do
+VIEW_CHECKS = {"room": ViewCheck(), "hall": ViewCheck(min_valid=0.5, max_range=8.0)}
 
 FORMAT = "reloc-synth"
 UP = [0.0, 0.0, 1.0]
@@ -67,9 +70,10 @@ class SceneSpec:
     configs: list[Configuration]
 
 
-def generate_scene(seed: int, scene_index: int, n_configs: int) -> SceneSpec:
-    """Layout and configurations 01..n_configs of one scene (pure function of its arguments)."""
-    layout = generate_layout(np.random.default_rng([seed, scene_index]))
+def generate_scene(seed: int, scene_index: int, n_configs: int, kind: str = "room") -> SceneSpec:
+    """Layout and configurations 01..n_configs of one scene (pure function of its arguments);
+    kind: `rooms.KINDS`."""
+    layout = generate_layout(np.random.default_rng([seed, scene_index]), kind=kind)
     ref = reference_configuration(np.random.default_rng([seed, scene_index, 1]), layout)
     configs = [ref]
     for c in range(2, n_configs + 1):
@@ -124,8 +128,9 @@ class SequenceWriter:
     """Renders and writes one configuration's sequence of frames."""
 
     def __init__(self, spec: SceneSpec, scene_index: int, ref_arrays: SceneArrays, ref_renderer: MeshRenderer,
-                 cameras: str = "handheld") -> None:
+                 cameras: str = "handheld", kind: str = "room") -> None:
         self.spec, self.scene_index, self.cameras = spec, scene_index, cameras
+        self.check = VIEW_CHECKS[kind]
         self.ref_arrays, self.ref_renderer = ref_arrays, ref_renderer
         self.ref_face_obj = _face_objects(ref_arrays)
 
@@ -141,16 +146,16 @@ class SequenceWriter:
         renderer = FrameRenderer(arrays, config.lighting, detail_seed=seed * 1000 + i)
         occ = occupancy(spec.layout, config.placements)
         if self.cameras == "envelope" and c > 1:
-            poses = envelope_poses(rng, spec.layout.room.height, occ, n_frames, renderer.mesh, intr)
+            poses = envelope_poses(rng, spec.layout.room.height, occ, n_frames, renderer.mesh, intr, self.check)
         elif self.cameras == "tracked" and c > 1:
             # a walk's key poses, TRACKED_STEP frames apart
             keys = handheld_trajectory(rng, (spec.layout.room.width, spec.layout.room.depth), occ,
-                                       max(2, -(-n_frames // TRACKED_STEP) + 1), renderer.mesh, intr,
+                                       max(2, -(-n_frames // TRACKED_STEP) + 1), renderer.mesh, intr, self.check,
                                        targets=interest_points(config.placements))
             poses = densified(keys, TRACKED_STEP)[:n_frames]
         else:
             poses = handheld_trajectory(rng, (spec.layout.room.width, spec.layout.room.depth), occ, n_frames,
-                                        renderer.mesh, intr, targets=interest_points(config.placements))
+                                        renderer.mesh, intr, self.check, targets=interest_points(config.placements))
         folder = os.path.join(root, scene_name(i), sequence_name(i, c))
         os.makedirs(folder, exist_ok=True)
         _write_json(os.path.join(folder, "camera.json"), {
@@ -194,11 +199,13 @@ class SequenceWriter:
 
 
 def write_dataset(root: str, n_scenes: int, n_configs: int, n_frames: int, seed: int, width: int = 640,
-                  height: int = 480, held_out: int = 1, log=print, cameras: str = "handheld") -> dict:
+                  height: int = 480, held_out: int = 1, log=print, cameras: str = "handheld",
+                  kind: str = "room") -> dict:
     """Generate (or finish generating) a dataset; returns the manifest. cameras: 'handheld'
     (every sequence walks a handheld path), 'envelope' (configuration 01 does; the changed
     ones are independent poses over the whole envelope, `trajectories.envelope_poses`) or
-    'tracked' (the changed ones walk a path sampled at a tracker's rate, `densified`)."""
+    'tracked' (the changed ones walk a path sampled at a tracker's rate, `densified`); kind:
+    what each scene is, a room or an open-plan hall (`rooms.KINDS`)."""
     if n_configs < 2:
         raise ValueError("at least two configurations are needed (01 reference, 02 changed)")
     held_out = min(held_out, max(0, n_scenes - 1))
@@ -206,7 +213,8 @@ def write_dataset(root: str, n_scenes: int, n_configs: int, n_frames: int, seed:
     scenes = [scene_name(i) for i in range(1, n_scenes + 1)]
     held = scenes[n_scenes - held_out:] if held_out else []
     manifest = {
-        "format": FORMAT, "version": 1, "seed": seed, "cameras": cameras, "width": width, "height": height,
+        "format": FORMAT, "version": 1, "seed": seed, "cameras": cameras, "kind": kind, "width": width,
+        "height": height,
         "frames_per_sequence": n_frames,
         "up": UP, "train_scenes": [s for s in scenes if s not in held], "held_out_scenes": held,
         "sequences": {sequence_name(i, c): {"scene": scene_name(i), "split": split_of_config(c),
@@ -228,7 +236,7 @@ def write_dataset(root: str, n_scenes: int, n_configs: int, n_frames: int, seed:
              + train_idx[len(held_idx):] + held_idx[len(train_idx):])
     pending = {i for i, _ in todo}
     for i in [i for i in order if i in pending]:
-        spec = generate_scene(seed, i, n_configs)
+        spec = generate_scene(seed, i, n_configs, kind)
         ref_arrays = assemble(spec.layout, spec.configs[0])
         ref_renderer = MeshRenderer(ref_arrays.vertices, ref_arrays.faces)
         r = spec.layout.room
@@ -239,7 +247,7 @@ def write_dataset(root: str, n_scenes: int, n_configs: int, n_frames: int, seed:
             "room": {"width": round(r.width, 4), "depth": round(r.depth, 4), "height": round(r.height, 4),
                      "spacing": round(r.spacing, 4)},
             "held_out": scene_name(i) in held, "configurations": n_configs})
-        writer = SequenceWriter(spec, i, ref_arrays, ref_renderer, cameras)
+        writer = SequenceWriter(spec, i, ref_arrays, ref_renderer, cameras, kind)
         for c in [c for j, c in todo if j == i]:
             info = writer.write(root, c, n_frames, width, height, seed, progress)
             log(f"{sequence_name(i, c)}: {info['vertices']} vertices, {n_frames} frames")

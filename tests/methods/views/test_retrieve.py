@@ -20,6 +20,7 @@ from methods.views.index import (
     scan_eyes,
 )
 from methods.views.retrieve import (
+    DepthCheck,
     PreparedViews,
     RetrieveConfig,
     batch_icp,
@@ -27,6 +28,7 @@ from methods.views.retrieve import (
     nearest_views,
     query_thumbnail,
     turned_query,
+    verify_poses,
     view_cost,
 )
 
@@ -481,3 +483,39 @@ def test_a_local_search_claims_no_margin_it_did_not_measure():
     assert local.confidence_features[3] == 0.0 and local.reason != "ambiguous"
     assert answer(0.5, True).confidence == answer(0.5, False).confidence
     assert answer(0.005, True).reason == "ambiguous"
+
+
+def _mirrored_hall_with_a_box():
+    """A 6 x 4 x 2.6 m box room, mirror-symmetric about x = 0 but for a crate in front of the
+    +x wall; camera A faces the bare -x wall, camera B (A mirrored) the crate."""
+    import trimesh
+
+    walls = trimesh.creation.box(extents=(6.0, 4.0, 2.6))
+    walls.invert()
+    crate = trimesh.creation.box(extents=(0.8, 1.6, 1.2))
+    crate.apply_translation((2.2, 0.0, -1.3 + 0.6))
+    parts = [trimesh.remesh.subdivide_to_size(m.vertices, m.faces, max_edge=0.1) for m in (walls, crate)]
+    v = np.concatenate([parts[0][0], parts[1][0]]).astype(np.float32)
+    f = np.concatenate([parts[0][1], parts[1][1] + len(parts[0][0])]).astype(np.int32)
+    a = look_at(np.array([-1.0, 0.0, 0.0]), np.array([-3.0, 0.0, -0.4]), UP)
+    b = look_at(np.array([1.0, 0.0, 0.0]), np.array([3.0, 0.0, -0.4]), UP)
+    return v, f, a, b
+
+
+def test_the_depth_along_the_rays_tells_a_bare_wall_from_its_twin_with_a_crate():
+    v, f, a, b = _mirrored_hall_with_a_box()
+    renderer = MeshRenderer(v, f)
+    intr = Intrinsics(160.0, 160.0, 79.5, 59.5, 160, 120)
+    depth = renderer.render(a, intr).depth
+    target = IcpTarget.from_arrays(v, _normals(v, f), grid_voxel=0.03)
+    source = icp_source_points(depth, intr)
+    # the frame's points fit the twin's wall and floor as well as the true ones
+    assert batch_score(np.stack([a, b]), source, None, target, 0.03, 0.12, 0.0) == pytest.approx([0.0, 0.0], abs=0.02)
+    check = DepthCheck.of(renderer, depth, intr, 40)
+    agree = check.agreement(np.stack([a, b]))
+    assert agree[0] > 0.97 and agree[1] < agree[0] - 0.1
+    cfg = RetrieveConfig(photometric=0.0, slide_steps=())
+    found = verify_poses(np.stack([b, a]), target, None, depth, intr, np.random.default_rng(0), cfg, renderer=renderer)
+    # at A's place (a view of one wall leaves it free to slide a little along it)
+    assert np.linalg.norm(found.world_from_camera[:3, 3] - a[:3, 3]) < 0.15
+    assert found.margin > 0.05   # the twin is a different place that scores clearly worse
