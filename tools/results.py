@@ -60,6 +60,8 @@ def full_plan(work: str, data: str) -> list[Step]:
         Step("synth-envelope", ["synth", "--out", f"{d}/envelope", "--scenes", "3", "--configs", "2", "--frames", "30",
                                 "--seed", "13", "--held-out", "2", "--cameras", "envelope"],
              done_when=f"{d}/envelope/.complete"),
+        Step("synth-halls", ["synth", "--out", f"{d}/halls", "--kind", "hall", "--scenes", "2", "--configs", "2",
+                             "--frames", "30", "--seed", "21", "--held-out", "1"], done_when=f"{d}/halls/.complete"),
         Step("eval-calib48", [*ev, f"{d}/calib48", "--split", "val", "--methods", "ours", "--fresh",
                               "--out", f"{w}/eval-calib48.json"], f"{w}/eval-calib48.json"),
         Step("eval-heldout", [*ev, f"{d}/heldout", "--split", "test", "--methods", "ours", "gatsloc", "hybrid",
@@ -83,6 +85,14 @@ def full_plan(work: str, data: str) -> list[Step]:
         Step("eval-envelope-preset", [*ev, f"{d}/envelope", "--split", "val", "--methods", "ours",
                                       "--preset", "views=envelope", "--gravity-noise", "2", "--fresh",
                                       "--out", f"{w}/eval-envelope-preset.json"], f"{w}/eval-envelope-preset.json"),
+        Step("eval-halls", [*ev, f"{d}/halls", "--split", "val", "--methods", "ours", "--fresh",
+                            "--out", f"{w}/eval-halls.json"], f"{w}/eval-halls.json"),
+        Step("eval-halls-by-area", [*ev, f"{d}/halls", "--split", "val", "--methods", "ours", "--preset",
+                                    "views=by-area", "--fresh", "--out", f"{w}/eval-halls-by-area.json"],
+             f"{w}/eval-halls-by-area.json"),
+        Step("eval-halls-gravity", [*ev, f"{d}/halls", "--split", "val", "--methods", "ours", "--gravity-noise", "2",
+                                    "--fresh", "--out", f"{w}/eval-halls-gravity.json"],
+             f"{w}/eval-halls-gravity.json"),
         Step("routing-heldout", ["routing", f"{d}/heldout", "--split", "test", "--stride", "6",
                                  "--out", f"{w}/routing-heldout.json", "--figure", f"{w}/routing-heldout.png"],
              f"{w}/routing-heldout.json"),
@@ -110,6 +120,12 @@ def full_plan(work: str, data: str) -> list[Step]:
         Step("bench-registration", ["bench", "registration", *bench_scene, "--sizes", "25000,50000,100000,200000",
                                     "--no-fpfh", "--out", f"{w}/bench-registration.json"],
              f"{w}/bench-registration.json"),
+        Step("bench-http-hall", ["bench", "http", "--data", f"{d}/halls", "--scene", "seq01", "--vertices", "0",
+                                 "--concurrency", "1", "--workers", "1", "--requests", "60",
+                                 "--out", f"{w}/bench-http-hall.json"], f"{w}/bench-http-hall.json"),
+        Step("bench-registration-hall", ["bench", "registration", "--data", f"{d}/halls", "--scene", "seq01",
+                                         "--sizes", "0", "--no-fpfh", "--out", f"{w}/bench-registration-hall.json"],
+             f"{w}/bench-registration-hall.json"),
         Step("bench-learn", ["bench", "registration", *bench_scene, "--sizes", "50000,100000", "--no-fpfh",
                              "--method", "gatsloc", "--out", f"{w}/bench-learn.json"], f"{w}/bench-learn.json"),
         Step("bench-scenes", ["bench", "scenes", *bench_scene, "--out", f"{w}/bench-scenes.json"],
@@ -285,13 +301,16 @@ def speed_rows(steps: dict[str, Step], kept: Kept | None = None) -> list[str]:
             stages = ", ".join(f"{k} {v['median']:.1f}" for k, v in fig.get("stages_ms", {}).items())
             out.append(f"| {label} ({fig.get('frames')} frames) | {_ms(fig.get('total_ms'))}; stages (median ms): "
                        f"{stages} | {command(key)} |")
-    fig = load("bench-http")
-    for r in (fig or {}).get("runs", []):
-        if "latency_ms" in r:
-            out.append(f"| HTTP, {r['workers']} worker(s), concurrency {r['concurrency']} | {_ms(r['latency_ms'])}; "
-                       f"{r['requests_per_s']:.1f} localisations/s, errors {sum((r.get('errors') or {}).values())} | "
-                       f"{command('bench-http')} |")
-    for key, what in (("bench-registration", "registration"), ("bench-learn", "`gatsloc` learning (its whole record)")):
+    for key, where in (("bench-http", ""), ("bench-http-hall", ", a generated hall (`halls` seq01)")):
+        fig = load(key)
+        for r in (fig or {}).get("runs", []):
+            if "latency_ms" in r:
+                out.append(f"| HTTP{where}, {r['workers']} worker(s), concurrency {r['concurrency']} | "
+                           f"{_ms(r['latency_ms'])}; {r['requests_per_s']:.1f} localisations/s, errors "
+                           f"{sum((r.get('errors') or {}).values())} | {command(key)} |")
+    for key, what in (("bench-registration", "registration"),
+                      ("bench-registration-hall", "registration of a generated hall (`halls` seq01)"),
+                      ("bench-learn", "`gatsloc` learning (its whole record)")):
         fig = load(key)
         for r in (fig or {}).get("sizes", []):
             held = r.get("rss_held_mb")
@@ -405,6 +424,9 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None, kep
               ("the same, each query with its gravity (the true one turned 2 deg)", "eval-envelope-gravity"),
               ("the same with gravity, the views method's `envelope` preset (views from 0.3 to 2.4 m over the "
                "floor, five pitches)", "eval-envelope-preset"),
+              ("unseen open-plan halls of 150 m^2 or more (12.5-16 x 8-12 m), `halls` val", "eval-halls"),
+              ("the same, the views method's `by-area` preset (four eyes per m^2 of free floor)", "eval-halls-by-area"),
+              ("the same, each query with its gravity (the true one turned 2 deg)", "eval-halls-gravity"),
               ("7-Scenes redkitchen, real Kinect frames, test half", "eval-kitchen"),
               ("the same, each query with its gravity (the true one turned 2 deg)", "eval-kitchen-gravity"),
               ("the same, every 3rd frame, learned methods", "eval-kitchen-learned"),

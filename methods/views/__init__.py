@@ -85,6 +85,9 @@ class Views(Method[ViewsConfig, ViewsState]):
         # cameras anywhere (robots, ceiling mounts, drones); about 2.5 times the memory and the
         # retrieval time of the default index
         "envelope": {"index": {"positions": 240, "height_range": [0.3, 2.4], "pitches_deg": [-60, -40, -20, 0, 20]}},
+        # eyes by floor area, four per square metre of free floor (at least 160, at most 800):
+        # for large spaces, at the cost of registration time and memory in proportion
+        "by-area": {"index": {"positions_per_m2": 4.0, "max_positions": 800}},
     }
     format = 1
 

@@ -36,6 +36,12 @@ class ViewIndexConfig:
     heights in metres above the floor along the scene's up direction."""
 
     positions: int = 160
+    # eyes per square metre of the free floor, where that makes more than `positions`, and at
+    # most max_positions (0: a fixed count). Off by default (the `by-area` preset sets it): on
+    # the generated halls it placed no more frames right than 160 eyes did, at twice the
+    # registration time and three times the views (docs/results.md)
+    positions_per_m2: float = 0.0
+    max_positions: int = 800
     yaws: int = 16
     pitches_deg: tuple[float, ...] = (-30.0, -12.0, 8.0)
     height_range: tuple[float, float] = (0.8, 1.8)
@@ -179,7 +185,8 @@ def up_basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def virtual_poses(vertices: np.ndarray, up: np.ndarray, renderer: MeshRenderer, positions: int, yaws: int,
                   pitches_deg: tuple[float, ...], height_range: tuple[float, float], margin: float = 1.0,
-                  min_clearance: float = 0.3, seed: int = 0, extra_eyes: np.ndarray | None = None) -> np.ndarray:
+                  min_clearance: float = 0.3, seed: int = 0, extra_eyes: np.ndarray | None = None,
+                  per_m2: float = 0.0, max_positions: int = 0) -> np.ndarray:
     """(P, 4, 4) world_from_camera of virtual views of a mesh: `positions` camera centres x
     `yaws` headings x the pitches (degrees), eye-major, after the `extra_eyes` (E, 3) given
     (taken as they are). Shared by the view index and the render-and-retrieve baseline.
@@ -188,7 +195,9 @@ def virtual_poses(vertices: np.ndarray, up: np.ndarray, renderer: MeshRenderer, 
     floor (1st percentile along up) in height_range, at least min_clearance from every
     vertex. A closed room (most positions inside its extent see the mesh in all 8 horizontal
     directions) keeps only enclosed positions; an open scan, seen from outside like 7-Scenes,
-    keeps those that see it in at least 3 directions."""
+    keeps those that see it in at least 3 directions. With per_m2, the count is per_m2 eyes
+    per square metre of the floor where an eye may go (estimated from a sample), when that is
+    more than `positions`, and at most max_positions (0: no bound)."""
     rng = np.random.default_rng(seed)
     e1, e2, u = up_basis(up)
     v = np.asarray(vertices, np.float64)
@@ -204,19 +213,27 @@ def virtual_poses(vertices: np.ndarray, up: np.ndarray, renderer: MeshRenderer, 
     closed = renderer.ray_hits(probe, dirs).all(axis=1).mean() >= 0.5
     need_hits = 8 if closed else 3
     lo, hi = (inner_lo, inner_hi) if closed else (inner_lo - margin, inner_hi + margin)
+
+    def usable(cand: np.ndarray) -> np.ndarray:
+        """The candidate eyes (N, 3) clear of the mesh that see enough of it."""
+        dist, _ = tree.query(cand, k=1)
+        clear: np.ndarray = cand[dist >= min_clearance]
+        return clear[renderer.ray_hits(clear, dirs).sum(axis=1) >= need_hits] if len(clear) else clear
+
+    if per_m2 > 0:
+        # a sample of its own, so that the eyes drawn below are those of a fixed count
+        sample = np.random.default_rng([seed, 1]).uniform(lo, hi, (400, 2))
+        sample = sample[:, :1] * e1 + sample[:, 1:] * e2 + (floor + np.mean(height_range)) * u
+        free_m2 = float(np.prod(hi - lo)) * len(usable(sample)) / len(sample)
+        wanted = int(round(per_m2 * free_m2))
+        positions = max(positions, min(max_positions, wanted) if max_positions > 0 else wanted)
     eyes: list[np.ndarray] = []
     for _ in range(50):
         n = 4 * positions
         ab = rng.uniform(lo, hi, (n, 2))
         hh = floor + rng.uniform(*height_range, n)
         hh = np.minimum(hh, ceiling - 0.2)
-        cand = ab[:, :1] * e1 + ab[:, 1:] * e2 + hh[:, None] * u
-        dist, _ = tree.query(cand, k=1)
-        cand = cand[dist >= min_clearance]
-        if len(cand):
-            hits = renderer.ray_hits(cand, dirs)
-            cand = cand[hits.sum(axis=1) >= need_hits]
-        eyes.extend(cand)
+        eyes.extend(usable(ab[:, :1] * e1 + ab[:, 1:] * e2 + hh[:, None] * u))
         if len(eyes) >= positions:
             break
     eyes_arr = np.asarray(eyes[: positions]).reshape(-1, 3)
@@ -253,7 +270,8 @@ def build_view_index(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray
     renderer = renderer or MeshRenderer(vertices, faces, colors)
     poses = virtual_poses(vertices, up, renderer, cfg.positions, cfg.yaws, cfg.pitches_deg, cfg.height_range,
                           min_clearance=cfg.min_clearance, seed=cfg.seed,
-                          extra_eyes=scan_eyes(scan_poses, cfg.scan_eye_spacing, cfg.positions, cfg.seed))
+                          extra_eyes=scan_eyes(scan_poses, cfg.scan_eye_spacing, cfg.positions, cfg.seed),
+                          per_m2=cfg.positions_per_m2, max_positions=cfg.max_positions)
     if len(poses) == 0:
         return ViewIndex.empty()
     depth, color = render_views(renderer, poses, cfg.batch_views, progress)

@@ -160,6 +160,27 @@ def test_meshes_have_scan_density(seed: int) -> None:
     assert spec_cls & {"chair", "box", "bin", "bag", "lamp", "plant", "stool", "suitcase", "cushion"}
 
 
+@pytest.mark.slow
+def test_a_hall_is_an_open_plan_floor_of_150_square_metres_or_more(tmp_path) -> None:
+    from scenes.synth.configurations import reference_configuration
+    from scenes.synth.rooms import HALL_MIN_AREA
+
+    layout = generate_layout(np.random.default_rng([7, 1]), kind="hall")
+    room = layout.room
+    assert room.width * room.depth >= HALL_MIN_AREA and 3.0 <= room.height <= 4.5
+    arrays = assemble(layout, reference_configuration(np.random.default_rng(0), layout))
+    assert 30_000 <= len(arrays.vertices) <= 150_000
+    # furnished for its floor: more pieces than any room gets
+    assert len(layout.placements) > 25
+    with pytest.raises(ValueError, match="unknown layout kind"):
+        generate_layout(np.random.default_rng(0), kind="cathedral")
+    manifest = write_dataset(str(tmp_path / "halls"), 1, 2, 3, 21, 160, 120, held_out=0, log=lambda _s: None,
+                             kind="hall")
+    assert manifest["kind"] == "hall"
+    ds = SyntheticDataset(str(tmp_path / "halls"))
+    assert len(ds.frame_names(ds.sequences("val")[0])) == 3
+
+
 def test_cameras_are_handheld(synth_root) -> None:
     ds = SyntheticDataset(str(synth_root))
     for seq in ds.sequences():

@@ -29,7 +29,8 @@ MiB = 1024 * 1024
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     common.add_common_arguments(p, vertices=None)
-    p.add_argument("--sizes", default="25000,50000,100000,200000", help="comma list of vertex counts")
+    p.add_argument("--sizes", default="25000,50000,100000,200000",
+                   help="comma list of vertex counts (0: the scene's mesh as it is)")
     p.add_argument("--repeats", type=int, default=1, help="registrations per size (median reported)")
     p.add_argument("--no-fpfh", action="store_true", help="skip the FPFH preparation baseline")
     common.add_method_arguments(p)
@@ -180,7 +181,7 @@ def run(args: argparse.Namespace) -> int:
     prog = Progress(len(sizes) * args.repeats, "bench registration", every=0.0)
     with tempfile.TemporaryDirectory(prefix="reloc-bench-reg-") as tmp:
         for n in sizes:
-            mesh = resample_mesh(base.mesh, n, cache_key=base.source)
+            mesh = base.mesh if n == 0 else resample_mesh(base.mesh, n, cache_key=base.source)
             mesh_path, sem_path = os.path.join(tmp, f"{n}.ply"), os.path.join(tmp, f"{n}.semantic.ply")
             with open(mesh_path, "wb") as fh:
                 fh.write(common.mesh_ply_bytes(mesh))

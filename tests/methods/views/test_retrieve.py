@@ -18,6 +18,7 @@ from methods.views.index import (
     ViewIndexConfig,
     build_view_index,
     scan_eyes,
+    virtual_poses,
 )
 from methods.views.retrieve import (
     DepthCheck,
@@ -88,6 +89,20 @@ def test_scan_eyes_keep_one_camera_per_cube_and_at_most_the_cap():
     poses[3, :3, 3] = np.nan
     assert np.isfinite(scan_eyes(poses, 0.05, 100)).all()
     assert scan_eyes(None, 0.25, 10).shape == (0, 3) and scan_eyes(poses, 0.0, 10).shape == (0, 3)
+
+
+def test_eyes_per_square_metre_scale_with_the_free_floor(room):
+    v, f, c, renderer = room[:4]
+
+    def eyes(**kw) -> int:
+        poses = virtual_poses(v, UP, renderer, 10, 4, (0.0,), (0.8, 1.8), **kw)
+        return len(poses) // 4
+
+    assert eyes() == 10
+    # a 5 x 4 m room less a 0.3 m clearance from the walls and the table: about 13 m^2
+    assert 35 <= eyes(per_m2=4.0) <= 65
+    assert eyes(per_m2=4.0, max_positions=20) == 20
+    assert eyes(per_m2=0.1) == 10   # never fewer than `positions`
 
 
 def test_the_cameras_of_a_scan_are_eyes_of_the_index(room):
