@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.icp import NO_GRID, IcpTarget, packed_grid, target_with_grid
+from core.mesh import MeshArrays
 from core.render import MeshRenderer
 from core.timing import StageClock
 from methods.base import (
@@ -61,7 +62,8 @@ class ViewsConfig:
 class ViewsState:
     """What a worker holds of a scene for this method: the view index ready for comparison,
     the static surfaces' ICP target, the whole mesh's (None when no vertex is movable:
-    `target` is then the whole mesh), and the whole mesh's ray caster (`DepthCheck`)."""
+    `target` is then the whole mesh), and the static surfaces' ray caster (`DepthCheck`; None
+    without the check): candidates are compared on what has not moved since the scan."""
 
     views: PreparedViews
     target: IcpTarget
@@ -128,8 +130,10 @@ class Views(Method[ViewsConfig, ViewsState]):
         a = art.arrays
         index = ViewIndex(a["view_poses"], a["view_depth"], a["view_color"])
         views = PreparedViews.from_index(index, (a["coarse_depth"], a["coarse_color"]))
-        renderer = scene.shared("renderer", lambda: MeshRenderer(mesh.vertices, mesh.faces, mesh.colors)) \
-            if self.config.retrieve.projective > 0 else None
+        renderer = None
+        if self.config.retrieve.projective > 0:
+            renderer = scene.shared("renderer", lambda: MeshRenderer(mesh.vertices, mesh.faces, mesh.colors)) \
+                if mesh.static.all() else scene.shared("renderer:static", lambda: static_renderer(mesh))
         return ViewsState(views, static, full, renderer)
 
     def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
@@ -170,6 +174,12 @@ class Views(Method[ViewsConfig, ViewsState]):
         best = second if second.confidence > first.confidence else first
         best.timing_ms = {**first.timing_ms, "rolls": round(sum(rolls.times.values()), 3)}
         return best
+
+
+def static_renderer(mesh: MeshArrays) -> MeshRenderer:
+    """The ray caster of the mesh's faces whose corners are all static."""
+    keep = mesh.static[mesh.faces].all(axis=1)
+    return MeshRenderer(mesh.vertices, mesh.faces[keep], mesh.colors)
 
 
 def verified_outcome(out: RetrieveOutcome, frame: Frame, clock: StageClock, correspondences: int,

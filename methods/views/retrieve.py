@@ -419,12 +419,13 @@ PROJECTIVE_TOLERANCE = (0.05, 0.03)
 
 @dataclass
 class DepthCheck:
-    """The frame's depth on a coarse pixel grid, against the mesh rendered along the same rays
-    from candidate poses. The fit cost asks whether each point of the frame lies near some
-    surface, which a view of a floor and a wall passes at every corner of a box-like room;
-    along the rays, the render also shows what the mesh puts in front of or beyond the frame's
-    points (furniture here but not there, a wall nearer or further), and the wrong corner's
-    render disagrees with the frame where the true pose's does not.
+    """The frame's depth on a coarse pixel grid, against the mesh (the views method gives its
+    static surfaces) rendered along the same rays from candidate poses. The fit cost asks
+    whether each point of the frame lies near some surface, which a view of a floor and a wall
+    passes at every corner of a box-like room; along the rays, the render also shows what the
+    mesh puts in front of or beyond the frame's points (furniture here but not there, a wall
+    nearer or further), and the wrong corner's render disagrees with the frame where the true
+    pose's does not.
     rays: (P, 3) camera rays with z = 1; depth: (P,) the frame's z-depth there, 0 = none."""
 
     renderer: MeshRenderer
