@@ -440,7 +440,8 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None, kep
              "## Data", "", "```sh", *[s.command() for s in recipes], "```", "",
              "`heldout`, `calib48` and `envelope` are rooms no network was trained on; their test and validation "
              "configurations move, remove and add objects and change the light, and `envelope`'s are seen from "
-             "anywhere in the room (low, high, pitched and rolled cameras). `calib48` validation frames fit the "
+             "anywhere in the room (low, high, pitched and rolled cameras); `halls` are open-plan halls of 150 m^2 "
+             "or more (`reloc synth --kind hall`), none of them trained on either. `calib48` validation frames fit the "
              "views method's confidence model (`reloc eval ... --calibrate`); the held-out rooms and the kitchen's "
              "test half are used for neither training nor fitting. `gatsloc` and `hybrid` learn each scene from "
              "renders of its mesh in the learn job (`models/gatsloc-grid/MODEL_CARD.md`). Pose(5 cm, 5 deg) is the "
