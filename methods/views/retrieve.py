@@ -9,7 +9,10 @@
    8 x 6 thumbnails over the whole index, the full 32 x 24 comparison on a shortlist.
 3. The nearest views, thinned so that no two are almost the same pose, are verified by a few
    coarse ICP iterations run for all of them at once (one nearest-vertex query per iteration); the
-   best ones get the full ICP, and the pose that fits the static mesh best is the answer.
+   best ones get the full ICP, and the pose that fits the static mesh best is the answer. From
+   the narrow stage on, the fit also counts how well the static surfaces rendered from each
+   candidate agree with the frame's depth along its rays (`DepthCheck`): a frame of a floor
+   and a wall fits every corner of a box-like room, its render only the true one.
 4. Movable objects: most of them have not moved since the scan, and their surfaces pin the
    pose down where the static ones alone let it drift or slide. So when the scene has movable
    vertices, ICP fits the whole mesh (`full_target`, `RetrieveConfig.movable_icp`), while
