@@ -144,12 +144,31 @@ def in_image(uv: np.ndarray, width: int, height: int) -> np.ndarray:
         return (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
 
 
-def pixel_rays(intr: Intrinsics) -> np.ndarray:
-    """(H, W, 3) float32 camera-frame directions with z = 1 through each pixel centre."""
+def pixel_axes(intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """(W,) x and (H,) y float32 of the camera-frame directions with z = 1 through the pixel
+    centres of each column and row."""
     u = (np.arange(intr.width, dtype=np.float32) + 0.5 - intr.cx) / intr.fx
     v = (np.arange(intr.height, dtype=np.float32) + 0.5 - intr.cy) / intr.fy
+    return u, v
+
+
+def pixel_rays(intr: Intrinsics) -> np.ndarray:
+    """(H, W, 3) float32 camera-frame directions with z = 1 through each pixel centre."""
+    u, v = pixel_axes(intr)
     uu, vv = np.meshgrid(u, v)
     return np.stack([uu, vv, np.ones_like(uu)], axis=-1)
+
+
+def resize_nearest(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(h, w, ...) -> (height, width, ...) by nearest pixel centre (no blending of depths); the
+    image itself when it has that size already."""
+    h, w = image.shape[:2]
+    if (w, h) == (width, height):
+        return image
+    rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
+    cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
+    out: np.ndarray = image[rows[:, None], cols[None, :]]
+    return out
 
 
 def backproject_depth(depth: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
@@ -160,9 +179,8 @@ def backproject_depth(depth: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, 
     valid = np.isfinite(depth) & (depth > 0)
     rows, cols = np.nonzero(valid)
     z = depth[rows, cols].astype(np.float32)
-    # the rays of the valid pixels only, one coordinate at a time (as `pixel_rays` computes them)
-    u = (np.arange(intr.width, dtype=np.float32) + 0.5 - intr.cx) / intr.fx
-    v = (np.arange(intr.height, dtype=np.float32) + 0.5 - intr.cy) / intr.fy
+    # the rays of the valid pixels only, one coordinate at a time
+    u, v = pixel_axes(intr)
     pts = np.empty((len(z), 3), np.float32)
     np.multiply(u[cols], z, out=pts[:, 0])
     np.multiply(v[rows], z, out=pts[:, 1])

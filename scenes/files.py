@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 from PIL import Image
 
-from core.geometry import orthonormalize
+from core.geometry import orthonormalize, resize_nearest
 
 
 def read_color(path: str) -> np.ndarray:
@@ -39,9 +39,4 @@ def read_pose(path: str) -> np.ndarray | None:
 
 def resize_depth_nearest(depth: np.ndarray, width: int, height: int) -> np.ndarray:
     """Nearest-neighbour resize of a (h, w) depth map to (height, width) (no mixing of depths)."""
-    h, w = depth.shape
-    if (w, h) == (width, height):
-        return depth
-    rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
-    cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
-    return depth[rows][:, cols]
+    return resize_nearest(depth, width, height)

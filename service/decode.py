@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image
 
-from core.geometry import Intrinsics, rigid_pose
+from core.geometry import Intrinsics, resize_nearest, rigid_pose
 from methods.base import Prior
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -131,16 +131,6 @@ def decode_depth(data: bytes, depth_scale: float = 1000.0, max_depth_m: float = 
         depth = raw.astype(np.float32) / np.float32(depth_scale)
     depth[~(depth <= max_depth_m)] = 0.0
     return depth
-
-
-def resize_nearest(image: np.ndarray, width: int, height: int) -> np.ndarray:
-    """(h, w, ...) -> (height, width, ...) by nearest pixel centre (no blending of depths)."""
-    h, w = image.shape[:2]
-    if (w, h) == (width, height):
-        return image
-    rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
-    cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
-    return image[rows[:, None], cols[None, :]]
 
 
 def decode_frame(rgb: bytes, depth: bytes | None, fx: float, fy: float, cx: float, cy: float,

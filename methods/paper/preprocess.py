@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from core.geometry import NET_HEIGHT, NET_WIDTH, ROTATED_FROM_PORTRAIT, Intrinsics, invert_rigid
+from core.geometry import NET_HEIGHT, NET_WIDTH, ROTATED_FROM_PORTRAIT, Intrinsics, invert_rigid, resize_nearest
 
 
 @dataclass(frozen=True)
@@ -70,12 +70,7 @@ def resize_color(color: np.ndarray, width: int = NET_WIDTH, height: int = NET_HE
 def resize_depth(depth: np.ndarray, width: int = NET_WIDTH, height: int = NET_HEIGHT) -> np.ndarray:
     """(H, W) float32 metres -> (height, width), nearest neighbour so that object edges do not
     blend foreground and background into depths that exist nowhere."""
-    if depth.shape == (height, width):
-        return depth.astype(np.float32, copy=False)
-    h, w = depth.shape
-    rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
-    cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
-    out: np.ndarray = depth[rows[:, None], cols[None, :]].astype(np.float32)
+    out: np.ndarray = resize_nearest(depth, width, height).astype(np.float32, copy=False)
     return out
 
 

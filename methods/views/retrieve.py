@@ -27,7 +27,14 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from core.geometry import Intrinsics, axis_rotation, pixel_rays, rotation_error_deg, transform_points
+from core.geometry import (
+    Intrinsics,
+    axis_rotation,
+    pixel_rays,
+    resize_nearest,
+    rotation_error_deg,
+    transform_points,
+)
 from core.gravity import TOLERANCE_DEG, Gravity, rotations_between
 from core.icp import (
     IcpConfig,
@@ -441,9 +448,7 @@ class DepthCheck:
         h, w = depth.shape
         height = max(2, int(round(width * h / w)))
         grid = intr.scaled(width, height)
-        rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
-        cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
-        sampled = np.asarray(depth, np.float32)[rows[:, None], cols[None, :]].reshape(-1)
+        sampled = resize_nearest(np.asarray(depth, np.float32), width, height).reshape(-1)
         return cls(renderer, pixel_rays(grid).reshape(-1, 3), np.where(np.isfinite(sampled), sampled, 0.0))
 
     def agreement(self, poses: np.ndarray) -> np.ndarray:
@@ -476,7 +481,7 @@ class Scorer:
         self.static, self.cfg = static, cfg
         self.full = full if full is not None and cfg.movable_weight > 0 else None
         self.fit = full if full is not None and cfg.movable_icp else static
-        self.check = check if cfg.projective > 0 else None
+        self.check = check
 
     def projective(self, poses: np.ndarray) -> np.ndarray:
         """(K,) cfg.projective * (1 - DepthCheck.agreement) of poses (K, 4, 4); 0 without a check."""
