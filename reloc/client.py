@@ -20,7 +20,9 @@ from __future__ import annotations
 import io
 import json
 import os
+import struct
 import time
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -261,9 +263,33 @@ def _metres_to_mm(depth: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(d * 1000.0), 0, 65535).astype(np.uint16)
 
 
+def depth_png(depth: np.ndarray, level: int = 3) -> bytes:
+    """A 16-bit greyscale PNG of (H, W) uint16 depth, its rows unfiltered and deflated at
+    `level`. PNG's row filters predict smooth images; sensor depth is noisy and full of holes,
+    so unfiltered rows deflate about as small as Pillow's adaptive filters make them, encode
+    several times faster, and decode in about half the time (the unfiltering is most of a
+    decoder's work on filtered 16-bit rows)."""
+    a = np.asarray(depth)
+    if a.ndim != 2 or a.dtype != np.uint16:
+        raise ValueError(f"depth_png takes (H, W) uint16, got {a.dtype} of shape {a.shape}")
+    h, w = a.shape
+    rows = np.zeros((h, 1 + 2 * w), np.uint8)   # a filter-type byte of 0 (none), then the big-endian row
+    rows[:, 1:] = a.astype(">u2").view(np.uint8).reshape(h, 2 * w)
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    header = struct.pack(">IIBBBBB", w, h, 16, 0, 0, 0, 0)   # 16-bit greyscale, no interlace
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(rows.tobytes(), level))
+            + chunk(b"IEND", b""))
+
+
 def _image_file(image: Image, name: str) -> tuple[str, bytes, str]:
-    """A multipart file of an array (PNG), a path or encoded bytes."""
+    """A multipart file of an array (PNG; `depth_png` for a 2-D uint16 one), a path or encoded
+    bytes."""
     if isinstance(image, np.ndarray):
+        if image.ndim == 2 and image.dtype == np.uint16:
+            return f"{name}.png", depth_png(image), "image/png"
         from PIL import Image as PILImage
 
         buf = io.BytesIO()

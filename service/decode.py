@@ -11,10 +11,12 @@ import io
 import json
 import struct
 import warnings
+import zlib
 from concurrent.futures import Executor
 from dataclasses import dataclass
 
 import numpy as np
+from isal.isal_zlib import IsalError, decompressobj
 from PIL import Image
 
 from core.geometry import Intrinsics, resize_nearest, rigid_pose
@@ -103,6 +105,46 @@ def decode_color(data: bytes, max_pixels: int = 40_000_000) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
+def _unfiltered_rows(data: bytes, height: int, row_bytes: int) -> np.ndarray | None:
+    """(height, row_bytes) uint8: the rows of a PNG whose header checks passed, when it is not
+    interlaced and every row is unfiltered (filter type 0, as `reloc.client.depth_png` writes
+    depth): its chunks walked, their CRCs checked, the image data inflated once by ISA-L, the
+    filter bytes dropped. None for any other PNG, and for a damaged one: Pillow decodes those,
+    and its errors are the answers. The inflate stops at the image's size (no bomb gets
+    further), and after the first row when that row is filtered (Pillow's adaptive filters
+    filter most rows, so such a PNG costs little here before Pillow decodes it)."""
+    if data[28] != 0:   # interlaced
+        return None
+    idat, pos = [], 8
+    while pos + 12 <= len(data):
+        length, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        end = pos + 12 + length
+        if end > len(data) or zlib.crc32(data[pos + 4:end - 4]) != struct.unpack(">I", data[end - 4:end])[0]:
+            return None
+        if kind == b"IDAT":
+            idat.append(data[pos + 8:end - 4])
+        elif kind == b"IEND":
+            break
+        pos = end
+    else:
+        return None
+    line = 1 + row_bytes
+    inflate = decompressobj()
+    try:
+        stream = b"".join(idat)
+        first = inflate.decompress(stream, line)
+        if len(first) != line or first[0] != 0:
+            return None
+        raw = first + inflate.decompress(inflate.unconsumed_tail, line * (height - 1) + 1)
+    # isal's stub declares IsalError an Exception instance, not the class it is
+    except IsalError:  # type: ignore[misc]
+        return None
+    if len(raw) != line * height or inflate.unconsumed_tail:
+        return None
+    rows = np.frombuffer(raw, np.uint8).reshape(height, line)
+    return None if rows[:, 0].any() else rows[:, 1:]
+
+
 def decode_depth(data: bytes, depth_scale: float = 1000.0, max_depth_m: float = 10.0,
                  max_pixels: int = 40_000_000) -> np.ndarray:
     """16-bit single-channel PNG in `depth_scale` units per metre -> (H, W) float32 metres.
@@ -121,15 +163,19 @@ def decode_depth(data: bytes, depth_scale: float = 1000.0, max_depth_m: float = 
         raise DecodeError("depth must be a single-channel (greyscale) PNG")
     if bit_depth != 16:
         raise DecodeError(f"depth must be a 16-bit PNG, got {bit_depth}-bit")
-    img = _open(data, "depth", max_pixels)
-    raw = _load(img, "depth")
-    if raw.ndim != 2:
-        raise DecodeError("depth must be a single-channel PNG")
+    rows = _unfiltered_rows(data, height, 2 * width)
+    if rows is not None:
+        raw = rows.view(">u2")
+    else:
+        img = _open(data, "depth", max_pixels)
+        raw = _load(img, "depth")
+        if raw.ndim != 2:
+            raise DecodeError("depth must be a single-channel PNG")
     # a tiny depth_scale overflows to inf, or is 0 in float32 (inf, and nan for raw 0): the next
     # line drops both
     with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
         depth = raw.astype(np.float32) / np.float32(depth_scale)
-    depth[~(depth <= max_depth_m)] = 0.0
+    np.copyto(depth, np.float32(0.0), where=~(depth <= max_depth_m))
     return depth
 
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from reloc import client as reloc_client
 from reloc.client import ApiError, Client, LocalizeResult
 from service.settings import Settings
 
@@ -82,3 +83,22 @@ def test_429_is_retried_after_retry_after():
     with pytest.raises(ApiError) as err:
         c.scenes()
     assert err.value.status_code == 429
+
+
+def test_depth_png_decodes_to_the_same_depth_as_pillows_png():
+    from service.decode import decode_depth
+
+    rng = np.random.default_rng(3)
+    depth = rng.integers(400, 4000, (48, 64)).astype(np.uint16)
+    depth[5:9, 10:30] = 0          # holes
+    depth[0, 0] = 65535            # past the range: no measurement, as any sensor's PNG
+    encoded = reloc_client.depth_png(depth)
+    assert encoded[:8] == b"\x89PNG\r\n\x1a\n"
+    np.testing.assert_array_equal(np.asarray(Image.open(io.BytesIO(encoded))), depth)
+    pillow = io.BytesIO()
+    Image.fromarray(depth).save(pillow, format="PNG")
+    np.testing.assert_array_equal(decode_depth(encoded), decode_depth(pillow.getvalue()))
+    metres = decode_depth(encoded)
+    assert metres[0, 0] == 0.0 and metres[1, 1] == np.float32(depth[1, 1]) / np.float32(1000.0)
+    with pytest.raises(ValueError, match="uint16"):
+        reloc_client.depth_png(depth.astype(np.float32))

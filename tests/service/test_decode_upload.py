@@ -128,3 +128,77 @@ def test_frame_errors_come_in_one_order(parallel):
     np.testing.assert_array_equal(f.color, g.color)
     np.testing.assert_array_equal(f.depth, g.depth)
     assert f.intrinsics == g.intrinsics and f.depth_size == g.depth_size == (64, 48)
+
+
+def unfiltered(depth: np.ndarray, rows: bytes | None = None, crc_ok: bool = True) -> bytes:
+    """A 16-bit greyscale PNG as reloc.client writes it (`depth_png`), or of the given filtered
+    `rows` (filter byte + row each), optionally with a wrong IDAT CRC."""
+    from reloc.client import depth_png
+
+    if rows is None and crc_ok:
+        return depth_png(depth)
+    h, w = depth.shape
+    if rows is None:
+        rows = b"".join(b"\x00" + r.astype(">u2").tobytes() for r in depth)
+    body = zlib.compress(rows)
+    crc = zlib.crc32(b"IDAT" + body) ^ (0 if crc_ok else 1)
+    ihdr = struct.pack(">IIBBBBB", w, h, 16, 0, 0, 0, 0)
+    header = struct.pack(">I", 13) + b"IHDR" + ihdr + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+    return (b"\x89PNG\r\n\x1a\n" + header + struct.pack(">I", len(body)) + b"IDAT" + body + struct.pack(">I", crc)
+            + struct.pack(">I", 0) + b"IEND" + struct.pack(">I", zlib.crc32(b"IEND")))
+
+
+def test_unfiltered_depth_decodes_without_pillow_and_as_pillow_does(monkeypatch):
+    rng = np.random.default_rng(5)
+    depth = rng.integers(300, 12000, (30, 41)).astype(np.uint16)   # some past the 10 m range
+    depth[3:7, 2:9] = 0
+    expected = decode_depth(png(depth))
+    assert (expected == 0).sum() > 28 and expected.max() <= 10.0
+    fast = unfiltered(depth)
+    import service.decode as decode_module
+
+    def no_pillow(*_args, **_kwargs):
+        raise AssertionError("an unfiltered PNG needs no Pillow")
+
+    monkeypatch.setattr(decode_module.Image, "open", no_pillow)
+    got = decode_depth(fast)
+    assert got.dtype == np.float32 and got.shape == (30, 41)
+    np.testing.assert_array_equal(got, expected)
+
+
+def pillows_reading(data: bytes, monkeypatch, **kwargs) -> np.ndarray | str:
+    """decode_depth of data with the unfiltered path off: the array, or the error's text."""
+    import service.decode as decode_module
+
+    with monkeypatch.context() as m:
+        m.setattr(decode_module, "_unfiltered_rows", lambda *_: None)
+        try:
+            return decode_depth(data, **kwargs)
+        except DecodeError as exc:
+            return str(exc)
+
+
+def test_filtered_damaged_or_overlong_png_rows_are_read_as_pillow_reads_them(monkeypatch):
+    depth = np.arange(12 * 10, dtype=np.uint16).reshape(12, 10) * 37 + 500
+    # row 0 unfiltered, a later row filtered ("Sub" of its left neighbour)
+    be = [r.astype(">u2").view(np.uint8) for r in depth]
+    sub = be[5].copy()
+    sub[2:] = (be[5][2:].astype(np.int16) - be[5][:-2]).astype(np.uint8)
+    rows = b"".join((b"\x01" + sub.tobytes()) if i == 5 else (b"\x00" + r.tobytes()) for i, r in enumerate(be))
+    np.testing.assert_array_equal(decode_depth(unfiltered(depth, rows)), depth.astype(np.float32) / 1000)
+    # a wrong CRC, a truncated stream, and twice the rows the header claims (the inflate stops
+    # at the claimed size): each read exactly as Pillow reads it, or refused with its error
+    overlong = unfiltered(np.concatenate([depth, depth]))
+    header = overlong[12:16] + struct.pack(">II", 10, 12) + overlong[24:29]
+    overlong = overlong[:12] + header + struct.pack(">I", zlib.crc32(header)) + overlong[33:]
+    for data in (unfiltered(depth, crc_ok=False), unfiltered(depth)[:-40], overlong):
+        want = pillows_reading(data, monkeypatch, max_pixels=120)
+        try:
+            got: np.ndarray | str = decode_depth(data, max_pixels=120)
+        except DecodeError as exc:
+            got = str(exc)
+        if isinstance(want, str):
+            assert got == want
+        else:
+            np.testing.assert_array_equal(got, want)
+    assert isinstance(pillows_reading(unfiltered(depth)[:-40], monkeypatch), str)

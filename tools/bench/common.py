@@ -285,15 +285,16 @@ def load_bench_scene(data: str | None, scene: str | None, vertices: int, max_fra
 
 
 def frame_bytes(frame: Frame, jpeg_quality: int = 90) -> tuple[bytes, bytes]:
-    """(rgb JPEG bytes, depth 16-bit PNG bytes in millimetres) as a client uploads them."""
+    """(rgb JPEG bytes, depth 16-bit PNG bytes in millimetres) as reloc.client uploads them
+    (`depth_png`)."""
     from PIL import Image
+
+    from reloc.client import depth_png
 
     rgb = io.BytesIO()
     Image.fromarray(frame.color).save(rgb, format="JPEG", quality=jpeg_quality)
     depth_mm = np.clip(np.rint(frame.depth * 1000.0), 0, 65535).astype(np.uint16)
-    depth = io.BytesIO()
-    Image.fromarray(depth_mm).save(depth, format="PNG")
-    return rgb.getvalue(), depth.getvalue()
+    return rgb.getvalue(), depth_png(depth_mm)
 
 
 def bench_uploads(bench: BenchScene, count: int) -> tuple[list[Frame], list[tuple[bytes, bytes, dict]]]:
