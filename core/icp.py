@@ -118,7 +118,16 @@ def photometric_agreement(world_from_camera: np.ndarray, camera_points: np.ndarr
     if target.luminance is None or len(camera_points) == 0:
         return 0.0
     world = transform_points(world_from_camera, camera_points)
-    idx, res, _ = _match(target, world, threshold * 2)
+    idx, res, _ = surface_matches(target, world, threshold * 2)
+    return matched_photometric(idx, res, point_luma, target, threshold)
+
+
+def matched_photometric(idx: np.ndarray, res: np.ndarray, point_luma: np.ndarray, target: IcpTarget,
+                        threshold: float) -> float:
+    """`photometric_agreement` of matches already found (`surface_matches` within twice the
+    threshold)."""
+    if target.luminance is None or len(res) == 0:
+        return 0.0
     ok = np.abs(res) < threshold
     if ok.sum() < 20:
         return 0.0
@@ -565,8 +574,8 @@ def rotations_from_vectors(omega: np.ndarray) -> np.ndarray:
     return rot
 
 
-def _match(target: IcpTarget, world: np.ndarray, radius: float,
-           exact: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def surface_matches(target: IcpTarget, world: np.ndarray, radius: float,
+                    exact: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest target vertex within `radius` of each (M, 3) world point.
     Returns (M,) int64 index (len(target) where none), (M,) point-to-plane residuals (inf
     where none) and (M, 3) the matched normals (meaningless where none)."""
@@ -585,7 +594,7 @@ def fit_cost(world_from_camera: np.ndarray, camera_points: np.ndarray, target: I
     if len(camera_points) == 0 or target.empty:
         return 1.0, 0.0, float("nan")
     world = transform_points(world_from_camera, camera_points)
-    _, res, _ = _match(target, world, radius, exact)
+    _, res, _ = surface_matches(target, world, radius, exact)
     return _fit_of_residuals(res, threshold)
 
 
@@ -626,7 +635,7 @@ def refine_icp(world_from_camera: np.ndarray, camera_points: np.ndarray, target:
         return IcpResult(init, fit0, rmse0, False, cost0, cost0, 0)
     # The first iteration's nearest neighbours also give the input pose's fit when the radii agree.
     first_radius = max(cfg.search_radius, cfg.max_distances[0])
-    first = _match(target, transform_points(init, src), first_radius, cfg.exact)
+    first = surface_matches(target, transform_points(init, src), first_radius, cfg.exact)
     if first_radius == cfg.search_radius:
         cost0, fit0, rmse0 = _fit_of_residuals(first[1], cfg.fit_threshold)
     else:
@@ -636,7 +645,7 @@ def refine_icp(world_from_camera: np.ndarray, camera_points: np.ndarray, target:
     it = 0
     for it, max_d in enumerate(cfg.max_distances, start=1):
         world = transform_points(pose, src)
-        _, res, nrm = first if it == 1 else _match(target, world, max(cfg.search_radius, max_d), cfg.exact)
+        _, res, nrm = first if it == 1 else surface_matches(target, world, max(cfg.search_radius, max_d), cfg.exact)
         ok = np.abs(res) < max_d
         if ok.sum() < cfg.min_points:
             break

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import functools
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -89,8 +90,9 @@ class Frame:
     prior: Prior | None = None
     gravity: Gravity | None = None
 
-    @property
+    @functools.cached_property
     def depth_coverage(self) -> float:
+        """The share of pixels with a measurement (a frame's depth is not changed once made)."""
         return float(np.count_nonzero(self.depth > 0)) / max(self.depth.size, 1)
 
 

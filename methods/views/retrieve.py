@@ -23,6 +23,7 @@
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -49,8 +50,9 @@ from core.icp import (
     huber_weights,
     icp_source_points,
     luminance,
-    photometric_agreement,
+    matched_photometric,
     refine_icp,
+    surface_matches,
     transform_columns,
 )
 from core.render import MeshRenderer
@@ -79,7 +81,7 @@ REFINE_ICP = IcpConfig(max_distances=(0.08, 0.06, 0.05, 0.04, 0.03, 0.03, 0.02, 
 # one full ICP from the best.
 NEAR_SCHEDULE = (0.3, 0.2, 0.12)
 NEAR_NARROW_SCHEDULE = (0.08, 0.05)
-NEAR_ICP = IcpConfig(max_distances=(0.05, 0.04, 0.03, 0.02, 0.02), max_points=1200)
+NEAR_ICP = IcpConfig(max_distances=(0.05, 0.03, 0.02, 0.02), max_points=1200)
 
 
 @dataclass
@@ -107,6 +109,10 @@ class RetrieveConfig:
     # metres, see slide_search; the long steps catch answers that slid far along a plane
     slide_steps: tuple[float, ...] = (0.04, 0.08, 0.12, 0.18, 0.25, 0.35, 0.45)
     slide_ratio: float = 0.25
+    slide_sample: bool = False   # score the shifts on the verification's points, not all
+    # the answer's fit (the confidence features) from the k-d tree's nearest vertices rather
+    # than the grid's
+    exact_fit: bool = True
     narrow_keep: int = 10
     narrow_schedule: tuple[float, ...] = NARROW_SCHEDULE
     icp: IcpConfig = field(default_factory=lambda: REFINE_ICP)
@@ -133,9 +139,12 @@ class RetrieveConfig:
 
 def near_config() -> RetrieveConfig:
     """The verification of poses near the answer (NEAR_SCHEDULE): a tracker's prior. No
-    projective term: its candidates are all near one place, where the fit tells them apart."""
+    projective term: its candidates are all near one place, where the fit tells them apart.
+    The slides are scored on the verification's points and the answer's fit read from the
+    grid: a tracker asks ten times a second, and on its frames neither changes which answers
+    are 'ok' (`reloc bench track`)."""
     return RetrieveConfig(verify_schedule=NEAR_SCHEDULE, narrow_keep=3, narrow_schedule=NEAR_NARROW_SCHEDULE,
-                          refine=1, icp=NEAR_ICP, projective=0.0)
+                          refine=1, icp=NEAR_ICP, projective=0.0, slide_sample=True, exact_fit=False)
 
 
 @dataclass
@@ -423,6 +432,10 @@ def batch_icp(poses: np.ndarray, source: np.ndarray, target: IcpTarget, schedule
     return pose
 
 
+# the answers' exact fits, beside the slide search (`verify_poses`); a worker's localisation
+# threads share it
+_EXACT_FIT = ThreadPoolExecutor(2, thread_name_prefix="exact-fit")
+
 # A rendered depth agrees with the frame's where it lies within max(metres, share * depth)
 PROJECTIVE_TOLERANCE = (0.05, 0.03)
 
@@ -498,60 +511,87 @@ class Scorer:
         whole = batch_score(poses, source, luma, self.full, threshold, cfg.icp.search_radius, cfg.photometric)
         return np.asarray((1.0 - cfg.movable_weight) * static + cfg.movable_weight * whole)
 
-    def refined(self, res: IcpResult, source: np.ndarray, luma: np.ndarray | None) -> float:
+    def refined(self, res: IcpResult, source: np.ndarray, luma: np.ndarray | None, answer: AnswerFit) -> float:
         """The score of the pose refine_icp gave (against `fit`, cfg.icp). When that is the one
-        target scored, its own costs are the fit part: no second nearest-point query."""
+        target scored, its own costs are the fit part: no second nearest-point query, and the
+        photometric part is `answer`'s (the full cloud's matches under the pose)."""
         cfg = self.cfg
         if self.full is not None or self.fit is not self.static:
             return float(self(res.world_from_camera[None], source, luma, cfg.icp.fit_threshold)[0])
         value = min(res.cost_before, res.cost_after)
         if luma is not None and cfg.photometric > 0:
-            agree = photometric_agreement(res.world_from_camera, source, luma, self.static, cfg.icp.fit_threshold)
-            value += cfg.photometric * (1.0 - agree) / 2.0
+            value += cfg.photometric * (1.0 - answer.photometric(res.world_from_camera)) / 2.0
         return value
 
 
-def slide_directions(pose: np.ndarray, source: np.ndarray, target: IcpTarget, threshold: float,
-                     ratio: float) -> np.ndarray:
-    """(D, 3) world-frame unit translations along which the depth barely constrains `pose`:
-    eigenvectors of the points' normal scatter sum(n n^T) whose eigenvalue is below `ratio`
-    times the largest (a camera facing one wall may slide along it, and along a floor-wall
-    edge)."""
-    scatter = _normal_scatter(pose, source, target, threshold)
+class AnswerFit:
+    """The static surfaces' nearest points to the frame's full source cloud under a pose (within
+    twice the fit threshold), found once per pose: the refined candidates' photometric scores,
+    the slide directions of the best, and the answer's photometric agreement and constraint all
+    read the matches of the same few poses."""
+
+    def __init__(self, source: np.ndarray, luma: np.ndarray | None, target: IcpTarget, threshold: float) -> None:
+        self.source, self.luma, self.target, self.threshold = source, luma, target, threshold
+        self._known: dict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def matches(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(M,) index, (M,) point-to-plane residual (inf where none), (M, 3) normal."""
+        key = np.asarray(pose, np.float64).tobytes()
+        if key not in self._known:
+            world = transform_points(pose, self.source)
+            self._known[key] = surface_matches(self.target, world, 2 * self.threshold)
+        return self._known[key]
+
+    def photometric(self, pose: np.ndarray) -> float:
+        """`core.icp.photometric_agreement` of the pose; 0 without the frame's colours."""
+        if self.luma is None or len(self.source) == 0:
+            return 0.0
+        idx, res, _ = self.matches(pose)
+        return matched_photometric(idx, res, self.luma, self.target, self.threshold)
+
+    def scatter(self, pose: np.ndarray) -> np.ndarray | None:
+        """(3, 3) mean n n^T of the mesh normals the points land on under the pose; None when
+        fewer than 20 do."""
+        if len(self.source) == 0:
+            return None
+        _, res, nrm = self.matches(pose)
+        nrm = nrm[np.isfinite(res)]
+        return nrm.T @ nrm / len(nrm) if len(nrm) >= 20 else None
+
+
+def slide_directions(scatter: np.ndarray | None, ratio: float) -> np.ndarray:
+    """(D, 3) world-frame unit translations along which the depth barely constrains a pose
+    whose points' normal scatter sum(n n^T) is `scatter` (`AnswerFit.scatter`): its
+    eigenvectors whose eigenvalue is below `ratio` times the largest (a camera facing one wall
+    may slide along it, and along a floor-wall edge)."""
     if scatter is None:
         return np.zeros((0, 3))
     vals, vecs = np.linalg.eigh(scatter)
     return vecs[:, vals < ratio * vals[-1]].T
 
 
-def _normal_scatter(pose: np.ndarray, source: np.ndarray, target: IcpTarget, threshold: float) -> np.ndarray | None:
-    """(3, 3) mean n n^T of the mesh normals the points land on (within 2 x threshold) under
-    `pose`; None when fewer than 20 do."""
-    world = transform_points(pose, source)
-    safe, dist = target.nearest(world, 2 * threshold)
-    nrm = target.normals[safe[np.isfinite(dist)]]
-    return nrm.T @ nrm / len(nrm) if len(nrm) >= 20 else None
-
-
 def slide_search(pose: np.ndarray, source: np.ndarray, luma: np.ndarray, score: Scorer,
-                 cfg: RetrieveConfig) -> np.ndarray:
+                 cfg: RetrieveConfig, answer: AnswerFit,
+                 scored: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Depth alone cannot place a view of one or two planes along them, so ICP stops wherever
     it arrived; the mesh's colours can. Shift the pose along its weakly constrained directions
     (those of the static surfaces) by +-cfg.slide_steps, score every shift (fit + photometric,
-    as the candidates), and when one beats the pose, refine it again with ICP."""
-    dirs = slide_directions(pose, source, score.static, cfg.icp.fit_threshold, cfg.slide_ratio)
+    as the candidates; on the points and luminances `scored`, default the source's), and when
+    one beats the pose, refine it again with ICP. Returns `pose` itself when no shift wins."""
+    dirs = slide_directions(answer.scatter(pose), cfg.slide_ratio)
     if len(dirs) == 0:
         return pose
+    points, lumas = scored if scored is not None else (source, luma)
     steps = np.asarray(cfg.slide_steps)
     shifts = (np.concatenate([steps, -steps])[None, :, None] * dirs[:, None, :]).reshape(-1, 3)
     shifted = np.repeat(pose[None], len(shifts) + 1, axis=0)
     shifted[1:, :3, 3] += shifts
-    scores = score(shifted, source, luma, cfg.icp.fit_threshold)
+    scores = score(shifted, points, lumas, cfg.icp.fit_threshold)
     j, own = int(np.argmin(scores)), float(scores[0])
     if j == 0:
         return pose
     res = refine_icp(shifted[j], source, score.fit, cfg.icp)
-    again = score(res.world_from_camera[None], source, luma, cfg.icp.fit_threshold)[0]
+    again = score(res.world_from_camera[None], points, lumas, cfg.icp.fit_threshold)[0]
     return res.world_from_camera if again < own else pose
 
 
@@ -649,20 +689,26 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
     chosen = np.argsort(costs, kind="stable")[: cfg.refine]
     assert len(chosen), "RetrieveConfig.refine must be at least 1"
     refined = [refine_icp(verified[i], source, fit, cfg.icp) for i in chosen]
-    values = np.array([score.refined(res, source, source_luma) for res in refined]) \
+    answer = AnswerFit(source, source_luma, target, cfg.icp.fit_threshold)
+    values = np.array([score.refined(res, source, source_luma, answer) for res in refined]) \
         + score.projective(np.stack([res.world_from_camera for res in refined]))
     res = refined[int(np.argmin(values))]   # the first of equal values, as candidates are ranked
-    pose = res.world_from_camera
+    pose = refined_pose = res.world_from_camera
+    # the refined pose's exact fit (the k-d tree's, which lets go of the GIL) on a thread of its
+    # own while the slide search runs: most slides leave the pose where it is
+    exact = _EXACT_FIT.submit(fit_cost, pose, source, target, cfg.icp.fit_threshold, cfg.icp.search_radius,
+                              True) if cfg.exact_fit else None
     if source_luma is not None and cfg.photometric > 0 and cfg.slide_steps:
-        pose = slide_search(pose, source, source_luma, score, cfg)
+        pose = slide_search(pose, source, source_luma, score, cfg, answer,
+                            (small, small_luma) if cfg.slide_sample and small_luma is not None else None)
     if gravity is not None and float(gravity.angle_deg(pose)) > TOLERANCE_DEG:
         pose = gravity.align(pose)
     lap("refine")
-    cost, fitness, rmse = fit_cost(pose, source, target, cfg.icp.fit_threshold, cfg.icp.search_radius, exact=True)
-    agree = 0.0 if source_luma is None else \
-        photometric_agreement(pose, source, source_luma, target, cfg.icp.fit_threshold)
+    cost, fitness, rmse = exact.result() if exact is not None and pose is refined_pose else \
+        fit_cost(pose, source, target, cfg.icp.fit_threshold, cfg.icp.search_radius, exact=cfg.exact_fit)
+    agree = answer.photometric(pose)
     margin = _margin(pose, verified, costs, small, small_luma, cfg, score)
-    bound = constraint(pose, source, target, cfg.icp.fit_threshold)
+    bound = scatter_constraint(answer.scatter(pose))
     lap("confidence")   # the confidence model's features of the answer
     return RetrieveOutcome(pose, fitness, rmse, cost, int(round(fitness * len(source))),
                            keep[np.argsort(costs, kind="stable")], len(source), agree, margin, bound, times)
@@ -672,7 +718,11 @@ def constraint(pose: np.ndarray, source: np.ndarray, target: IcpTarget, threshol
     """Smallest over largest eigenvalue of sum(n n^T) over the mesh normals the frame's points
     land on under `pose`: near 0 when the view shows one plane (free to slide along it), up to
     1/1 for normals in every direction; 0 when fewer than 20 points fit."""
-    scatter = _normal_scatter(pose, source, target, threshold)
+    return scatter_constraint(AnswerFit(source, None, target, threshold).scatter(pose))
+
+
+def scatter_constraint(scatter: np.ndarray | None) -> float:
+    """`constraint` of a normal scatter (`AnswerFit.scatter`); 0 for None."""
     if scatter is None:
         return 0.0
     vals = np.linalg.eigvalsh(scatter)
