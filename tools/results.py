@@ -343,7 +343,8 @@ def speed_rows(steps: dict[str, Step], kept: Kept | None = None) -> list[str]:
                        f"and {step.get('deg', float('nan')):.1f} deg apart) | no prior: {_ms(g['ms'])}, Pose(5 cm, "
                        f"5 deg) {_f(g['pose_5cm_5deg'])}; the last `ok` answer as prior: {_ms(t['ms'])} "
                        f"({_f(t['from_prior'])} from the prior: {_ms(t['ms_from_prior'])}), {_f(t['pose_5cm_5deg'])}; "
-                       f"a prior 1 m and 45 deg off: {wr['answers_changed']} answers changed | {command(key)} |")
+                       f"a prior 1 m and 45 deg off: {wr['answers_changed']} answers changed{_reference(fig)} | "
+                       f"{command(key)} |")
     fig = load("bench-fuse")
     if fig:
         out.append(f"| registration from a scan archive (no mesh), the kitchen's {fig['scan_frames']} frames "
@@ -352,6 +353,16 @@ def speed_rows(steps: dict[str, Step], kept: Kept | None = None) -> list[str]:
                    f"{_f(fig['pose_5cm_5deg']['shipped'])} against the shipped mesh ({fig['test_frames']} frames) | "
                    f"{command('bench-fuse')} |")
     return out if len(out) > 2 else []
+
+
+def _reference(fig: dict) -> str:
+    """'; reference loop A-B ms' of a benchmark's machine (tools.bench.common.reference_ms, at
+    its start and end), or '' for a figure from before it was recorded."""
+    m = fig.get("machine", {})
+    if "reference_ms" not in m:
+        return ""
+    ends = sorted([m["reference_ms"], m.get("reference_ms_at_end", m["reference_ms"])])
+    return f"; reference loop {ends[0]:.1f}-{ends[1]:.1f} ms"
 
 
 ACCURACY_PNG, STAGES_PNG = "results-accuracy.png", "results-stages.png"
@@ -436,7 +447,10 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None, kep
     lines = ["# Results", "",
              "Written by `reloc results` (`make results`) from the outputs of the commands beside each table; "
              "do not edit by hand. "
-             f"Machine: {machine}. Written {datetime.now(UTC).strftime('%Y-%m-%d %H:%M')} UTC.", "",
+             f"Machine: {machine}. Written {datetime.now(UTC).strftime('%Y-%m-%d %H:%M')} UTC. The cores of this "
+             "virtual machine run at different speeds from one run to the next, and every timing scales with them: "
+             "the tracking rows name the time of a fixed Python loop (`tools.bench.common.reference_ms`) at the "
+             "start and the end of their run.", "",
              "## Data", "", "```sh", *[s.command() for s in recipes], "```", "",
              "`heldout`, `calib48` and `envelope` are rooms no network was trained on; their test and validation "
              "configurations move, remove and add objects and change the light, and `envelope`'s are seen from "

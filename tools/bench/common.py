@@ -27,8 +27,23 @@ DEFAULT_DATA = ("data/synth-small", "scenes/sample")
 # ---------------------------------------------------------------------- machine
 
 
+def reference_ms() -> float:
+    """Milliseconds of a fixed pure-Python loop (the median of five): how fast the machine runs
+    now. A virtual machine's core can run at different speeds from one second to the next
+    (a neighbour on its sibling thread, the host's clocks), and every timing of a benchmark
+    scales with it; the benchmarks print it at the start and at the end."""
+    def once() -> float:
+        t = time.perf_counter()
+        x = 0
+        for i in range(100_000):
+            x += i * i
+        return (time.perf_counter() - t) * 1000.0
+
+    return float(np.median([once() for _ in range(5)]))
+
+
 def machine_info() -> dict:
-    """Cores this process may use, CPU model, load average, library versions."""
+    """Cores this process may use, CPU model, load average, library versions, `reference_ms`."""
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:
@@ -50,13 +65,13 @@ def machine_info() -> dict:
 
     return {"cores": cores, "cpu_model": model, "load_average_1_5_15": load, "python": platform.python_version(),
             "onnxruntime": onnxruntime.__version__, "numpy": np.__version__,
-            "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+            "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "reference_ms": reference_ms()}
 
 
 def machine_line(info: dict) -> str:
     load = info.get("load_average_1_5_15") or ["?"]
     return (f"machine: {info['cores']} cores, {info['cpu_model']}, load average {load[0]} at start "
-            f"(onnxruntime {info['onnxruntime']})")
+            f"(onnxruntime {info['onnxruntime']}); reference loop {info.get('reference_ms', float('nan')):.1f} ms")
 
 
 def busy_warning(info: dict) -> str | None:

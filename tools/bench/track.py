@@ -71,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"scene: {bench.source} -> {len(bench.mesh.vertices)} vertices; {len(bench.frames)} frames in order; "
           f"method {args.method}; {'over HTTP' if args.http else 'in process'}")
     answers, times = (_over_http if args.http else _in_process)(args, bench, uploads)
+    info["reference_ms_at_end"] = common.reference_ms()
     gts = [f.world_from_camera for f in bench.frames]
     figures: dict = {"machine": info, "scene": {"source": bench.source, "vertices": int(len(bench.mesh.vertices)),
                                                 "frames": len(bench.frames)}, "method": args.method,
@@ -190,3 +191,5 @@ def _report(figures: dict, args: argparse.Namespace) -> None:
     print(f"tracked answers from the prior: median {fp['median']:.1f} ms, p95 {fp['p95']:.1f} ms ({fp['n']} frames)")
     print(f"prior {args.wrong_m} m and {args.wrong_deg} deg off: {figures['wrong_prior']['answers_changed']} of "
           f"{figures['scene']['frames']} answers differ from the global search's")
+    m = figures["machine"]
+    print(f"reference loop: {m['reference_ms']:.1f} ms at the start, {m['reference_ms_at_end']:.1f} ms at the end")
