@@ -40,6 +40,7 @@ from methods.views.retrieve import (
     rolled_candidates,
     verify_poses,
 )
+from methods.views.twins import twin_turns
 
 
 @dataclass
@@ -69,6 +70,7 @@ class ViewsState:
     target: IcpTarget
     full_target: IcpTarget | None
     renderer: MeshRenderer | None = None
+    twins: np.ndarray | None = None   # (S, 4, 4) `twins.twin_turns` of the static surfaces
 
 
 class Views(Method[ViewsConfig, ViewsState]):
@@ -134,7 +136,9 @@ class Views(Method[ViewsConfig, ViewsState]):
         if self.config.retrieve.projective > 0:
             renderer = scene.shared("renderer", lambda: MeshRenderer(mesh.vertices, mesh.faces, mesh.colors)) \
                 if mesh.static.all() else scene.shared("renderer:static", lambda: static_renderer(mesh))
-        return ViewsState(views, static, full, renderer)
+        twins = scene.shared("twins", lambda: twin_turns(mesh.vertices[mesh.static], mesh.up)) \
+            if self.config.retrieve.twins and mesh.static.sum() >= 4 else None
+        return ViewsState(views, static, full, renderer, twins)
 
     def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
         return self.verify(frame, scene.state(self.name), clock)
@@ -152,14 +156,15 @@ class Views(Method[ViewsConfig, ViewsState]):
         cfg = self.config
         out = localize_by_views(state.views, state.target, frame.color, frame.depth, frame.intrinsics,
                                 np.random.default_rng(cfg.seed), cfg.retrieve, extra_poses, state.full_target,
-                                frame.gravity, state.renderer)
+                                frame.gravity, state.renderer, state.twins)
         first = verified_outcome(out, frame, clock, correspondences, cfg.confidence_threshold, cfg.ambiguity_margin)
-        if first.status == "ok" or first.reason in ("ambiguous", "underconstrained") or frame.gravity is not None \
+        if first.status == "ok" or first.reason == "underconstrained" or frame.gravity is not None \
                 or not cfg.retrieve.rolls_deg:
             return first
         # no answer that fits well and no gravity: the frame may be rolled, which the index's views
-        # are not (an answer that fits but is ambiguous or underconstrained was found, and a
-        # search of more candidates would only find its twins). The
+        # are not (an answer that fits but is underconstrained was found, and a search of more
+        # candidates would only find more places on its planes; an ambiguous one may be the twin
+        # of a pose the index holds no view near, which a rolled view may be). The
         # rolled candidates are verified with the answer and the first search's best views, so
         # that a place the first search found about as good still counts against the new answer
         rolls = StageClock()
@@ -170,7 +175,7 @@ class Views(Method[ViewsConfig, ViewsState]):
             poses = np.concatenate([first.world_from_camera[None], poses])
         second = verified_answer(poses, frame, state.target, state.full_target, cfg.retrieve, cfg.seed, rolls,
                                  correspondences, cfg.confidence_threshold, cfg.ambiguity_margin,
-                                 renderer=state.renderer)
+                                 renderer=state.renderer, twins=state.twins)
         best = second if second.confidence > first.confidence else first
         best.timing_ms = {**first.timing_ms, "rolls": round(sum(rolls.times.values()), 3)}
         return best
@@ -214,12 +219,13 @@ def verified_outcome(out: RetrieveOutcome, frame: Frame, clock: StageClock, corr
 
 def verified_answer(poses: np.ndarray, frame: Frame, target: IcpTarget, full_target: IcpTarget | None,
                     cfg: RetrieveConfig, seed: int, clock: StageClock, correspondences: int, threshold: float,
-                    ambiguity_margin: float, local: bool = False, renderer: MeshRenderer | None = None) -> Outcome:
+                    ambiguity_margin: float, local: bool = False, renderer: MeshRenderer | None = None,
+                    twins: np.ndarray | None = None) -> Outcome:
     """The answer of candidate poses (K, 4, 4) for the frame: the best after verification
-    (`verify_poses`, along the frame's rays too with the scene's `renderer`), with its
-    confidence and status (`verified_outcome`)."""
+    (`verify_poses`, along the frame's rays too with the scene's `renderer`, its margin over the
+    scene's `twins` of it too), with its confidence and status (`verified_outcome`)."""
     out = verify_poses(poses, target, frame.color, frame.depth, frame.intrinsics, np.random.default_rng(seed), cfg,
-                       full_target, clock, frame.gravity, renderer)
+                       full_target, clock, frame.gravity, renderer, twins)
     return verified_outcome(out, frame, clock, correspondences, threshold, ambiguity_margin, local)
 
 

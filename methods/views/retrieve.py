@@ -12,7 +12,9 @@
    best ones get the full ICP, and the pose that fits the static mesh best is the answer. From
    the narrow stage on, the fit also counts how well the static surfaces rendered from each
    candidate agree with the frame's depth along its rays (`DepthCheck`): a frame of a floor
-   and a wall fits every corner of a box-like room, its render only the true one.
+   and a wall fits every corner of a box-like room, its render only the true one. The
+   answer's margin is its score against the best verified candidate elsewhere, its twins
+   among them (`methods.views.twins`: where a box-like room's shell looks the same).
 4. Movable objects: most of them have not moved since the scan, and their surfaces pin the
    pose down where the static ones alone let it drift or slide. So when the scene has movable
    vertices, ICP fits the whole mesh (`full_target`, `RetrieveConfig.movable_icp`), while
@@ -113,6 +115,8 @@ class RetrieveConfig:
     # the answer's fit (the confidence features) from the k-d tree's nearest vertices rather
     # than the grid's
     exact_fit: bool = True
+    # the answer's twins (`twins.twin_turns` of the scene) verified as well, for the margin
+    twins: bool = True
     narrow_keep: int = 10
     narrow_schedule: tuple[float, ...] = NARROW_SCHEDULE
     icp: IcpConfig = field(default_factory=lambda: REFINE_ICP)
@@ -139,12 +143,13 @@ class RetrieveConfig:
 
 def near_config() -> RetrieveConfig:
     """The verification of poses near the answer (NEAR_SCHEDULE): a tracker's prior. No
-    projective term: its candidates are all near one place, where the fit tells them apart.
-    The slides are scored on the verification's points and the answer's fit read from the
-    grid: a tracker asks ten times a second, and on its frames neither changes which answers
-    are 'ok' (`reloc bench track`)."""
+    projective term and no twins: its candidates are all near one place, where the fit tells
+    them apart, and its margin is not measured against other places. The slides are scored on
+    the verification's points and the answer's fit read from the grid: a tracker asks ten
+    times a second, and on its frames neither changes which answers are 'ok' (`reloc bench
+    track`)."""
     return RetrieveConfig(verify_schedule=NEAR_SCHEDULE, narrow_keep=3, narrow_schedule=NEAR_NARROW_SCHEDULE,
-                          refine=1, icp=NEAR_ICP, projective=0.0, slide_sample=True, exact_fit=False)
+                          refine=1, icp=NEAR_ICP, projective=0.0, slide_sample=True, exact_fit=False, twins=False)
 
 
 @dataclass
@@ -503,6 +508,10 @@ class Scorer:
         out: np.ndarray = self.cfg.projective * (1.0 - self.check.agreement(poses))
         return out
 
+    def static_fit(self, poses: np.ndarray, source: np.ndarray, threshold: float) -> np.ndarray:
+        """(K,) the truncated point-to-plane cost of poses against the static surfaces alone."""
+        return batch_score(poses, source, None, self.static, threshold, self.cfg.icp.search_radius, 0.0)
+
     def __call__(self, poses: np.ndarray, source: np.ndarray, luma: np.ndarray | None, threshold: float) -> np.ndarray:
         cfg = self.cfg
         static = batch_score(poses, source, luma, self.static, threshold, cfg.icp.search_radius, cfg.photometric)
@@ -595,13 +604,56 @@ def slide_search(pose: np.ndarray, source: np.ndarray, luma: np.ndarray, score: 
     return res.world_from_camera if again < own else pose
 
 
+# a twin of the answer whose fit cost (`batch_score` at twice the fit threshold, before any
+# ICP) exceeds the answer's by more than this shows the frame a different room: it is not
+# refined. The twins that refine to within reach of the answer's score start well inside it.
+TWIN_ROUGH_MARGIN = 0.15
+
+
+def _twin_probes(pose: np.ndarray, twins: np.ndarray | None, small: np.ndarray, luma: np.ndarray | None,
+                 fit: IcpTarget, score: Scorer, cfg: RetrieveConfig, bound: float) -> tuple[np.ndarray, np.ndarray]:
+    """(T, 4, 4) the answer's twins (`twins.twin_turns` (S, 4, 4) times it) that fit the
+    frame's points about as the room's shell would, refined by ICP, and (T,)
+    their scores as the narrow stage's candidates are scored: the poses where the room looks
+    the same, for the margin. The projective term is added to the twins whose score without it
+    is below `bound` (the best score elsewhere so far): it only raises a score, so the others
+    cannot be the margin's. A scene that is no box, or a frame that shows what tells the
+    corners apart, has twins that fit worse from the start, and costs one score of them."""
+    if twins is None or len(twins) == 0:
+        return np.zeros((0, 4, 4)), np.zeros(0)
+    probes = np.asarray(twins) @ pose
+    rough = score.static_fit(np.concatenate([pose[None], probes]), small, 2.0 * cfg.icp.fit_threshold)
+    probes = probes[rough[1:] < rough[0] + TWIN_ROUGH_MARGIN]
+    if len(probes) == 0:
+        return probes, np.zeros(0)
+    # the last two of the narrow stage's steps: a twin starts where a box's symmetry puts it, a
+    # real room's walls a few centimetres from there
+    probes = batch_icp(probes, small, fit, cfg.narrow_schedule[-2:])
+    costs = score(probes, small, luma, cfg.icp.fit_threshold)
+    near = costs < bound
+    if near.any():
+        costs[near] += score.projective(probes[near])
+    return probes, costs
+
+
+def _far_best(pose: np.ndarray, candidates: np.ndarray, scores: np.ndarray, cfg: RetrieveConfig) -> float:
+    """The best score of the candidates further than cfg.separation from pose (inf for none)."""
+    far = _far(pose, candidates, cfg)
+    return float(np.min(scores[far])) if far else float("inf")
+
+
+def _far(pose: np.ndarray, candidates: np.ndarray, cfg: RetrieveConfig) -> list[int]:
+    """The indices of the candidates further than cfg.separation (metres or degrees) from pose."""
+    return [i for i, c in enumerate(candidates)
+            if np.linalg.norm(c[:3, 3] - pose[:3, 3]) > cfg.separation[0]
+            or rotation_error_deg(c[:3, :3], pose[:3, :3]) > cfg.separation[1]]
+
+
 def _margin(pose: np.ndarray, candidates: np.ndarray, scores: np.ndarray, source: np.ndarray,
             luma: np.ndarray | None, cfg: RetrieveConfig, score: Scorer) -> float:
     """How much better the answer scores than the best verified candidate that is a different
     place (further than cfg.separation): 1 when every candidate agrees with the answer."""
-    far = [i for i, c in enumerate(candidates)
-           if np.linalg.norm(c[:3, 3] - pose[:3, 3]) > cfg.separation[0]
-           or rotation_error_deg(c[:3, :3], pose[:3, :3]) > cfg.separation[1]]
+    far = _far(pose, candidates, cfg)
     if not far:
         return 1.0
     own = score(pose[None], source, luma, cfg.icp.fit_threshold)[0] + score.projective(pose[None])[0]
@@ -611,7 +663,8 @@ def _margin(pose: np.ndarray, candidates: np.ndarray, scores: np.ndarray, source
 def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray | None, depth: np.ndarray,
                       intr: Intrinsics, rng: np.random.Generator, config: RetrieveConfig | None = None,
                       extra_poses: np.ndarray | None = None, full_target: IcpTarget | None = None,
-                      gravity: Gravity | None = None, renderer: MeshRenderer | None = None) -> RetrieveOutcome:
+                      gravity: Gravity | None = None, renderer: MeshRenderer | None = None,
+                      twins: np.ndarray | None = None) -> RetrieveOutcome:
     """The pose of one RGB-D frame from the scene's views (and any extra candidate poses,
     (E, 4, 4), e.g. from correspondences), verified against the static mesh `target` and,
     when given, the whole mesh `full_target` (module docstring, step 4). With the client's
@@ -643,7 +696,7 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
     clock.lap("retrieve")
     if extra_poses is not None and len(extra_poses):
         init = np.concatenate([init, np.asarray(extra_poses, np.float64).reshape(-1, 4, 4)])
-    out = verify_poses(init, target, color, depth, intr, rng, cfg, full_target, clock, gravity, renderer)
+    out = verify_poses(init, target, color, depth, intr, rng, cfg, full_target, clock, gravity, renderer, twins)
     ranked = out.views
     out.views = chosen if out.world_from_camera is None else chosen[ranked[ranked < len(chosen)]]
     return out
@@ -652,7 +705,8 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
 def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, depth: np.ndarray,
                  intr: Intrinsics, rng: np.random.Generator, cfg: RetrieveConfig,
                  full_target: IcpTarget | None = None, clock: StageClock | None = None,
-                 gravity: Gravity | None = None, renderer: MeshRenderer | None = None) -> RetrieveOutcome:
+                 gravity: Gravity | None = None, renderer: MeshRenderer | None = None,
+                 twins: np.ndarray | None = None) -> RetrieveOutcome:
     """The best of candidate poses init (K, 4, 4) for one RGB-D frame: each refined by a batched
     ICP on a few hundred of its points and scored, the best `narrow_keep` refined further, the
     best `refine` given the full ICP, the lowest score the answer (module docstring, step 4).
@@ -661,7 +715,9 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
     `core.gravity.TOLERANCE_DEG` from it is turned back. ICP is left free in between: turning
     the candidates back after each batched ICP as well pins them to the client's error (a
     degree or two) and loses right answers. With the scene's `renderer`, the candidates of the
-    narrow stage on are scored along the frame's rays as well (`DepthCheck`)."""
+    narrow stage on are scored along the frame's rays as well (`DepthCheck`). With the scene's
+    `twins` (`twins.twin_turns`, (S, 4, 4)) and cfg.twins, the answer's twins are refined and
+    scored as the narrow stage's candidates are, and count in its margin."""
     check = None if renderer is None or cfg.projective <= 0 else \
         DepthCheck.of(renderer, depth, intr, cfg.projective_width)
     score = Scorer(target, full_target, cfg, check)
@@ -707,7 +763,10 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
     cost, fitness, rmse = exact.result() if exact is not None and pose is refined_pose else \
         fit_cost(pose, source, target, cfg.icp.fit_threshold, cfg.icp.search_radius, exact=cfg.exact_fit)
     agree = answer.photometric(pose)
-    margin = _margin(pose, verified, costs, small, small_luma, cfg, score)
+    probes, probe_costs = _twin_probes(pose, twins if cfg.twins else None, small, small_luma, fit, score, cfg,
+                                       _far_best(pose, verified, costs, cfg))
+    margin = _margin(pose, np.concatenate([verified, probes]), np.concatenate([costs, probe_costs]), small,
+                     small_luma, cfg, score)
     bound = scatter_constraint(answer.scatter(pose))
     lap("confidence")   # the confidence model's features of the answer
     return RetrieveOutcome(pose, fitness, rmse, cost, int(round(fitness * len(source))),

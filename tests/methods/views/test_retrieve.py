@@ -534,3 +534,62 @@ def test_the_depth_along_the_rays_tells_a_bare_wall_from_its_twin_with_a_crate()
     # at A's place (a view of one wall leaves it free to slide a little along it)
     assert np.linalg.norm(found.world_from_camera[:3, 3] - a[:3, 3]) < 0.15
     assert found.margin > 0.05   # the twin is a different place that scores clearly worse
+
+
+def _box_room(crate: bool):
+    """A 6 x 4 x 2.6 m box room centred on the origin (z up), with or without a crate in its
+    (-x, -y) corner; camera A looks into that corner from the room's middle."""
+    import trimesh
+
+    walls = trimesh.creation.box(extents=(6.0, 4.0, 2.6))
+    walls.invert()
+    meshes = [walls]
+    if crate:
+        box = trimesh.creation.box(extents=(0.8, 0.8, 1.0))
+        box.apply_translation((-2.5, -1.5, -1.3 + 0.5))
+        meshes.append(box)
+    parts = [trimesh.remesh.subdivide_to_size(m.vertices, m.faces, max_edge=0.1) for m in meshes]
+    v = np.concatenate([p[0] for p in parts]).astype(np.float32)
+    offsets = np.cumsum([0] + [len(p[0]) for p in parts[:-1]])
+    f = np.concatenate([p[1] + o for p, o in zip(parts, offsets, strict=True)]).astype(np.int32)
+    a = look_at(np.array([-1.2, -0.4, 0.0]), np.array([-3.0, -2.0, -0.8]), UP)
+    return v, f, a
+
+
+def test_twin_turns_take_a_corner_of_a_box_room_to_the_others():
+    from methods.views.twins import twin_turns
+
+    v, _, a = _box_room(False)
+    turns = twin_turns(v, UP)
+    assert len(turns) == 9   # half a turn about the centre, a quarter turn either way for each wall
+    corner = np.array([-3.0, -2.0, 0.0])
+    images = {tuple(np.round(t[:3, :3] @ corner + t[:3, 3], 6)) for t in turns}
+    assert {(3.0, 2.0, 0.0), (3.0, -2.0, 0.0), (-3.0, 2.0, 0.0)} <= images   # every other corner
+    assert len(twin_turns(v * [1.0, 0.05, 1.0], UP)) == 0                     # a footprint 0.2 m wide
+    square = twin_turns(v * [4.0 / 6.0, 1.0, 1.0], UP)                        # 4 x 4: the turns coincide
+    assert 0 < len(square) < len(turns)
+
+
+@pytest.mark.parametrize("crate", [False, True])
+def test_the_margin_counts_the_twins_of_a_corner_of_a_box_room(crate):
+    from methods.views.twins import twin_turns
+
+    v, f, a = _box_room(crate)
+    renderer = MeshRenderer(v, f)
+    intr = Intrinsics(160.0, 160.0, 79.5, 59.5, 160, 120)
+    depth = renderer.render(a, intr).depth
+    target = IcpTarget.from_arrays(v, _normals(v, f), grid_voxel=0.03)
+    cfg = RetrieveConfig(photometric=0.0, slide_steps=())
+
+    def verified(twins):
+        return verify_poses(a[None], target, None, depth, intr, np.random.default_rng(0), cfg, renderer=renderer,
+                            twins=twins)
+
+    alone = verified(None)
+    assert alone.margin == 1.0   # one candidate: nothing else was verified
+    with_twins = verified(twin_turns(v, UP))
+    np.testing.assert_allclose(with_twins.world_from_camera, alone.world_from_camera, atol=1e-9)
+    if crate:   # the crate tells the corner from the others
+        assert with_twins.margin > 0.05
+    else:       # a bare corner looks like every other corner
+        assert with_twins.margin < 0.01
