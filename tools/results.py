@@ -62,6 +62,8 @@ def full_plan(work: str, data: str) -> list[Step]:
              done_when=f"{d}/envelope/.complete"),
         Step("synth-halls", ["synth", "--out", f"{d}/halls", "--kind", "hall", "--scenes", "2", "--configs", "2",
                              "--frames", "30", "--seed", "21", "--held-out", "1"], done_when=f"{d}/halls/.complete"),
+        Step("synth-suites", ["synth", "--out", f"{d}/suites", "--kind", "suite", "--scenes", "2", "--configs", "2",
+                              "--frames", "30", "--seed", "23", "--held-out", "1"], done_when=f"{d}/suites/.complete"),
         Step("eval-calib48", [*ev, f"{d}/calib48", "--split", "val", "--methods", "ours", "--fresh",
                               "--out", f"{w}/eval-calib48.json"], f"{w}/eval-calib48.json"),
         Step("eval-heldout", [*ev, f"{d}/heldout", "--split", "test", "--methods", "ours", "gatsloc", "hybrid",
@@ -93,6 +95,8 @@ def full_plan(work: str, data: str) -> list[Step]:
         Step("eval-halls-gravity", [*ev, f"{d}/halls", "--split", "val", "--methods", "ours", "--gravity-noise", "2",
                                     "--fresh", "--out", f"{w}/eval-halls-gravity.json"],
              f"{w}/eval-halls-gravity.json"),
+        Step("eval-suites", [*ev, f"{d}/suites", "--split", "val", "--methods", "ours", "--fresh",
+                             "--out", f"{w}/eval-suites.json"], f"{w}/eval-suites.json"),
         Step("routing-heldout", ["routing", f"{d}/heldout", "--split", "test", "--stride", "6",
                                  "--out", f"{w}/routing-heldout.json", "--figure", f"{w}/routing-heldout.png"],
              f"{w}/routing-heldout.json"),
@@ -438,6 +442,7 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None, kep
               ("unseen open-plan halls of 150 m^2 or more (12.5-16 x 8-12 m), `halls` val", "eval-halls"),
               ("the same, the views method's `by-area` preset (four eyes per m^2 of free floor)", "eval-halls-by-area"),
               ("the same, each query with its gravity (the true one turned 2 deg)", "eval-halls-gravity"),
+              ("unseen suites of 2-4 rooms joined by doorways (45-90 m^2), `suites` val", "eval-suites"),
               ("7-Scenes redkitchen, real Kinect frames, test half", "eval-kitchen"),
               ("the same, each query with its gravity (the true one turned 2 deg)", "eval-kitchen-gravity"),
               ("the same, every 3rd frame, learned methods", "eval-kitchen-learned"),
@@ -455,7 +460,8 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None, kep
              "`heldout`, `calib48` and `envelope` are rooms no network was trained on; their test and validation "
              "configurations move, remove and add objects and change the light, and `envelope`'s are seen from "
              "anywhere in the room (low, high, pitched and rolled cameras); `halls` are open-plan halls of 150 m^2 "
-             "or more (`reloc synth --kind hall`), none of them trained on either. `calib48` validation frames fit the "
+             "or more (`reloc synth --kind hall`) and `suites` 2-4 rooms joined by doorways, 45-90 m^2 in all "
+             "(`reloc synth --kind suite`), none of them trained on either. `calib48` validation frames fit the "
              "views method's confidence model (`reloc eval ... --calibrate`); the held-out rooms and the kitchen's "
              "test half are used for neither training nor fitting. `gatsloc` and `hybrid` learn each scene from "
              "renders of its mesh in the learn job (`models/gatsloc-grid/MODEL_CARD.md`). Pose(5 cm, 5 deg) is the "

@@ -17,7 +17,7 @@ from scenes.synth.writer import write_dataset
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="dataset root folder (created; finished sequences are kept)")
-    parser.add_argument("--scenes", type=int, default=3, help="number of rooms")
+    parser.add_argument("--scenes", type=int, default=3, help="number of scenes (rooms, halls or suites)")
     parser.add_argument("--configs", type=int, default=3, help="configurations per room (01 = reference)")
     parser.add_argument("--frames", type=int, default=50, help="frames per sequence")
     parser.add_argument("--seed", type=int, default=0)
@@ -30,7 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "densely, as a tracking client sends frames (12 frames between its key poses)")
     parser.add_argument("--kind", choices=KINDS, default="room",
                         help="room: 3 x 3 m up to 36 m^2; hall: an open-plan hall of 150 m^2 or more "
-                             "(12.5-16 x 8-12 m, 3-4.5 m high)")
+                             "(12.5-16 x 8-12 m, 3-4.5 m high); suite: 2-4 rooms joined by doorways, 45-90 m^2 "
+                             "in all (8-12 x 5.5-8 m, 2.4-3 m high)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -2,8 +2,9 @@
 furniture and clutter, all deterministic given a random generator.
 
 World frame: z up, floor at z = 0, the room spans [0, width] x [0, depth] x [0, height].
-Footprints are kept in a 2D occupancy grid so that objects do not intersect and the camera
-path can find free floor.
+A suite divides that rectangle into rooms with interior walls (`Partition`), each with a
+doorway; every room of it is a `Zone`. Footprints are kept in a 2D occupancy grid so that
+objects do not intersect and the camera path can find free floor.
 """
 from __future__ import annotations
 
@@ -17,6 +18,9 @@ from scenes.synth.textures import Texture, random_texture
 
 CELL = 0.05  # occupancy grid cell, metres
 SUPPORTS = ("table", "desk", "bed", "sideboard", "cabinet", "shelf")  # classes small objects may stand on
+PARTITION_THICKNESS = 0.1  # interior walls of a suite, metres
+MIN_ROOM_SIDE = 2.5  # a suite's rooms measure at least this between wall faces, metres
+UP = np.array([0.0, 0.0, 1.0])
 
 
 @dataclass
@@ -31,10 +35,86 @@ class Wall:
     def point(self, a: float, offset: float = 0.0, z: float = 0.0) -> np.ndarray:
         return self.origin + a * self.along + offset * self.inward + np.array([0.0, 0.0, z])
 
+    def position_of(self, p: np.ndarray) -> float:
+        """The along-position a of point p (2 or 3 coordinates) projected on the wall."""
+        return float((np.asarray(p)[:2] - self.origin[:2]) @ self.along[:2])
+
     @property
     def yaw_facing_in(self) -> float:
         """Yaw that turns an object's local +y (its front) towards the room."""
         return float(np.arctan2(-self.inward[0], self.inward[1]))
+
+
+def _plan_point(axis: int, along: float, across: float, z: float = 0.0) -> np.ndarray:
+    """(3,) point at `across` on `axis` (0: x, 1: y), `along` on the other axis, height z."""
+    out = np.array([0.0, 0.0, z])
+    out[axis], out[1 - axis] = across, along
+    return out
+
+
+@dataclass
+class Partition:
+    """An interior wall of a suite: a full-height slab PARTITION_THICKNESS thick centred on the
+    line x = at (axis 0) or y = at (axis 1), running along the other axis from `lo` to `hi`
+    (from wall face to wall face), with a doorway open from `door_lo` to `door_hi` along it and
+    from the floor to `door_height`; the slab above the doorway is its lintel."""
+
+    axis: int
+    at: float
+    lo: float
+    hi: float
+    door_lo: float
+    door_hi: float
+    door_height: float
+
+    @property
+    def length(self) -> float:
+        return self.hi - self.lo
+
+    def footprint(self, a0: float | None = None, a1: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(2,) low and high corners of its floor plan from along-position a0 to a1 (all of it,
+        doorway included, by default)."""
+        half = PARTITION_THICKNESS / 2
+        p = _plan_point(self.axis, self.lo if a0 is None else a0, self.at - half)[:2]
+        q = _plan_point(self.axis, self.hi if a1 is None else a1, self.at + half)[:2]
+        return np.minimum(p, q), np.maximum(p, q)
+
+    def solids(self, height: float) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(3,) low and high corners of its solid boxes: the wall either side of the doorway
+        and the lintel over it."""
+        out = []
+        for a0, a1, z0 in ((self.lo, self.door_lo, 0.0), (self.door_hi, self.hi, 0.0),
+                           (self.door_lo, self.door_hi, self.door_height)):
+            lo, hi = self.footprint(a0, a1)
+            out.append((np.array([lo[0], lo[1], z0]), np.array([hi[0], hi[1], height])))
+        return out
+
+    def doorway(self) -> tuple[np.ndarray, np.ndarray]:
+        """(3,) low and high corners of the doorway's opening through the slab."""
+        lo, hi = self.footprint(self.door_lo, self.door_hi)
+        return np.array([lo[0], lo[1], 0.0]), np.array([hi[0], hi[1], self.door_height])
+
+
+@dataclass
+class Zone:
+    """One room of a suite (the whole rectangle for a room or hall): its floor between the
+    wall faces, [lo, hi] (2,) metres, its four walls facing in, and the textures of its floor
+    and walls (None where the room's shell draws them, as for a room or hall)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    walls: list[Wall]
+    floor_texture: Texture | None = None
+    wall_texture: Texture | None = None
+
+    @property
+    def area(self) -> float:
+        return float(np.prod(self.hi - self.lo))
+
+    def contains(self, xy: np.ndarray) -> np.ndarray:
+        """(N,) bool: which of the points (N, 2+) lie on this zone's floor."""
+        xy = np.atleast_2d(xy)[:, :2]
+        return np.all((xy >= self.lo) & (xy <= self.hi), axis=1)
 
 
 @dataclass
@@ -65,19 +145,31 @@ class Room:
     height: float
     spacing: float
     shell: list[tuple[str, Part]] = field(default_factory=list)  # (class, part) in world coordinates
+    # the four outer walls (`make_walls`), then a suite's partition faces, one per room side
     walls: list[Wall] = field(default_factory=list)
     windows: list[np.ndarray] = field(default_factory=list)  # (3,) centres, used to aim sunlight
+    partitions: list[Partition] = field(default_factory=list)  # interior walls (suites only)
+    zones: list[Zone] = field(default_factory=list)  # the rooms; one, the whole rectangle, unless a suite
 
     @property
     def shape(self) -> tuple[int, int]:
         return int(np.ceil(self.width / CELL)), int(np.ceil(self.depth / CELL))
+
+    def blocked(self) -> np.ndarray:
+        """(nx, ny) bool floor cells under the partitions' walls (their doorways stay free)."""
+        out = np.zeros(self.shape, dtype=bool)
+        for p in self.partitions:
+            for a0, a1 in ((p.lo, p.door_lo), (p.door_hi, p.hi)):
+                lo, hi = p.footprint(a0, a1)
+                out |= footprint_mask(self.shape, (lo + hi) / 2, 0.0, (hi - lo) / 2)
+        return out
 
 
 @dataclass
 class Layout:
     room: Room
     placements: list[Placement]
-    reserved: np.ndarray  # (nx, ny) bool: floor kept free (in front of doors)
+    reserved: np.ndarray  # (nx, ny) bool: floor kept free (in front of doors; a suite's doorways and walkways)
 
     def by_uid(self) -> dict[int, Placement]:
         return {p.uid: p for p in self.placements}
@@ -112,8 +204,9 @@ def footprint_mask(shape: tuple[int, int], center: np.ndarray, yaw: float, half:
 
 
 def occupancy(layout: Layout, placements: list[Placement] | None = None, margin: float = 0.0) -> np.ndarray:
-    """(nx, ny) bool cells covered by floor-standing objects (+ margin)."""
-    occ = np.zeros(layout.room.shape, dtype=bool)
+    """(nx, ny) bool cells covered by floor-standing objects (+ margin) and by a suite's
+    partitions (`Room.blocked`), so that camera paths go from room to room by the doorways."""
+    occ = layout.room.blocked()
     for p in placements if placements is not None else layout.placements:
         if p.support is None:
             occ |= footprint_mask(layout.room.shape, p.position[:2], p.yaw, p.model.half_extent, margin)
@@ -121,31 +214,50 @@ def occupancy(layout: Layout, placements: list[Placement] | None = None, margin:
 
 
 def inside_room(room: Room, center: np.ndarray, yaw: float, half: np.ndarray, margin: float = 0.02) -> bool:
+    """Whether the rotated footprint (+ margin) lies inside the outer walls and off every
+    partition, its doorway included (nothing stands in a doorway or reaches through it)."""
     c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
     ex, ey = c * half[0] + s * half[1], s * half[0] + c * half[1]
-    return ((margin + ex <= center[0] <= room.width - margin - ex)
-            and (margin + ey <= center[1] <= room.depth - margin - ey))
+    if not ((margin + ex <= center[0] <= room.width - margin - ex)
+            and (margin + ey <= center[1] <= room.depth - margin - ey)):
+        return False
+    reach = np.array([ex, ey]) + margin
+    for p in room.partitions:
+        lo, hi = p.footprint()
+        if np.all(center[:2] + reach > lo) and np.all(center[:2] - reach < hi):
+            return False
+    return True
+
+
+SuitePlan = tuple[list[Partition], list[tuple[np.ndarray, np.ndarray]]]  # partitions, rooms' (lo, hi)
 
 
 def build_room(rng: np.random.Generator, spacing: float, width: float, depth: float,
-               height: float) -> tuple[Room, np.ndarray]:
-    """Shell with wall decorations; returns the room and the floor cells kept free."""
+               height: float, suite: SuitePlan | None = None) -> tuple[Room, np.ndarray]:
+    """Shell with wall decorations; returns the room and the floor cells kept free. suite:
+    interior walls and the rooms they make (`plan_suite`), each room with its own floor and
+    walls; doors and windows go on the outer walls, posters on any wall."""
     room = Room(width, depth, height, spacing, walls=make_walls(width, depth))
     s = spacing
-    floor_tex, ceil_tex = random_texture(rng, "floor"), random_texture(rng, "ceiling")
-    wall_tex = random_texture(rng, "wall")
-    room.shell.append(("floor", quad(np.zeros(3), np.array([width, 0, 0]), np.array([0, depth, 0]), s)
-                       .textured(floor_tex)))
-    room.shell.append(("ceiling", quad(np.array([0, depth, height]), np.array([width, 0, 0]), np.array([0, -depth, 0]),
-                                       s).textured(ceil_tex)))
-    accent = int(rng.integers(4)) if rng.random() < 0.4 else -1
-    accent_tex = random_texture(rng, "wall")
-    for k, wall in enumerate(room.walls):
-        tex = accent_tex if k == accent else wall_tex
-        room.shell.append(("wall", quad(wall.origin, wall.along * wall.length, np.array([0, 0, height]), s)
-                           .textured(tex)))
-    reserved = np.zeros(room.shape, dtype=bool)
-    used: dict[int, list[tuple[float, float]]] = {k: [] for k in range(4)}
+    if suite is None:
+        floor_tex, ceil_tex = random_texture(rng, "floor"), random_texture(rng, "ceiling")
+        wall_tex = random_texture(rng, "wall")
+        room.shell.append(("floor", quad(np.zeros(3), np.array([width, 0, 0]), np.array([0, depth, 0]), s)
+                           .textured(floor_tex)))
+        room.shell.append(("ceiling", quad(np.array([0, depth, height]), np.array([width, 0, 0]),
+                                           np.array([0, -depth, 0]), s).textured(ceil_tex)))
+        accent = int(rng.integers(4)) if rng.random() < 0.4 else -1
+        accent_tex = random_texture(rng, "wall")
+        for k, wall in enumerate(room.walls):
+            tex = accent_tex if k == accent else wall_tex
+            room.shell.append(("wall", quad(wall.origin, wall.along * wall.length, np.array([0, 0, height]), s)
+                               .textured(tex)))
+        room.zones = [Zone(np.zeros(2), np.array([width, depth]), room.walls)]
+        reserved = np.zeros(room.shape, dtype=bool)
+        used: dict[int, list[tuple[float, float]]] = {k: [] for k in range(4)}
+    else:
+        reserved, used = _suite_shell(rng, room, *suite)
+    n_rooms = len(room.zones)
 
     def free_interval(k: int, width_needed: float) -> float | None:
         length = room.walls[k].length
@@ -173,7 +285,7 @@ def build_room(rng: np.random.Generator, spacing: float, width: float, depth: fl
         reserved |= footprint_mask(room.shape, center[:2], room.walls[k].yaw_facing_in, np.array([dw / 2 + 0.1, 0.5]))
     frame_tex = Texture("plain", np.array([[0.92, 0.92, 0.9], [0.8, 0.8, 0.8]]), {"grain": 0.2},
                         int(rng.integers(1 << 30)))
-    for _ in range(int(rng.integers(0, 3))):
+    for _ in range(int(rng.integers(0, 1 + 2 * n_rooms))):
         k = int(rng.integers(4))
         ww, wh = rng.uniform(0.7, 1.6), rng.uniform(0.9, 1.3)
         z0 = rng.uniform(0.8, max(0.81, height - wh - 0.25))
@@ -187,8 +299,8 @@ def build_room(rng: np.random.Generator, spacing: float, width: float, depth: fl
         o = wall.point(a + 0.06, 0.045, z0 + 0.06)
         room.shell.append(("window", quad(o, wall.along * (ww - 0.12), np.array([0, 0, wh - 0.12]), s).textured(glass)))
         room.windows.append(wall.point(a + ww / 2, 0.0, z0 + wh / 2))
-    for _ in range(int(rng.integers(1, 5))):
-        k = int(rng.integers(4))
+    for _ in range(int(rng.integers(n_rooms, 1 + 4 * n_rooms))):
+        k = int(rng.integers(len(room.walls)))
         pw = rng.uniform(0.3, 1.0)
         ph = pw * rng.uniform(0.6, 1.5)
         z0 = rng.uniform(1.0, max(1.01, height - ph - 0.3))
@@ -199,13 +311,169 @@ def build_room(rng: np.random.Generator, spacing: float, width: float, depth: fl
         o = wall.point(a, 0.006, z0)
         room.shell.append(("poster", quad(o, wall.along * pw, np.array([0, 0, ph]), s)
                            .textured(random_texture(rng, "poster"))))
-    if rng.random() < 0.5:
-        rw, rd = rng.uniform(1.2, min(3.0, width - 0.8)), rng.uniform(0.8, min(2.2, depth - 0.8))
-        cx, cy = rng.uniform(rw / 2 + 0.3, width - rw / 2 - 0.3), rng.uniform(rd / 2 + 0.3, depth - rd / 2 - 0.3)
+    for zone in room.zones:
+        if rng.random() >= 0.5:
+            continue
+        (x0, y0), (x1, y1) = zone.lo, zone.hi
+        rw, rd = rng.uniform(1.2, min(3.0, x1 - x0 - 0.8)), rng.uniform(0.8, min(2.2, y1 - y0 - 0.8))
+        cx, cy = rng.uniform(x0 + rw / 2 + 0.3, x1 - rw / 2 - 0.3), rng.uniform(y0 + rd / 2 + 0.3, y1 - rd / 2 - 0.3)
         room.shell += [("rug", p.textured(random_texture(rng, "fabric")))
                        for p in box(np.array([cx - rw / 2, cy - rd / 2, 0.0]),
                                     np.array([cx + rw / 2, cy + rd / 2, 0.008]), s, skip=("-z",))]
     return room, reserved
+
+
+def plan_suite(rng: np.random.Generator, width: float, depth: float, height: float) -> SuitePlan:
+    """Interior walls that split [0, width] x [0, depth] into 2-4 rooms, each at least
+    MIN_ROOM_SIDE between wall faces: a room at a time is cut in two by a wall across it
+    (longer sides are cut more often), so the walls run parallel or meet as a T, and one
+    doorway in each wall joins every room to the rest. A wall does not end on another's
+    doorway. Returns the partitions and each room's floor (lo, hi) between wall faces."""
+    t = PARTITION_THICKNESS
+    size = np.array([width, depth])
+    cells = [(np.zeros(2), size.copy())]  # rooms' bounds on the walls' centre lines
+    partitions: list[Partition] = []
+    n_rooms = int(rng.integers(2, 5))
+    for _ in range(50):
+        if len(cells) >= n_rooms:
+            break
+        options = [(i, axis) for i, (lo, hi) in enumerate(cells) for axis in (0, 1)
+                   if hi[axis] - lo[axis] >= 2 * (MIN_ROOM_SIDE + t)]
+        if not options:
+            break
+        extent = np.array([cells[i][1][axis] - cells[i][0][axis] for i, axis in options])
+        i, axis = options[int(rng.choice(len(options), p=extent / extent.sum()))]
+        lo, hi = cells[i]
+        at = float(rng.uniform(lo[axis] + MIN_ROOM_SIDE + t, hi[axis] - MIN_ROOM_SIDE - t))
+        along = 1 - axis
+        ends = [float(lo[along]), float(hi[along])]
+        if any(q.axis == along and abs(q.at - e) < 1e-9 and q.lo <= at <= q.hi
+               and q.door_lo - 0.4 - t / 2 < at < q.door_hi + 0.4 + t / 2 for q in partitions for e in ends):
+            continue  # it would end on that wall's doorway
+        a0 = ends[0] + (t / 2 if ends[0] > 1e-9 else 0.0)
+        a1 = ends[1] - (t / 2 if ends[1] < size[along] - 1e-9 else 0.0)
+        dw = rng.uniform(0.8, 1.0)
+        d0 = rng.uniform(a0 + 0.3, a1 - 0.3 - dw)
+        dh = rng.uniform(2.0, min(2.1, height - 0.2))
+        partitions.append(Partition(axis, at, a0, a1, d0, d0 + dw, dh))
+        first_hi, second_lo = hi.copy(), lo.copy()
+        first_hi[axis] = second_lo[axis] = at
+        cells[i:i + 1] = [(lo, first_hi), (second_lo, hi)]
+    floors = []
+    for lo, hi in cells:
+        inner_lo = lo + np.where(lo > 1e-9, t / 2, 0.0)
+        inner_hi = hi - np.where(hi < size - 1e-9, t / 2, 0.0)
+        floors.append((inner_lo, inner_hi))
+    return partitions, floors
+
+
+def _side_walls(lo: np.ndarray, hi: np.ndarray) -> list[Wall]:
+    """The four walls of the floor [lo, hi], facing in, in `make_walls`' order."""
+    walls = make_walls(*(hi - lo))
+    for w in walls:
+        w.origin = w.origin + np.array([lo[0], lo[1], 0.0])
+    return walls
+
+
+def _facing_quad(origin: np.ndarray, e1: np.ndarray, e2: np.ndarray, facing: np.ndarray, s: float) -> Part:
+    """`quad` over origin + [0, 1] e1 + [0, 1] e2, wound so that its normal points along `facing`."""
+    if np.cross(e1, e2) @ facing < 0:
+        e1, e2 = e2, e1
+    return quad(origin, e1, e2, s)
+
+
+def _wall_with_openings(wall: Wall, openings: list[tuple[float, float, float]], height: float,
+                        s: float) -> list[Part]:
+    """The wall's surface up to `height` with doorways (a0, a1, top) left open below `top`."""
+    up = UP * height
+    parts, a = [], 0.0
+    for a0, a1, top in sorted(openings):
+        if a0 > a:
+            parts.append(quad(wall.point(a), wall.along * (a0 - a), up, s))
+        parts.append(quad(wall.point(a0, 0.0, top), wall.along * (a1 - a0), UP * (height - top), s))
+        a = a1
+    if wall.length > a:
+        parts.append(quad(wall.point(a), wall.along * (wall.length - a), up, s))
+    return parts
+
+
+def _walkway(shape: tuple[int, int], door: np.ndarray, middle: np.ndarray, axis: int,
+             half_width: float = 0.45) -> np.ndarray:
+    """(nx, ny) bool cells of an L-shaped lane `half_width` either side of its line from a
+    doorway (x, y) in a wall normal to `axis` straight into the room, then to its middle."""
+    turn = door.copy()
+    turn[axis] = middle[axis]
+    out = np.zeros(shape, dtype=bool)
+    for a, b in ((door, turn), (turn, middle)):
+        out |= footprint_mask(shape, (a + b) / 2, 0.0, np.abs(b - a) / 2 + half_width)
+    return out
+
+
+def _suite_shell(rng: np.random.Generator, room: Room, partitions: list[Partition],
+                 floors: list[tuple[np.ndarray, np.ndarray]]
+                 ) -> tuple[np.ndarray, dict[int, list[tuple[float, float]]]]:
+    """A suite's shell: the ceiling; each room's floor and walls (its stretches of the outer
+    walls and its faces of the partitions, doorways left open) in its own textures; each
+    doorway's reveals. The partition faces join `room.walls`. Returns the floor kept free
+    (either side of each doorway, and a walkway from each doorway to the middle of either
+    room it opens into, so that furniture never cuts a room off from the rest) and, per wall
+    of `room.walls`, the stretches nothing may hang on (where a partition meets an outer wall,
+    a doorway)."""
+    s, height, t = room.spacing, room.height, PARTITION_THICKNESS
+    room.partitions = partitions
+    room.shell.append(("ceiling", quad(np.array([0, room.depth, height]), np.array([room.width, 0, 0]),
+                                       np.array([0, -room.depth, 0]), s).textured(random_texture(rng, "ceiling"))))
+    used: dict[int, list[tuple[float, float]]] = {k: [] for k in range(4)}
+    reserved = np.zeros(room.shape, dtype=bool)
+    for p in partitions:
+        for end in (p.lo, p.hi):
+            end_point = _plan_point(p.axis, end, p.at)
+            for k, wall in enumerate(room.walls[:4]):
+                if abs((end_point[:2] - wall.origin[:2]) @ wall.inward[:2]) < 1e-6:
+                    a = wall.position_of(end_point)
+                    used[k].append((a - t / 2, a + t / 2))
+    for lo, hi in floors:
+        floor_tex, wall_tex = random_texture(rng, "floor"), random_texture(rng, "wall")
+        accent = int(rng.integers(4)) if rng.random() < 0.3 else -1
+        accent_tex = random_texture(rng, "wall")
+        walls = _side_walls(lo, hi)
+        room.zones.append(Zone(lo, hi, walls, floor_tex, wall_tex))
+        room.shell.append(("floor", quad(np.array([lo[0], lo[1], 0.0]), np.array([hi[0] - lo[0], 0, 0]),
+                                         np.array([0, hi[1] - lo[1], 0]), s).textured(floor_tex)))
+        for j, wall in enumerate(walls):
+            axis = int(np.argmax(np.abs(wall.inward[:2])))
+            across = wall.origin[axis]
+            openings = []
+            for p in partitions:
+                if p.axis == axis and abs(abs(across - p.at) - t / 2) < 1e-6:
+                    a0, a1 = sorted((wall.position_of(_plan_point(axis, p.door_lo, across)),
+                                     wall.position_of(_plan_point(axis, p.door_hi, across))))
+                    if a0 >= -1e-6 and a1 <= wall.length + 1e-6:
+                        openings.append((a0, a1, p.door_height))
+                        door = _plan_point(axis, (p.door_lo + p.door_hi) / 2, p.at)[:2]
+                        reserved |= _walkway(room.shape, door, (lo + hi) / 2, axis)
+            tex = accent_tex if j == accent else wall_tex
+            room.shell += [("wall", part.textured(tex)) for part in _wall_with_openings(wall, openings, height, s)]
+            if 1e-9 < across < (room.width, room.depth)[axis] - 1e-9:  # a partition's face
+                room.walls.append(wall)
+                used[len(room.walls) - 1] = [(a0, a1) for a0, a1, _ in openings]
+    trim = random_texture(rng, "wood" if rng.random() < 0.5 else "paint")
+    for p in partitions:
+        corner, far = p.doorway()
+        a, n = 1 - p.axis, p.axis
+        u_along, u_across = np.eye(3)[a], np.eye(3)[n]
+        dw, dh = p.door_hi - p.door_lo, p.door_height
+        across = u_across * t
+        room.shell += [  # the doorway's reveals: its sides, the lintel's underside, the sill
+            ("wall", _facing_quad(corner, across, UP * dh, u_along, s).textured(trim)),
+            ("wall", _facing_quad(corner + u_along * dw, across, UP * dh, -u_along, s).textured(trim)),
+            ("wall", _facing_quad(corner + UP * dh, u_along * dw, across, -UP, s).textured(trim)),
+            ("floor", _facing_quad(corner, u_along * dw, across, UP, s).textured(trim)),
+        ]
+        center = (corner[:2] + far[:2]) / 2
+        reserved |= footprint_mask(room.shape, center, 0.0 if a == 0 else np.pi / 2,
+                                   np.array([dw / 2 + 0.1, 0.5 + t / 2]))
+    return reserved, used
 
 
 def _wall_box(wall: Wall, a0: float, a1: float, z0: float, z1: float, thickness: float, s: float,
@@ -218,13 +486,16 @@ def _wall_box(wall: Wall, a0: float, a1: float, z0: float, z1: float, thickness:
 
 
 def place_static(rng: np.random.Generator, room: Room, occ: np.ndarray, model: ObjectModel,
-                 uid: int) -> Placement | None:
-    """Put a static object against a wall (most classes) or free-standing (tables, beds)."""
+                 uid: int, zone: Zone | None = None) -> Placement | None:
+    """Put a static object against a wall (most classes) or free-standing (tables, beds), in
+    `zone` (one of `room.zones`) when given."""
+    walls = room.walls if zone is None else zone.walls
+    (x0, y0), (x1, y1) = ((0.0, 0.0), (room.width, room.depth)) if zone is None else (zone.lo, zone.hi)
     for _ in range(40):
         against_wall = model.cls not in ("table",) or rng.random() < 0.3
         if against_wall:
-            k = int(rng.integers(4))
-            wall = room.walls[k]
+            k = int(rng.integers(len(walls)))
+            wall = walls[k]
             hx = model.half_extent[0]
             if wall.length < 2 * hx + 0.1:
                 continue
@@ -233,7 +504,7 @@ def place_static(rng: np.random.Generator, room: Room, occ: np.ndarray, model: O
             yaw = wall.yaw_facing_in
         else:
             yaw = float(rng.uniform(0, np.pi))
-            center = np.array([rng.uniform(0.5, room.width - 0.5), rng.uniform(0.5, room.depth - 0.5), 0.0])
+            center = np.array([rng.uniform(x0 + 0.5, x1 - 0.5), rng.uniform(y0 + 0.5, y1 - 0.5), 0.0])
         if not inside_room(room, center, yaw, model.half_extent, 0.005):
             continue
         mask = footprint_mask(room.shape, center[:2], yaw, model.half_extent, 0.05)
@@ -245,9 +516,11 @@ def place_static(rng: np.random.Generator, room: Room, occ: np.ndarray, model: O
 
 
 def place_movable(rng: np.random.Generator, room: Room, occ: np.ndarray, model: ObjectModel, uid: int,
-                  supports: list[Placement], tries: int = 60) -> Placement | None:
-    """Put a movable object on free floor or, for small ones, on top of a static object.
-    `occ` is updated when the object stands on the floor."""
+                  supports: list[Placement], tries: int = 60, zone: Zone | None = None) -> Placement | None:
+    """Put a movable object on free floor (of `zone` when given, else anywhere in the room) or,
+    for small ones, on top of a static object. `occ` is updated when the object stands on the
+    floor."""
+    (x0, y0), (x1, y1) = ((0.0, 0.0), (room.width, room.depth)) if zone is None else (zone.lo, zone.hi)
     for _ in range(tries):
         yaw = float(rng.uniform(0, 2 * np.pi))
         if model.cls in SMALL_MOVABLE and supports and rng.random() < 0.35:
@@ -258,7 +531,7 @@ def place_movable(rng: np.random.Generator, room: Room, occ: np.ndarray, model: 
             local = np.array([rng.uniform(-room_x[0], room_x[0]), rng.uniform(-room_x[1], room_x[1])])
             xy = rotation_z(sup.yaw)[:2, :2] @ local + sup.position[:2]
             return Placement(uid, model, yaw, np.array([xy[0], xy[1], sup.position[2] + sup.model.top]), sup.uid)
-        center = np.array([rng.uniform(0.2, room.width - 0.2), rng.uniform(0.2, room.depth - 0.2), 0.0])
+        center = np.array([rng.uniform(x0 + 0.2, x1 - 0.2), rng.uniform(y0 + 0.2, y1 - 0.2), 0.0])
         if not inside_room(room, center, yaw, model.half_extent):
             continue
         mask = footprint_mask(room.shape, center[:2], yaw, model.half_extent, 0.04)
@@ -278,18 +551,23 @@ def random_movable_class(rng: np.random.Generator) -> str:
 
 
 # What `generate_layout` makes of each kind: a room of 3 x 3 m to 36 m^2, 2.4-3.0 m high;
-# an open-plan hall of 150 m^2 or more (12.5-16 x 8-12 m), 3.0-4.5 m high
-KINDS = ("room", "hall")
+# an open-plan hall of 150 m^2 or more (12.5-16 x 8-12 m), 3.0-4.5 m high; a suite, 45-90 m^2
+# (8-12 x 5.5-8 m), 2.4-3.0 m high, split by 1-3 interior walls into 2-4 rooms joined by
+# doorways, as a flat or an office floor is (`plan_suite`)
+KINDS = ("room", "hall", "suite")
 HALL_MIN_AREA = 150.0
+SUITE_AREA = (45.0, 90.0)
 
 
 def generate_layout(rng: np.random.Generator, max_vertices: int = 150_000, min_vertices: int = 30_000,
                     target_vertices: float | None = None, max_size: tuple[float, float] = (7.0, 6.5),
                     max_spacing: float = 0.042, kind: str = "room") -> Layout:
-    """A furnished room (or hall, `KINDS`): size, spacing, shell, static furniture, movable
-    clutter, as many pieces of each as the floor area calls for. The mesh density aims at
-    `target_vertices` (random in 50k..115k by default) within the vertex bounds; a hall's
-    spacing may grow past `max_spacing` to stay within them."""
+    """A furnished room, hall or suite of rooms (`KINDS`): size, interior walls (a suite's),
+    spacing, shell, static furniture, movable clutter, as many pieces of each as each room's
+    floor area calls for. The mesh density aims at `target_vertices` (random in 50k..115k by
+    default) within the vertex bounds; a hall's or suite's spacing may grow past `max_spacing`
+    to stay within them."""
+    suite = None
     if kind == "hall":
         width = rng.uniform(12.5, 16.0)
         depth = rng.uniform(max(8.0, HALL_MIN_AREA / width), 12.0)
@@ -299,9 +577,16 @@ def generate_layout(rng: np.random.Generator, max_vertices: int = 150_000, min_v
         if width * depth > 36.0:
             depth = 36.0 / width
         height = rng.uniform(2.4, 3.0)
+    elif kind == "suite":
+        width = rng.uniform(8.0, 12.0)
+        depth = float(np.clip(rng.uniform(5.5, 8.0), SUITE_AREA[0] / width, SUITE_AREA[1] / width))
+        height = rng.uniform(2.4, 3.0)
+        suite = plan_suite(rng, width, depth, height)
     else:
         raise ValueError(f"unknown layout kind {kind!r}; one of {', '.join(KINDS)}")
     shell_area = 2 * width * depth + 2 * (width + depth) * height
+    if suite is not None:
+        shell_area += sum(2 * p.length * height for p in suite[0])
     target = rng.uniform(50_000, 115_000)
     if target_vertices is not None:
         target = target_vertices
@@ -310,7 +595,7 @@ def generate_layout(rng: np.random.Generator, max_vertices: int = 150_000, min_v
     state = rng.bit_generator.state
     for _ in range(6):
         rng.bit_generator.state = state  # same layout, different density
-        layout = _layout_at(rng, width, depth, height, spacing)
+        layout = _layout_at(rng, width, depth, height, spacing, suite)
         n = count_vertices(layout)
         if n > max_vertices:
             spacing *= np.sqrt(n / (0.9 * max_vertices))
@@ -326,29 +611,34 @@ def count_vertices(layout: Layout) -> int:
             + sum(len(p.model.part.vertices) for p in layout.placements))
 
 
-def _layout_at(rng: np.random.Generator, width: float, depth: float, height: float, spacing: float) -> Layout:
-    room, reserved = build_room(rng, spacing, width, depth, height)
+def _layout_at(rng: np.random.Generator, width: float, depth: float, height: float, spacing: float,
+               suite: SuitePlan | None = None) -> Layout:
+    """The shell, then room by room (`Room.zones`) its static furniture and its clutter."""
+    room, reserved = build_room(rng, spacing, width, depth, height, suite)
     occ = reserved.copy()
-    area = width * depth
     placements: list[Placement] = []
     uid = 0
-    n_static = int(rng.integers(3, 4 + int(area / 5)))
     pool = list(STATIC_FURNITURE)
-    for _ in range(n_static):
-        cls = str(rng.choice(pool))
-        if cls in ("bed", "wardrobe", "sofa") and any(p.model.cls == cls for p in placements):
-            cls = str(rng.choice(["cabinet", "shelf", "table", "desk", "sideboard"]))
-        model = build(cls, rng, spacing)
-        p = place_static(rng, room, occ, model, uid)
-        if p is not None:
-            placements.append(p)
-            uid += 1
-    supports = [p for p in placements if p.model.top is not None and p.model.cls in SUPPORTS]
-    n_movable = int(rng.integers(5, 7 + int(area / 4)))
-    for _ in range(n_movable):
-        model = build(random_movable_class(rng), rng, spacing)
-        p = place_movable(rng, room, occ, model, uid, supports)
-        if p is not None:
-            placements.append(p)
-            uid += 1
+    for zone in room.zones:
+        area = zone.area
+        mine: list[Placement] = []
+        n_static = int(rng.integers(3, 4 + int(area / 5)))
+        for _ in range(n_static):
+            cls = str(rng.choice(pool))
+            if cls in ("bed", "wardrobe", "sofa") and any(p.model.cls == cls for p in mine):
+                cls = str(rng.choice(["cabinet", "shelf", "table", "desk", "sideboard"]))
+            model = build(cls, rng, spacing)
+            p = place_static(rng, room, occ, model, uid, zone)
+            if p is not None:
+                mine.append(p)
+                uid += 1
+        supports = [p for p in mine if p.model.top is not None and p.model.cls in SUPPORTS]
+        n_movable = int(rng.integers(5, 7 + int(area / 4)))
+        for _ in range(n_movable):
+            model = build(random_movable_class(rng), rng, spacing)
+            p = place_movable(rng, room, occ, model, uid, supports, zone=zone)
+            if p is not None:
+                mine.append(p)
+                uid += 1
+        placements += mine
     return Layout(room, placements, reserved)

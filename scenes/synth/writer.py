@@ -45,8 +45,9 @@ from scenes.synth.trajectories import ViewCheck, densified, envelope_poses, hand
 # frames between two key poses of a 'tracked' walk
 TRACKED_STEP = 12
 # the views a camera keeps, by layout kind: across a hall, far walls lie past a depth sensor's
-# range, so half of a frame with depth in range will do
-VIEW_CHECKS = {"room": ViewCheck(), "hall": ViewCheck(min_valid=0.5, max_range=8.0)}
+# range, so half of a frame with depth in range will do; a suite's rooms are room-sized, and a
+# view through a doorway ends on the next room's walls within range
+VIEW_CHECKS = {"room": ViewCheck(), "hall": ViewCheck(min_valid=0.5, max_range=8.0), "suite": ViewCheck()}
 
 FORMAT = "reloc-synth"
 UP = [0.0, 0.0, 1.0]
@@ -205,7 +206,8 @@ def write_dataset(root: str, n_scenes: int, n_configs: int, n_frames: int, seed:
     (every sequence walks a handheld path), 'envelope' (configuration 01 does; the changed
     ones are independent poses over the whole envelope, `trajectories.envelope_poses`) or
     'tracked' (the changed ones walk a path sampled at a tracker's rate, `densified`); kind:
-    what each scene is, a room or an open-plan hall (`rooms.KINDS`)."""
+    what each scene is, a room, an open-plan hall or a suite of rooms joined by doorways
+    (`rooms.KINDS`)."""
     if n_configs < 2:
         raise ValueError("at least two configurations are needed (01 reference, 02 changed)")
     held_out = min(held_out, max(0, n_scenes - 1))
@@ -245,7 +247,7 @@ def write_dataset(root: str, n_scenes: int, n_configs: int, n_frames: int, seed:
             "scene": scene_name(i), "up": UP, "dynamic_classes": dynamic_colors().tolist(),
             "classes": {k: {"color": list(v[0]), "movable": v[1]} for k, v in CLASSES.items()},
             "room": {"width": round(r.width, 4), "depth": round(r.depth, 4), "height": round(r.height, 4),
-                     "spacing": round(r.spacing, 4)},
+                     "spacing": round(r.spacing, 4), "rooms": len(r.zones)},
             "held_out": scene_name(i) in held, "configurations": n_configs})
         writer = SequenceWriter(spec, i, ref_arrays, ref_renderer, cameras, kind)
         for c in [c for j, c in todo if j == i]:

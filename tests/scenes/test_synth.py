@@ -2,6 +2,7 @@
 configurations, determinism, realistic meshes, handheld cameras, resumable writing."""
 from __future__ import annotations
 
+import functools
 import json
 import os
 
@@ -264,3 +265,203 @@ def test_densified_walks_between_key_poses():
     np.testing.assert_allclose(steps, 0.07, atol=1e-9)
     np.testing.assert_allclose(turns, 2.0, atol=1e-6)
     assert all(np.allclose(p[:3, :3] @ p[:3, :3].T, np.eye(3)) for p in path)
+
+
+SUITE_SEEDS = (5, 6, 8)  # two to four rooms each
+
+
+@functools.cache
+def _suite(seed: int):
+    """A suite's layout and its configurations 01 and 02 (shared by the tests below)."""
+    from scenes.synth.configurations import changed_configuration, reference_configuration
+
+    layout = generate_layout(np.random.default_rng([seed, 1]), kind="suite")
+    ref = reference_configuration(np.random.default_rng([seed, 2]), layout)
+    return layout, [ref, changed_configuration(np.random.default_rng([seed, 3]), layout, ref, 2, 2000)]
+
+
+def _rects_overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether convex quadrilaterals a, b (4, 2 corners in order) overlap (separating axes)."""
+    for poly in (a, b):
+        for k in range(4):
+            edge = poly[(k + 1) % 4] - poly[k]
+            axis = np.array([-edge[1], edge[0]])
+            pa, pb = a @ axis, b @ axis
+            if pa.max() <= pb.min() + 1e-9 or pb.max() <= pa.min() + 1e-9:
+                return False
+    return True
+
+
+def _corners(center: np.ndarray, yaw: float, half: np.ndarray) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    local = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half
+    return local @ np.array([[c, s], [-s, c]]) + center
+
+
+@pytest.mark.parametrize("seed", SUITE_SEEDS)
+def test_a_suite_is_two_to_four_rooms_split_by_partitions(seed: int) -> None:
+    from scenes.synth.rooms import MIN_ROOM_SIDE, PARTITION_THICKNESS, SUITE_AREA
+
+    layout, configs = _suite(seed)
+    room = layout.room
+    assert SUITE_AREA[0] - 1e-6 <= room.width * room.depth <= SUITE_AREA[1] + 1e-6 and 2.4 <= room.height <= 3.0
+    assert 1 <= len(room.partitions) <= 3 and len(room.zones) == len(room.partitions) + 1
+    for zone in room.zones:
+        assert np.all(zone.hi - zone.lo >= MIN_ROOM_SIDE - 1e-9)
+        assert np.all(zone.lo >= 0) and zone.hi[0] <= room.width and zone.hi[1] <= room.depth
+    # the rooms and the partitions' floor plans tile the rectangle
+    plans = [p.footprint() for p in room.partitions]
+    covered = sum(z.area for z in room.zones) + sum(float(np.prod(hi - lo)) for lo, hi in plans)
+    assert covered == pytest.approx(room.width * room.depth, rel=1e-9)
+    for p in room.partitions:
+        lo, hi = p.footprint()
+        assert min(hi - lo) == pytest.approx(PARTITION_THICKNESS)
+        assert 0.8 <= p.door_hi - p.door_lo <= 1.0 and 2.0 <= p.door_height <= 2.1 < room.height
+        assert p.lo + 0.3 <= p.door_lo and p.door_hi <= p.hi - 0.3
+    assert 30_000 <= len(assemble(layout, configs[0]).vertices) <= 150_000
+
+
+def _rays_across(scene: o3d.t.geometry.RaycastingScene, room, p, positions, heights, start: float) -> np.ndarray:
+    """Hit distances of rays across partition p, from `start` metres before its centre line at
+    along-positions x heights (leaving out rays that would start inside a wall at a T)."""
+    n, along = p.axis, 1 - p.axis
+    rays = []
+    for a in positions:
+        for z in heights:
+            origin = np.zeros(3)
+            origin[along], origin[n], origin[2] = a, p.at - start, z
+            if not any(np.all((origin[:2] >= lo - 0.01) & (origin[:2] <= hi + 0.01))
+                       for lo, hi in (q.footprint() for q in room.partitions)):
+                rays.append(np.concatenate([origin, np.eye(3)[n]]))
+    return scene.cast_rays(o3d.core.Tensor(np.array(rays, dtype=np.float32)))["t_hit"].numpy()
+
+
+def test_suite_doorways_are_open_and_partitions_solid() -> None:
+    for seed in SUITE_SEEDS:
+        layout, configs = _suite(seed)
+        room = layout.room
+        for config in configs:
+            arrays = assemble(layout, config)
+            everything = o3d.t.geometry.RaycastingScene()
+            everything.add_triangles(o3d.core.Tensor(arrays.vertices), o3d.core.Tensor(arrays.faces.astype(np.uint32)))
+            shell_faces = arrays.faces[np.all(arrays.object_id[arrays.faces] < 0, axis=1)]
+            shell = o3d.t.geometry.RaycastingScene()
+            shell.add_triangles(o3d.core.Tensor(arrays.vertices), o3d.core.Tensor(shell_faces.astype(np.uint32)))
+            for p in room.partitions:
+                # through the doorway from 0.4 m before it to 0.4 m past it, nothing is in the way
+                through = _rays_across(everything, room, p, np.linspace(p.door_lo + 0.02, p.door_hi - 0.02, 8),
+                                       np.linspace(0.03, p.door_height - 0.03, 8), 0.4)
+                assert through.min() > 0.8, f"seed {seed}: something in a doorway at {through.min():.2f} m"
+                # beside it and over it, the wall's face (the shell's) is 0.3 - thickness / 2 m from the rays'
+                # start, or a poster hanging 6 mm off it
+                full = np.linspace(0.05, room.height - 0.05, 5)
+                solid = np.concatenate([
+                    _rays_across(shell, room, p, np.linspace(p.lo + 0.05, p.door_lo - 0.05, 4), full, 0.3),
+                    _rays_across(shell, room, p, np.linspace(p.door_hi + 0.05, p.hi - 0.05, 4), full, 0.3),
+                    _rays_across(shell, room, p, np.linspace(p.door_lo + 0.05, p.door_hi - 0.05, 4),
+                                 np.linspace(p.door_height + 0.03, room.height - 0.03, 3), 0.3)])
+                assert np.all((solid >= 0.243) & (solid <= 0.251)), f"seed {seed}: {solid.min()}..{solid.max()}"
+
+
+def test_suite_furniture_stays_off_partitions_and_furnishes_every_room() -> None:
+    for seed in SUITE_SEEDS:
+        layout, configs = _suite(seed)
+        room = layout.room
+        for config in configs:
+            floor = [p for p in config.placements if p.support is None]
+            for pl in floor:
+                corners = _corners(pl.position[:2], pl.yaw, pl.model.half_extent)
+                assert np.all(corners >= -1e-9) and np.all(corners <= [room.width + 1e-9, room.depth + 1e-9])
+                for part in room.partitions:
+                    lo, hi = part.footprint()  # the doorway included: nothing stands in one
+                    box = np.array([lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]])
+                    assert not _rects_overlap(corners, box), f"seed {seed}: a {pl.model.cls} in a partition"
+                assert sum(z.contains(pl.position[None])[0] for z in room.zones) == 1
+        for zone in room.zones:
+            inside = [p for p in layout.placements if zone.contains(p.position[None])[0]]
+            assert any(not p.model.movable for p in inside) and any(p.model.movable for p in inside)
+            # furnished for its own floor, as a room of that size is
+            assert len(inside) >= 5
+
+
+def test_suite_rooms_have_their_own_floors_and_walls() -> None:
+    for seed in SUITE_SEEDS:
+        room = _suite(seed)[0].room
+        looks = [(z.floor_texture, z.wall_texture) for z in room.zones]
+        for i in range(len(looks)):
+            for j in range(i):
+                for a, b in zip(looks[i], looks[j], strict=True):
+                    assert a is not None and b is not None
+                    assert a.seed != b.seed or not np.array_equal(a.colors, b.colors)
+        # each room's floor quad is drawn in its own texture
+        floors = [part for cls, part in room.shell if cls == "floor"]
+        for zone in room.zones:
+            mine = [part for part in floors if np.allclose(part.vertices.min(0)[:2], zone.lo)
+                    and np.allclose(part.vertices.max(0)[:2], zone.hi)]
+            assert len(mine) == 1
+            np.testing.assert_allclose(mine[0].albedo, zone.floor_texture(mine[0].uv), atol=1e-6)
+
+
+def test_suite_walkable_floor_joins_every_room_through_its_doorways() -> None:
+    from scenes.synth.rooms import CELL, occupancy
+    from scenes.synth.trajectories import _walkable
+
+    for seed in SUITE_SEEDS:
+        layout, configs = _suite(seed)
+        room = layout.room
+        centres = (np.stack(np.meshgrid(np.arange(room.shape[0]), np.arange(room.shape[1]), indexing="ij"), -1)
+                   + 0.5) * CELL
+        for config in configs:
+            occ = occupancy(layout, config.placements)
+            for p in room.partitions:  # the walls are in the grid, their doorways are not
+                for lo, hi in p.solids(room.height)[:2]:
+                    under = np.all((centres >= lo[:2]) & (centres <= hi[:2]), axis=-1)
+                    assert under.any() and occ[under].all()
+                lo, hi = p.doorway()
+                opening = np.all((centres > lo[:2]) & (centres < hi[:2]), axis=-1)
+                assert opening.any() and not occ[opening].any()
+            # the floor camera paths walk (`handheld_trajectory`) reaches every room
+            region, _ = _walkable(occ)
+            cells = (np.argwhere(region) + 0.5) * CELL
+            for zone in room.zones:
+                assert zone.contains(cells).sum() * CELL ** 2 >= 1.0, f"seed {seed}: a room the camera cannot reach"
+
+
+def test_suite_camera_paths_go_through_doorways() -> None:
+    from scenes.synth.rooms import occupancy
+    from scenes.synth.trajectories import handheld_trajectory, interest_points
+    from scenes.synth.writer import VIEW_CHECKS, random_intrinsics
+
+    layout, configs = _suite(6)
+    room = layout.room
+    arrays = assemble(layout, configs[0])
+    renderer = MeshRenderer(arrays.vertices, arrays.faces)
+    rng = np.random.default_rng(0)
+    intr = random_intrinsics(rng, 160, 120)
+    poses = handheld_trajectory(rng, (room.width, room.depth), occupancy(layout), 40, renderer, intr,
+                                VIEW_CHECKS["suite"], targets=interest_points(configs[0].placements))
+    eyes = np.array([p[:3, 3] for p in poses])
+    in_rooms = np.array([z.contains(eyes) for z in room.zones])  # (rooms, frames)
+    assert in_rooms.any(axis=1).sum() >= 2
+    for part in room.partitions:  # no eye inside a wall
+        for lo, hi in part.solids(room.height):
+            assert not np.any(np.all((eyes >= lo - 0.1) & (eyes <= hi + 0.1), axis=1))
+
+
+@pytest.mark.slow
+def test_reloc_synth_writes_suites(tmp_path) -> None:
+    from service.cli import main
+
+    root = tmp_path / "suites"
+    assert main(["synth", "--out", str(root), "--kind", "suite", "--scenes", "1", "--configs", "2", "--frames", "12",
+                 "--seed", "23", "--width", "160", "--height", "120", "--held-out", "0"]) == 0
+    manifest = json.loads((root / "manifest.json").read_text())
+    assert manifest["kind"] == "suite"
+    scene = json.loads((root / "seq01" / "scene.json").read_text())
+    assert 2 <= scene["room"]["rooms"] <= 4
+    room = generate_scene(23, 1, 2, "suite").layout.room
+    ds = SyntheticDataset(str(root))
+    eyes = np.array([ds.load_frame(seq, name).world_from_camera[:3, 3]
+                     for seq in ds.sequences() for name in ds.frame_names(seq)])
+    assert len(eyes) == 24
+    assert sum(bool(z.contains(eyes).any()) for z in room.zones) >= 2
