@@ -304,14 +304,15 @@ def speed_rows(steps: dict[str, Step], kept: Kept | None = None) -> list[str]:
         if fig:
             stages = ", ".join(f"{k} {v['median']:.1f}" for k, v in fig.get("stages_ms", {}).items())
             out.append(f"| {label} ({fig.get('frames')} frames) | {_ms(fig.get('total_ms'))}; stages (median ms): "
-                       f"{stages} | {command(key)} |")
+                       f"{stages}{_reference(fig)} | {command(key)} |")
     for key, where in (("bench-http", ""), ("bench-http-hall", ", a generated hall (`halls` seq01)")):
         fig = load(key)
         for r in (fig or {}).get("runs", []):
             if "latency_ms" in r:
                 out.append(f"| HTTP{where}, {r['workers']} worker(s), concurrency {r['concurrency']} | "
                            f"{_ms(r['latency_ms'])}; {r['requests_per_s']:.1f} localisations/s, errors "
-                           f"{sum((r.get('errors') or {}).values())} | {command(key)} |")
+                           f"{sum((r.get('errors') or {}).values())}{_reference(fig) if key not in shown else ''} | "
+                           f"{command(key)} |")
     for key, what in (("bench-registration", "registration"),
                       ("bench-registration-hall", "registration of a generated hall (`halls` seq01)"),
                       ("bench-learn", "`gatsloc` learning (its whole record)")):
@@ -361,7 +362,8 @@ def speed_rows(steps: dict[str, Step], kept: Kept | None = None) -> list[str]:
 
 def _reference(fig: dict) -> str:
     """'; reference loop A-B ms' of a benchmark's machine (tools.bench.common.reference_ms, at
-    its start and end), or '' for a figure from before it was recorded."""
+    its start, and its end where the benchmark measures it), or '' for a figure from before
+    it was recorded."""
     m = fig.get("machine", {})
     if "reference_ms" not in m:
         return ""
@@ -454,8 +456,8 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None, kep
              "do not edit by hand. "
              f"Machine: {machine}. Written {datetime.now(UTC).strftime('%Y-%m-%d %H:%M')} UTC. The cores of this "
              "virtual machine run at different speeds from one run to the next, and every timing scales with them: "
-             "the tracking rows name the time of a fixed Python loop (`tools.bench.common.reference_ms`) at the "
-             "start and the end of their run.", "",
+             "the speed rows name the time of a fixed Python loop (`tools.bench.common.reference_ms`) at the "
+             "start (and the end) of their run.", "",
              "## Data", "", "```sh", *[s.command() for s in recipes], "```", "",
              "`heldout`, `calib48` and `envelope` are rooms no network was trained on; their test and validation "
              "configurations move, remove and add objects and change the light, and `envelope`'s are seen from "
