@@ -25,6 +25,8 @@
 """
 from __future__ import annotations
 
+import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
@@ -438,8 +440,26 @@ def batch_icp(poses: np.ndarray, source: np.ndarray, target: IcpTarget, schedule
 
 
 # the answers' exact fits, beside the slide search (`verify_poses`); a worker's localisation
-# threads share it
-_EXACT_FIT = ThreadPoolExecutor(2, thread_name_prefix="exact-fit")
+# threads share it. Made on first use in each process: a forked child (a job's work horse)
+# inherits no threads, and an executor whose threads stayed in the parent would run nothing
+_EXACT_FIT: ThreadPoolExecutor | None = None
+_EXACT_FIT_LOCK = threading.Lock()
+
+
+def _exact_fit_pool() -> ThreadPoolExecutor:
+    global _EXACT_FIT
+    with _EXACT_FIT_LOCK:
+        if _EXACT_FIT is None:
+            _EXACT_FIT = ThreadPoolExecutor(2, thread_name_prefix="exact-fit")
+        return _EXACT_FIT
+
+
+def _forget_exact_fit_pool() -> None:
+    global _EXACT_FIT, _EXACT_FIT_LOCK
+    _EXACT_FIT, _EXACT_FIT_LOCK = None, threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_exact_fit_pool)
 
 # A rendered depth agrees with the frame's where it lies within max(metres, share * depth)
 PROJECTIVE_TOLERANCE = (0.05, 0.03)
@@ -752,7 +772,7 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
     pose = refined_pose = res.world_from_camera
     # the refined pose's exact fit (the k-d tree's, which lets go of the GIL) on a thread of its
     # own while the slide search runs: most slides leave the pose where it is
-    exact = _EXACT_FIT.submit(fit_cost, pose, source, target, cfg.icp.fit_threshold, cfg.icp.search_radius,
+    exact = _exact_fit_pool().submit(fit_cost, pose, source, target, cfg.icp.fit_threshold, cfg.icp.search_radius,
                               True) if cfg.exact_fit else None
     if source_luma is not None and cfg.photometric > 0 and cfg.slide_steps:
         pose = slide_search(pose, source, source_luma, score, cfg, answer,

@@ -593,3 +593,27 @@ def test_the_margin_counts_the_twins_of_a_corner_of_a_box_room(crate):
         assert with_twins.margin > 0.05
     else:       # a bare corner looks like every other corner
         assert with_twins.margin < 0.01
+
+
+def test_a_forked_child_gets_its_own_exact_fit_threads():
+    """A job's work horse is forked from a worker that may have localised already: the exact
+    fits must run there too, not wait on threads that stayed in the parent."""
+    import os
+    import select
+
+    from methods.views import retrieve
+
+    assert retrieve._exact_fit_pool().submit(lambda: 1).result(timeout=10) == 1   # the parent's threads exist
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:   # the child: answer through the pipe, or say nothing within the parent's wait
+        try:
+            os.write(write, str(retrieve._exact_fit_pool().submit(lambda: 2).result(timeout=5)).encode())
+        finally:
+            os._exit(0)
+    os.close(write)
+    ready, _, _ = select.select([read], [], [], 10)
+    got = os.read(read, 8) if ready else b""
+    os.close(read)
+    os.waitpid(pid, 0)
+    assert got == b"2"
