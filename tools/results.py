@@ -309,10 +309,10 @@ def speed_rows(steps: dict[str, Step], kept: Kept | None = None) -> list[str]:
         fig = load(key)
         for r in (fig or {}).get("runs", []):
             if "latency_ms" in r:
+                reference = _reference(fig) if key not in shown else ""   # on the benchmark's first row
                 out.append(f"| HTTP{where}, {r['workers']} worker(s), concurrency {r['concurrency']} | "
                            f"{_ms(r['latency_ms'])}; {r['requests_per_s']:.1f} localisations/s, errors "
-                           f"{sum((r.get('errors') or {}).values())}{_reference(fig) if key not in shown else ''} | "
-                           f"{command(key)} |")
+                           f"{sum((r.get('errors') or {}).values())}{reference} | {command(key)} |")
     for key, what in (("bench-registration", "registration"),
                       ("bench-registration-hall", "registration of a generated hall (`halls` seq01)"),
                       ("bench-learn", "`gatsloc` learning (its whole record)")):

@@ -631,7 +631,7 @@ TWIN_ROUGH_MARGIN = 0.15
 
 
 def _twin_probes(pose: np.ndarray, twins: np.ndarray | None, small: np.ndarray, luma: np.ndarray | None,
-                 fit: IcpTarget, score: Scorer, cfg: RetrieveConfig, bound: float) -> tuple[np.ndarray, np.ndarray]:
+                 score: Scorer, cfg: RetrieveConfig, bound: float) -> tuple[np.ndarray, np.ndarray]:
     """(T, 4, 4) the answer's twins (`twins.twin_turns` (S, 4, 4) times it) that fit the
     frame's points about as the room's shell would, refined by ICP, and (T,)
     their scores as the narrow stage's candidates are scored: the poses where the room looks
@@ -648,18 +648,12 @@ def _twin_probes(pose: np.ndarray, twins: np.ndarray | None, small: np.ndarray, 
         return probes, np.zeros(0)
     # the last two of the narrow stage's steps: a twin starts where a box's symmetry puts it, a
     # real room's walls a few centimetres from there
-    probes = batch_icp(probes, small, fit, cfg.narrow_schedule[-2:])
+    probes = batch_icp(probes, small, score.fit, cfg.narrow_schedule[-2:])
     costs = score(probes, small, luma, cfg.icp.fit_threshold)
     near = costs < bound
     if near.any():
         costs[near] += score.projective(probes[near])
     return probes, costs
-
-
-def _far_best(pose: np.ndarray, candidates: np.ndarray, scores: np.ndarray, cfg: RetrieveConfig) -> float:
-    """The best score of the candidates further than cfg.separation from pose (inf for none)."""
-    far = _far(pose, candidates, cfg)
-    return float(np.min(scores[far])) if far else float("inf")
 
 
 def _far(pose: np.ndarray, candidates: np.ndarray, cfg: RetrieveConfig) -> list[int]:
@@ -670,14 +664,20 @@ def _far(pose: np.ndarray, candidates: np.ndarray, cfg: RetrieveConfig) -> list[
 
 
 def _margin(pose: np.ndarray, candidates: np.ndarray, scores: np.ndarray, source: np.ndarray,
-            luma: np.ndarray | None, cfg: RetrieveConfig, score: Scorer) -> float:
+            luma: np.ndarray | None, cfg: RetrieveConfig, score: Scorer, twins: np.ndarray | None = None) -> float:
     """How much better the answer scores than the best verified candidate that is a different
-    place (further than cfg.separation): 1 when every candidate agrees with the answer."""
+    place (further than cfg.separation), the answer's twins among them (`_twin_probes` of the
+    scene's `twins`): 1 when every candidate agrees with the answer."""
     far = _far(pose, candidates, cfg)
-    if not far:
+    best = float(np.min(scores[far])) if far else float("inf")
+    probes, probe_costs = _twin_probes(pose, twins, source, luma, score, cfg, best)
+    far_probes = _far(pose, probes, cfg)
+    if far_probes:
+        best = min(best, float(np.min(probe_costs[far_probes])))
+    if not np.isfinite(best):
         return 1.0
     own = score(pose[None], source, luma, cfg.icp.fit_threshold)[0] + score.projective(pose[None])[0]
-    return float(np.clip(np.min(scores[far]) - own, 0.0, 1.0))
+    return float(np.clip(best - own, 0.0, 1.0))
 
 
 def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray | None, depth: np.ndarray,
@@ -772,8 +772,8 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
     pose = refined_pose = res.world_from_camera
     # the refined pose's exact fit (the k-d tree's, which lets go of the GIL) on a thread of its
     # own while the slide search runs: most slides leave the pose where it is
-    exact = _exact_fit_pool().submit(fit_cost, pose, source, target, cfg.icp.fit_threshold, cfg.icp.search_radius,
-                              True) if cfg.exact_fit else None
+    exact = _exact_fit_pool().submit(fit_cost, pose, source, target, cfg.icp.fit_threshold,
+                                     cfg.icp.search_radius, True) if cfg.exact_fit else None
     if source_luma is not None and cfg.photometric > 0 and cfg.slide_steps:
         pose = slide_search(pose, source, source_luma, score, cfg, answer,
                             (small, small_luma) if cfg.slide_sample and small_luma is not None else None)
@@ -783,10 +783,7 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
     cost, fitness, rmse = exact.result() if exact is not None and pose is refined_pose else \
         fit_cost(pose, source, target, cfg.icp.fit_threshold, cfg.icp.search_radius, exact=cfg.exact_fit)
     agree = answer.photometric(pose)
-    probes, probe_costs = _twin_probes(pose, twins if cfg.twins else None, small, small_luma, fit, score, cfg,
-                                       _far_best(pose, verified, costs, cfg))
-    margin = _margin(pose, np.concatenate([verified, probes]), np.concatenate([costs, probe_costs]), small,
-                     small_luma, cfg, score)
+    margin = _margin(pose, verified, costs, small, small_luma, cfg, score, twins if cfg.twins else None)
     bound = scatter_constraint(answer.scatter(pose))
     lap("confidence")   # the confidence model's features of the answer
     return RetrieveOutcome(pose, fitness, rmse, cost, int(round(fitness * len(source))),
