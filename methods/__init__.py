@@ -21,6 +21,7 @@ REGISTRY: dict[str, str] = {
     "paper": "methods.paper:Paper",
     "hybrid": "methods.hybrid:Hybrid",
     "gatsloc": "methods.gatsloc:GatsLoc",
+    "colour": "methods.colour:Colour",
 }
 
 

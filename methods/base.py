@@ -201,7 +201,8 @@ class Method(abc.ABC, Generic[C, S]):
     learns: whether its `prepare` is per-scene learning (minutes of network work over the
     mesh) that runs as a `learn` job after the registration, instead of inside it: the scene
     answers with the other methods meanwhile. A composition of a method that learns is
-    prepared with it (`methods.learned`).
+    prepared with it (`methods.learned`); answers_without_depth: it localises from colour
+    alone, and answers a frame that comes without depth whatever method the request named.
     """
 
     name: ClassVar[str]
@@ -210,6 +211,7 @@ class Method(abc.ABC, Generic[C, S]):
     requires: ClassVar[tuple[str, ...]] = ()
     needs_models: ClassVar[bool] = False
     learns: ClassVar[bool] = False
+    answers_without_depth: ClassVar[bool] = False
     format: ClassVar[int] = 1
 
     def __init__(self, config: C, resources: Resources | None = None) -> None:

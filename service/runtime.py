@@ -272,6 +272,10 @@ class Runtime:
             timing["queue"] = round((t0 - t_queued) * 1000.0, 3)
         scene, version, stale = self.loaded(scene_id)
         chosen = self.method_for(scene, method)
+        if depth is None and not chosen.answers_without_depth:
+            # a frame without depth is localised from colour alone, by a method that can
+            chosen = next((self.methods[n] for n in self.answers_with(scene)
+                           if self.methods[n].answers_without_depth), chosen)
         t1 = time.perf_counter()
         timing["scene"] = round((t1 - t0) * 1000.0, 3)
         decoded = decode_frame(rgb, depth, fx, fy, cx, cy, depth_scale, self.settings.max_depth_m,

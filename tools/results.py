@@ -64,6 +64,9 @@ def full_plan(work: str, data: str) -> list[Step]:
                              "--frames", "30", "--seed", "21", "--held-out", "1"], done_when=f"{d}/halls/.complete"),
         Step("synth-suites", ["synth", "--out", f"{d}/suites", "--kind", "suite", "--scenes", "2", "--configs", "2",
                               "--frames", "30", "--seed", "23", "--held-out", "1"], done_when=f"{d}/suites/.complete"),
+        # the rooms the colour-only method's confidence is fitted on (`--calibrate`; the first 8 of calib48's seed)
+        Step("synth-calib8", ["synth", "--out", f"{d}/calib8", "--scenes", "8", "--configs", "2", "--frames", "30",
+                              "--seed", "12", "--held-out", "7"], done_when=f"{d}/calib8/.complete"),
         Step("eval-calib48", [*ev, f"{d}/calib48", "--split", "val", "--methods", "ours", "--fresh",
                               "--out", f"{w}/eval-calib48.json"], f"{w}/eval-calib48.json"),
         Step("eval-heldout", [*ev, f"{d}/heldout", "--split", "test", "--methods", "ours", "gatsloc", "hybrid",
@@ -97,6 +100,11 @@ def full_plan(work: str, data: str) -> list[Step]:
              f"{w}/eval-halls-gravity.json"),
         Step("eval-suites", [*ev, f"{d}/suites", "--split", "val", "--methods", "ours", "--fresh",
                              "--out", f"{w}/eval-suites.json"], f"{w}/eval-suites.json"),
+        # frames without depth: the service answers them with 'colour'
+        Step("eval-calib8-rgb", [*ev, f"{d}/calib8", "--split", "val", "--rgb-only", "--stride", "2", "--fresh",
+                                 "--out", f"{w}/eval-calib8-rgb.json"], f"{w}/eval-calib8-rgb.json"),
+        Step("eval-heldout-rgb", [*ev, f"{d}/heldout", "--split", "test", "--rgb-only", "--stride", "3", "--fresh",
+                                  "--out", f"{w}/eval-heldout-rgb.json"], f"{w}/eval-heldout-rgb.json"),
         Step("routing-heldout", ["routing", f"{d}/heldout", "--split", "test", "--stride", "6",
                                  "--out", f"{w}/routing-heldout.json", "--figure", f"{w}/routing-heldout.png"],
              f"{w}/routing-heldout.json"),
@@ -112,6 +120,9 @@ def full_plan(work: str, data: str) -> list[Step]:
         Step("eval-kitchen-gravity", [*ev, os.path.relpath(KITCHEN), "--split", "test", "--methods", "ours",
                                       "--stride", "1", "--gravity-noise", "2", "--fresh",
                                       "--out", f"{w}/eval-kitchen-gravity.json"], f"{w}/eval-kitchen-gravity.json",
+             needs=_kitchen_missing),
+        Step("eval-kitchen-rgb", [*ev, os.path.relpath(KITCHEN), "--split", "test", "--rgb-only", "--stride", "3",
+                                  "--fresh", "--out", f"{w}/eval-kitchen-rgb.json"], f"{w}/eval-kitchen-rgb.json",
              needs=_kitchen_missing),
         Step("bench-stages", ["bench", "stages", *bench_scene, "--out", f"{w}/bench-stages.json"],
              f"{w}/bench-stages.json"),
@@ -263,7 +274,9 @@ def accuracy_table(rows: list[tuple[str, Step]], kept: Kept | None = None) -> li
                 kept.used.append(step.key)
             continue
         for name, s in report["methods"].items():
-            out.append(f"| {label} | {name} | **{_f(s.get('pose_5cm_5deg'))}** | "
+            wide = s.get("pose_10cm_10deg")
+            within = "" if wide is None else f" (10 cm, 10 deg: {_f(wide)})"
+            out.append(f"| {label} | {name} | **{_f(s.get('pose_5cm_5deg'))}**{within} | "
                        f"{_f(100 * s['median_translation_m'], 1)} cm, {_f(s['median_rotation_deg'], 2)} deg | "
                        f"{_flags(s)} | {_f(s.get('median_seconds_per_frame'))} | {s.get('frames')} |")
         commands.append(step.command())
@@ -445,9 +458,13 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None, kep
               ("the same, the views method's `by-area` preset (four eyes per m^2 of free floor)", "eval-halls-by-area"),
               ("the same, each query with its gravity (the true one turned 2 deg)", "eval-halls-gravity"),
               ("unseen suites of 2-4 rooms joined by doorways (45-90 m^2), `suites` val", "eval-suites"),
+              ("colour alone (no depth): 8 unseen rooms, `calib8` val, every 2nd frame (fits the confidence)",
+               "eval-calib8-rgb"),
+              ("colour alone (no depth): unseen rooms, `heldout` test, every 3rd frame", "eval-heldout-rgb"),
               ("7-Scenes redkitchen, real Kinect frames, test half", "eval-kitchen"),
               ("the same, each query with its gravity (the true one turned 2 deg)", "eval-kitchen-gravity"),
               ("the same, every 3rd frame, learned methods", "eval-kitchen-learned"),
+              ("the same, every 3rd frame, colour alone (no depth)", "eval-kitchen-rgb"),
               ("tiny synthetic set", "eval-tiny")]
     rows = [(label, by_key[key]) for label, key in labels if key in by_key]
     recipes = [s for s in steps if s.argv[0] == "synth"]

@@ -172,3 +172,32 @@ def test_the_redis_store_round_trips_its_artifacts(serve, room, frame, redis_url
     assert localize(c, frame).json()["method"] == "views"
     r = localize(c, frame, method="centroid")
     assert r.status_code == 422 and "not run by this service" in r.json()["detail"]
+
+
+class Blind(Centroid):
+    """The centroid method as one that localises from colour alone (no depth check)."""
+
+    name = "blind"
+    answers_without_depth = True
+
+    @dataclass
+    class Config:
+        confidence: float = 0.25
+
+
+def test_a_frame_without_depth_goes_to_a_method_that_answers_from_colour(serve, room, frame, monkeypatch):
+    """Whatever method the request names, a frame without depth is answered by a method of the
+    scene that localises from colour alone; a frame with depth by the one named."""
+    monkeypatch.setitem(methods.REGISTRY, "blind", "tests.methods.test_plugin:Blind")
+    c = serve(methods="views,blind")
+    assert register(c, room).status_code == 201
+    colour_only = {"rgb": ("rgb.png", frame.color_png, "image/png")}
+    for named in ({}, {"method": "views"}):
+        body = c.post("/scenes/room/localize", files=colour_only, data=frame.form(**named)).json()
+        assert body["method"] == "blind" and body["status"] == "limited"
+    assert localize(c, frame).json()["method"] == "views"
+    # a deployment without such a method answers as before: no depth, no pose
+    d = serve(methods="views")
+    assert register(d, room).status_code == 201
+    body = d.post("/scenes/room/localize", files=colour_only, data=frame.form()).json()
+    assert body["method"] == "views" and body["status"] == "failed" and body["reason"] == "depth_mostly_missing"

@@ -133,11 +133,12 @@ class OursMethod:
     HTTP service does it; `pipeline` names it ('views', the default method, is named 'ours')
     and `preset` its algorithm preset (RELOC_PRESET syntax). gravity_noise: when not None,
     each query carries its true gravity turned by this many degrees in a direction drawn per
-    frame, as a client's IMU reports it (`gravity_reading`)."""
+    frame, as a client's IMU reports it (`gravity_reading`). rgb_only: the queries carry no
+    depth (in the service a method that localises from colour alone answers them)."""
 
     def __init__(self, model: str | None = None, models_root: str = "models", seed: int = 0,
                  pipeline: str = "views", keyframes: str = "", preset: str = "",
-                 gravity_noise: float | None = None) -> None:
+                 gravity_noise: float | None = None, rgb_only: bool = False) -> None:
         import methods as registry
         from methods.base import DEFAULT_MODEL, Resources
         from methods.paper.encoders import ModelBundle, available_models
@@ -165,8 +166,9 @@ class OursMethod:
         self.pipeline = pipeline
         self.keyframes = keyframes    # e.g. 'train/5': every 5th frame of the train split as views
         self.gravity_noise = gravity_noise
+        self.rgb_only = rgb_only
         self.name = {"views": "ours"}.get(pipeline, pipeline) + ("+keyframes" if keyframes else "") + \
-            ("+gravity" if gravity_noise is not None else "")
+            ("+gravity" if gravity_noise is not None else "") + ("+rgb-only" if rgb_only else "")
         self._prepare, self._load = prepare_record, load_record
         self.scene = None
         self.seed = seed
@@ -195,7 +197,7 @@ class OursMethod:
         configs = json.dumps({m.name: describe(m.config) for m in self.methods}, sort_keys=True, default=str)
         presets = ",".join(f"{k}={v}" for k, v in sorted(self.presets.items()))
         return (f"{self.name}:preset={presets}{stamp}:seed={self.seed}:keyframes={self.keyframes}"
-                f":gravity={self.gravity_noise}"
+                f":gravity={self.gravity_noise}:rgb_only={self.rgb_only}"
                 f":config={hashlib.sha1(configs.encode()).hexdigest()[:10]}")
 
     def prepare(self, assets: SceneAssets) -> None:
@@ -213,7 +215,8 @@ class OursMethod:
             up = self.scene.mesh.up
             reading = gravity_reading(frame.world_from_camera, up, self.gravity_noise, frame_seed(frame))
             gravity = Gravity.of(reading, up)
-        out = self.method.localize(Query(frame.color, frame.depth, frame.intrinsics, None, gravity), self.scene)
+        depth = np.zeros_like(frame.depth) if self.rgb_only else frame.depth
+        out = self.method.localize(Query(frame.color, depth, frame.intrinsics, None, gravity), self.scene)
         result = {"world_from_camera": out.world_from_camera, "confidence": float(out.confidence),
                   "reason": out.reason, "inliers": int(out.inliers), "status": out.status,
                   "timing_ms": dict(out.timing_ms), "icp_fitness": out.icp_fitness}
@@ -288,4 +291,4 @@ class RetrievalMethod:
         return out
 
 
-METHOD_NAMES = ("ours", "paper", "hybrid", "gatsloc", "oracle", "fpfh", "retrieval")
+METHOD_NAMES = ("ours", "paper", "hybrid", "gatsloc", "colour", "oracle", "fpfh", "retrieval")

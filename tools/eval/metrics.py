@@ -73,8 +73,8 @@ def summarize(records: Sequence[dict]) -> dict:
     """RIO10 table of per-frame records.
 
     Each record has 'translation_error_m', 'rotation_error_deg', 'dcre' (nan when no pose) and
-    'nan' (bool, True when no pose). Returns the METRIC_KEYS plus 'pose_outlier' (t >= 0.5 m or
-    r >= 25 deg, RIO10's pose outlier) and 'frames_with_pose'.
+    'nan' (bool, True when no pose). Returns the METRIC_KEYS plus 'pose_10cm_10deg',
+    'pose_outlier' (t >= 0.5 m or r >= 25 deg, RIO10's pose outlier) and 'frames_with_pose'.
     """
     total = len(records)
     t = np.array([r.get("translation_error_m", math.nan) for r in records], dtype=np.float64)
@@ -87,6 +87,7 @@ def summarize(records: Sequence[dict]) -> dict:
         out = {
             "frames": total,
             "pose_5cm_5deg": _fraction((t < 0.05) & (rot < 5.0), total),
+            "pose_10cm_10deg": _fraction((t < 0.10) & (rot < 10.0), total),
             "dcre_05": dcre_05,
             "dcre_15": _fraction(d < 0.15, total),
             "outlier_05": outlier,

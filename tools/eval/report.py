@@ -63,11 +63,13 @@ def flags_line(name: str, s: dict) -> str | None:
 def table(summaries: dict[str, dict]) -> str:
     """RIO10's columns, one row per method."""
     w = max([10] + [len(n) for n in summaries])
-    head = (f"{'method':<{w}} {'Pose(5cm,5deg)':>14} {'med t (m)':>10} {'med r (deg)':>11} {'DCRE(0.05)':>10} "
-            f"{'DCRE(0.15)':>10} {'Outlier(0.5)':>12} {'NaN':>6} {'Score':>6} {'frames':>6} {'s/frame':>8}")
+    head = (f"{'method':<{w}} {'Pose(5cm,5deg)':>14} {'(10cm,10deg)':>12} {'med t (m)':>10} {'med r (deg)':>11} "
+            f"{'DCRE(0.05)':>10} {'DCRE(0.15)':>10} {'Outlier(0.5)':>12} {'NaN':>6} {'Score':>6} {'frames':>6} "
+            f"{'s/frame':>8}")
     lines = [head, "-" * len(head)]
     for name, s in summaries.items():
-        lines.append(f"{name:<{w}} {_f(s['pose_5cm_5deg']):>14} {_f(s['median_translation_m']):>10} "
+        lines.append(f"{name:<{w}} {_f(s['pose_5cm_5deg']):>14} {_f(s.get('pose_10cm_10deg', float('nan'))):>12} "
+                     f"{_f(s['median_translation_m']):>10} "
                      f"{_f(s['median_rotation_deg'], 2):>11} {_f(s['dcre_05']):>10} {_f(s['dcre_15']):>10} "
                      f"{_f(s['outlier_05']):>12} {_f(s['nan']):>6} {_f(s['score']):>6} {s['frames']:>6} "
                      f"{_f(s.get('median_seconds_per_frame', float('nan')), 3):>8}")

@@ -75,17 +75,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the service methods' queries carry their true gravity turned by DEG degrees (a "
                         "direction drawn per frame), as a client's IMU reports it; the methods are named "
                         "'+gravity'")
+    p.add_argument("--rgb-only", action="store_true",
+                   help="the service methods' queries carry no depth (a client without a depth sensor); without "
+                        "--methods, the method evaluated is 'colour', which the service answers such frames with")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cache-dir", default="data/cache", help="render-and-retrieve databases")
     p.add_argument("--fresh", action="store_true", help="ignore cached per-frame results")
 
 
-SERVICE_METHODS = ("ours", "paper", "hybrid", "gatsloc")
+SERVICE_METHODS = ("ours", "paper", "hybrid", "gatsloc", "colour")
 
 
 def _make_methods(args: argparse.Namespace) -> list:
     explicit = args.methods is not None
-    names = list(args.methods) if explicit else ["ours"] + (["oracle"] if args.oracle else []) + list(args.baseline)
+    first = "colour" if args.rgb_only else "ours"
+    names = list(args.methods) if explicit else [first] + (["oracle"] if args.oracle else []) + list(args.baseline)
     methods = []
     if args.keyframes:
         # every service method listed gets a twin that also learns from the keyframes
@@ -96,7 +100,7 @@ def _make_methods(args: argparse.Namespace) -> list:
             try:
                 methods.append(OursMethod(args.model, args.models_root, args.seed,
                                           {"ours": "views"}.get(name, name), preset=args.preset,
-                                          gravity_noise=args.gravity_noise))
+                                          gravity_noise=args.gravity_noise, rgb_only=args.rgb_only))
             except RuntimeError as exc:
                 if explicit or args.model:
                     raise
@@ -104,7 +108,7 @@ def _make_methods(args: argparse.Namespace) -> list:
         elif name.endswith("+keyframes"):
             base = name.removesuffix("+keyframes")
             methods.append(OursMethod(args.model, args.models_root, args.seed, {"ours": "views"}.get(base, base),
-                                      args.keyframes, args.preset, args.gravity_noise))
+                                      args.keyframes, args.preset, args.gravity_noise, args.rgb_only))
         elif name == "oracle":
             from core.ransac import RansacConfig
 
@@ -336,11 +340,12 @@ def calibrate(records: dict[str, list[dict]], primary: str, args: argparse.Names
     """Fit the confidence model on the frames of the first method (primary first) that
     reports confidence features; print and return AUCs (prior, fitted, 2-fold)."""
     from core.confidence import fit_model, roc_auc, save_model
+    from methods.colour import confidence as colour_confidence
     from methods.paper import confidence as paper_confidence
     from methods.views import confidence as views_confidence
 
     # each method's feature set, its prior and where its fitted parameters live
-    known = {m.FEATURES: m for m in (views_confidence, paper_confidence)}
+    known = {m.FEATURES: m for m in (views_confidence, paper_confidence, colour_confidence)}
     FEATURES = paper_confidence.FEATURES
     order = [primary] + [n for n in records if n != primary]
     name = next((n for n in order if any(r.get("features") for r in records[n])), None)

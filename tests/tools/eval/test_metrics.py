@@ -83,6 +83,7 @@ def test_summarize_hand_computed_with_nan_frame_and_strict_thresholds():
     s = summarize(records)
     assert s["frames"] == 5 and s["frames_with_pose"] == 4
     assert s["pose_5cm_5deg"] == pytest.approx(0.2)
+    assert s["pose_10cm_10deg"] == pytest.approx(0.6)      # the rotation of 6 deg and the one on 5 cm pass
     assert s["dcre_05"] == pytest.approx(0.2)
     assert s["dcre_15"] == pytest.approx(0.6)
     assert s["outlier_05"] == pytest.approx(0.2)

@@ -1,0 +1,275 @@
+"""'colour': frames without depth, from the learned grid matcher of 'gatsloc' (MeshLoc's route
+with the project's own cell matcher).
+
+A composition: it reads the state of 'gatsloc' (the frozen grid encoder and the scene's vertex
+table) and stores nothing of its own.
+1. The frame is encoded with its depth channels empty (the encoder is trained with depth
+   dropped from a share of its camera frames). Without depth a cell has no distance, so it is
+   routed against the table with each row's distance bins merged into one embedding.
+2. Pose hypotheses: LO-RANSAC with P3P (poselib) on the cells' centres and the rows' points,
+   then again on what the pose before left unexplained, a few times. With gravity, each
+   hypothesis is first turned about its camera centre to agree with it.
+3. Each hypothesis is refined by matching the frame's cells with the cells of a render of the
+   mesh at it (colour and rendered depth through the same encoder: the pairs it is trained
+   on), lifted to 3D by the rendered depth, and P3P again, with a tighter threshold each round.
+4. The answer is the refined hypothesis with the most inliers; its confidence is a logistic
+   model of its inliers, their share and how close the best other place comes
+   (`methods.colour.confidence`).
+With a prior, the prior alone is refined first (no encoder routing, no RANSAC over the table).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import poselib
+from typing_extensions import override
+
+from core.geometry import Intrinsics, backproject_pixels, invert_rigid, rotation_error_deg
+from core.render import MeshRenderer
+from core.timing import StageClock
+from methods.base import (
+    DEFAULT_THRESHOLD,
+    Artifacts,
+    Frame,
+    LoadedScene,
+    Method,
+    Outcome,
+    Registration,
+    Resources,
+    clipped,
+    failed,
+    status_of,
+)
+from methods.colour import confidence
+from methods.gatsloc import GatsLoc, GatsLocConfig, GatsLocState
+from methods.gatsloc.encoder import FINE_STRIDE, GridEncoder, GridInput, cell_centres, grid_input
+from methods.gatsloc.match import TableMatrices, route
+from methods.gatsloc.table import SCALE, VertexTable
+
+
+@dataclass
+class ColourConfig:
+    """hypotheses: RANSAC poses over the table's matches that are refined; reprojection_px:
+    RANSAC's inlier threshold in the encoder's input pixels (a cell is FINE_STRIDE of them, a
+    row's point the mean of a few centimetres of surface); refine_px: one render-match round per
+    entry, each with its threshold; min_inliers: fewer and a pose is no hypothesis; distinct_m,
+    distinct_deg: a runner-up is another place when this far from the answer."""
+
+    gatsloc: GatsLocConfig = field(default_factory=GatsLocConfig)
+    confidence_threshold: float = DEFAULT_THRESHOLD
+    hypotheses: int = 3
+    max_matches: int = 1500
+    reprojection_px: float = 10.0
+    ransac_iterations: int = 10000
+    refine_px: tuple[float, ...] = (8.0, 6.0, 4.0)
+    min_similarity: float = 0.3
+    min_inliers: int = 12
+    distinct_m: float = 0.25
+    distinct_deg: float = 10.0
+    seed: int = 0
+
+
+@dataclass
+class ColourState:
+    table: VertexTable
+    matrices: TableMatrices
+    encoder: GridEncoder
+    renderer: MeshRenderer
+
+
+@dataclass
+class Refined:
+    world_from_camera: np.ndarray
+    inliers: int
+    matches: int
+
+
+def merged_bins(table: VertexTable) -> VertexTable:
+    """The table with each row's distance bins merged (the normalised sum of their unit
+    embeddings; a bin no cell reached is zero and adds nothing): one bin, no edges."""
+    def merge(q: np.ndarray) -> np.ndarray:
+        s = q.astype(np.float32).sum(axis=1)
+        s /= np.maximum(np.linalg.norm(s, axis=-1, keepdims=True), 1e-6)
+        out: np.ndarray = np.round(s * SCALE).astype(np.int8)[:, None]
+        return out
+    return VertexTable(merge(table.fine), merge(table.coarse), table.points, table.hits, np.zeros(0, np.float32))
+
+
+def _camera(intr: Intrinsics) -> dict[str, object]:
+    return {"model": "PINHOLE", "width": intr.width, "height": intr.height,
+            "params": [intr.fx, intr.fy, intr.cx, intr.cy]}
+
+
+def _p3p(uv: np.ndarray, world: np.ndarray, intr: Intrinsics, threshold: float, iterations: int,
+         seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """LO-RANSAC P3P with a final refinement on the inliers: world_from_camera (4, 4) and the
+    (N,) inlier mask."""
+    pose, info = poselib.estimate_absolute_pose(
+        np.ascontiguousarray(uv, np.float64), np.ascontiguousarray(world, np.float64), _camera(intr),
+        {"max_reproj_error": threshold, "max_iterations": iterations, "min_iterations": min(100, iterations),
+         "seed": seed}, {})
+    camera_from_world = np.eye(4)
+    camera_from_world[:3, :3], camera_from_world[:3, 3] = pose.R, pose.t
+    inliers: np.ndarray = np.asarray(info["inliers"], bool)
+    return invert_rigid(camera_from_world), inliers
+
+
+class Colour(Method[ColourConfig, ColourState]):
+    name = "colour"
+    Config = ColourConfig
+    presets = {"default": {}, "sparse": {"gatsloc": {"learn": {"views": 96}}, "refine_px": [8.0, 5.0]}}
+    requires = ("gatsloc",)
+    answers_without_depth = True
+
+    def __init__(self, config: ColourConfig, resources: Resources | None = None) -> None:
+        super().__init__(config, resources)
+        self.gatsloc = GatsLoc(config.gatsloc, self.resources)
+
+    @override
+    def prepare(self, registration: Registration, clock: StageClock) -> Artifacts:
+        return Artifacts(format=self.format)
+
+    @override
+    def load(self, scene: LoadedScene) -> ColourState:
+        learned: GatsLocState = scene.state(self.gatsloc.name)
+        table = merged_bins(learned.table)
+        mesh = scene.mesh
+        renderer = scene.shared("renderer", lambda: MeshRenderer(mesh.vertices, mesh.faces, mesh.colors))
+        match = self.config.gatsloc.match
+        return ColourState(table, TableMatrices.of(table, match.gate_spacing, match.group_rows), learned.encoder,
+                           renderer)
+
+    def _encoded(self, frame: Frame, state: ColourState, clock: StageClock) -> tuple[GridInput, np.ndarray, np.ndarray]:
+        gi = grid_input(frame.color, None, frame.intrinsics)
+        clock.lap("preprocess")
+        fine, coarse = state.encoder.encode(gi.x)
+        clock.lap("encode")
+        return gi, fine, coarse
+
+    def _hypotheses(self, gi: GridInput, fine: np.ndarray, coarse: np.ndarray, state: ColourState,
+                    frame: Frame) -> tuple[list[np.ndarray], int]:
+        """Up to `hypotheses` P3P poses over the table's matches, each on what the ones before
+        left unexplained, and the number of matches."""
+        cfg = self.config
+        # every cell enters the routing, at the one distance bin of the merged table
+        m = route(replace(gi, depth=np.ones_like(gi.depth)), fine, coarse, state.table, state.matrices,
+                  replace(cfg.gatsloc.match, max_matches=cfg.max_matches, min_similarity=cfg.min_similarity))
+        hf, wf = gi.grid_shape
+        uv, world = cell_centres(hf, wf, FINE_STRIDE)[m.cell], m.world
+        poses: list[np.ndarray] = []
+        left = np.arange(len(m))
+        for h in range(cfg.hypotheses):
+            if len(left) < cfg.min_inliers:
+                break
+            pose, inl = _p3p(uv[left], world[left], gi.intrinsics, cfg.reprojection_px, cfg.ransac_iterations,
+                             cfg.seed + h)
+            if inl.sum() < cfg.min_inliers:
+                break
+            poses.append(pose)
+            left = left[~inl]
+        if frame.gravity is not None and poses:
+            poses = list(frame.gravity.align(np.stack(poses)))
+        return poses, len(m)
+
+    def _render_match(self, pose: np.ndarray, gi: GridInput, fine: np.ndarray, state: ColourState,
+                      threshold: float, seed: int) -> Refined | None:
+        """One round: the frame's cells matched with those of a render at `pose` (mutual best,
+        at least min_similarity), lifted by the rendered depth, and P3P on them."""
+        intr = gi.intrinsics
+        r = state.renderer.render(pose, intr, with_vertex=False)
+        rendered, _ = state.encoder.encode(grid_input(r.color, r.depth, intr).x)
+        hf, wf = gi.grid_shape
+        uv = cell_centres(hf, wf, FINE_STRIDE)
+        iu, iv = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+        real = np.flatnonzero(iv < gi.depth.shape[0])          # cells of the frame, not of its padding
+        z = np.zeros(len(uv), np.float32)
+        z[real] = r.depth[iv[real], iu[real]]
+        seen = np.flatnonzero(z > 0)
+        if len(seen) < self.config.min_inliers:
+            return None
+        sim = fine[real] @ rendered[seen].T
+        best = sim.argmax(axis=1)
+        mutual = sim.argmax(axis=0)[best] == np.arange(len(real))
+        keep = mutual & (sim[np.arange(len(real)), best] >= self.config.min_similarity)
+        q, c = real[keep], seen[best[keep]]
+        if len(q) < self.config.min_inliers:
+            return None
+        # where in the render the frame's cell centre lies, to a fraction of a cell: a parabola
+        # through the similarities of the matched cell and its neighbours, along each axis
+        col = np.full(len(uv), -1, np.int64)
+        col[seen] = np.arange(len(seen))
+        row_sim = sim[keep]
+        at = uv[c].copy()
+        for axis, step in ((0, 1), (1, wf)):
+            lo, hi = c - step, c + step
+            pos = c % wf if axis == 0 else c // wf
+            inside = (pos > 0) & (pos < (wf if axis == 0 else hf) - 1)
+            a = np.where(inside, col[np.clip(lo, 0, len(uv) - 1)], -1)
+            b = np.where(inside, col[np.clip(hi, 0, len(uv) - 1)], -1)
+            ok = (a >= 0) & (b >= 0)
+            i = np.flatnonzero(ok)
+            s0 = row_sim[i, col[c[i]]]
+            sa, sb = row_sim[i, a[i]], row_sim[i, b[i]]
+            curve = sa - 2 * s0 + sb
+            shift = np.where(curve < -1e-6, 0.5 * (sa - sb) / np.where(curve < -1e-6, curve, -1.0), 0.0)
+            at[i, axis] += np.clip(shift, -0.5, 0.5) * FINE_STRIDE
+        ju = np.clip(np.round(at[:, 0]).astype(np.int64), 0, intr.width - 1)
+        jv = np.clip(np.round(at[:, 1]).astype(np.int64), 0, r.depth.shape[0] - 1)
+        zs = r.depth[jv, ju]
+        at = np.where((zs > 0)[:, None], at, uv[c])
+        zs = np.where(zs > 0, zs, z[c])
+        world = backproject_pixels(at, zs.astype(np.float64), intr) @ pose[:3, :3].T + pose[:3, 3]
+        refined, inl = _p3p(uv[q], world, intr, threshold, self.config.ransac_iterations // 4, seed)
+        if inl.sum() < self.config.min_inliers:
+            return None
+        return Refined(refined, int(inl.sum()), len(q))
+
+    def _refine(self, pose: np.ndarray, gi: GridInput, fine: np.ndarray, state: ColourState) -> Refined | None:
+        out: Refined | None = None
+        for i, threshold in enumerate(self.config.refine_px):
+            step = self._render_match(pose if out is None else out.world_from_camera, gi, fine, state, threshold,
+                                      self.config.seed + i)
+            if step is None:
+                break
+            out = step
+        return out
+
+    def _outcome(self, refined: list[Refined], clock: StageClock, correspondences: int) -> Outcome:
+        cfg = self.config
+        if not refined:
+            return failed("no_hypothesis", clock, 0, correspondences)
+        refined = sorted(refined, key=lambda r: -r.inliers)
+        best = refined[0]
+        others = [r.inliers for r in refined[1:] if not self._same_place(r.world_from_camera, best.world_from_camera)]
+        features = confidence.confidence_features(best.inliers, best.matches, max(others, default=0))
+        conf = clipped(float(confidence.stored().predict(np.asarray(features))))
+        clock.lap("confidence")
+        status, reason = status_of(conf, cfg.confidence_threshold)
+        return Outcome(best.world_from_camera, conf, status, reason, best.inliers, clock.times, correspondences,
+                       None, features, confidence.FEATURES)
+
+    def _same_place(self, a: np.ndarray, b: np.ndarray) -> bool:
+        return bool(np.linalg.norm(a[:3, 3] - b[:3, 3]) < self.config.distinct_m
+                    and rotation_error_deg(a[:3, :3], b[:3, :3]) < self.config.distinct_deg)
+
+    def track(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome | None:
+        """The prior refined by render matching: no routing over the table, no RANSAC over it."""
+        assert frame.prior is not None
+        state: ColourState = scene.state(self.name)
+        gi, fine, _ = self._encoded(frame, state, clock)
+        prior = frame.prior.world_from_camera
+        if frame.gravity is not None:
+            prior = frame.gravity.align(prior)
+        refined = self._refine(prior, gi, fine, state)
+        clock.lap("refine")
+        return self._outcome([refined] if refined is not None else [], clock, 0)
+
+    def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
+        state: ColourState = scene.state(self.name)
+        gi, fine, coarse = self._encoded(frame, state, clock)
+        poses, correspondences = self._hypotheses(gi, fine, coarse, state, frame)
+        clock.lap("solve_pose")
+        refined = [r for r in (self._refine(p, gi, fine, state) for p in poses) if r is not None]
+        clock.lap("refine")
+        return self._outcome(refined, clock, correspondences)

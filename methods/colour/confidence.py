@@ -1,0 +1,29 @@
+"""The confidence of 'colour': a logistic model of the answer's render-match statistics, fitted
+on this method's own answers with `reloc eval --rgb-only --calibrate`.
+
+Features: log(1 + inliers) of the final pose's match with the render at it; the share of that
+match's cell pairs the pose explains; runner_up: the inliers of the best other refined
+hypothesis that is another place, over the answer's (0 when there is none)."""
+from __future__ import annotations
+
+import math
+import os
+
+from core.confidence import ConfidenceModel, load_model
+
+FEATURES = ("log_inliers", "inlier_ratio", "runner_up")
+PATH = os.path.join(os.path.dirname(__file__), "confidence.json")
+
+
+def prior() -> ConfidenceModel:
+    """Monotone in the obvious directions, not fitted: many inliers that explain most matches,
+    and no other place nearly as good."""
+    return ConfidenceModel([2.0, 4.0, -4.0], -11.0, False, {}, FEATURES)
+
+
+def stored() -> ConfidenceModel:
+    return load_model(PATH, prior())
+
+
+def confidence_features(inliers: int, matches: int, runner_up: int) -> list[float]:
+    return [math.log1p(max(inliers, 0)), inliers / max(matches, 1), runner_up / max(inliers, 1)]

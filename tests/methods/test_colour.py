@@ -1,0 +1,102 @@
+"""'colour': frames without depth. The merged table, the P3P solver, and answers on the committed
+sample scene with the depth left out (a changed configuration the encoder never saw)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.geometry import Intrinsics, invert_rigid, look_at, rotation_error_deg, transform_points
+from core.timing import StageClock
+from methods import build
+from methods.base import Frame, Prior
+from methods.colour import _p3p, merged_bins
+from methods.gatsloc.table import VertexTable
+from scenes import open_dataset
+from service.scene.registration import load_record, prepare_record
+
+SAMPLE = "scenes/sample"
+
+
+def test_merged_bins_are_unit_and_keep_the_rows():
+    rng = np.random.default_rng(0)
+    emb = rng.normal(size=(5, 3, 8)).astype(np.float32)
+    emb /= np.linalg.norm(emb, axis=-1, keepdims=True)
+    emb[0, 1:] = 0                                  # a row seen at one distance only
+    q = np.round(emb * 127).astype(np.int8)
+    table = VertexTable(q, q, rng.normal(size=(5, 3)).astype(np.float32), np.arange(5, dtype=np.int32) + 2,
+                        np.array([1.5, 3.0], np.float32))
+    merged = merged_bins(table)
+    assert merged.fine.shape == (5, 1, 8) and len(merged.depth_bins) == 0
+    assert np.allclose(np.linalg.norm(merged.fine.astype(np.float32) / 127, axis=-1), 1.0, atol=0.02)
+    assert np.allclose(merged.fine[0, 0].astype(np.float32) / 127, emb[0, 0], atol=0.02)
+    assert np.array_equal(merged.points, table.points) and np.array_equal(merged.hits, table.hits)
+
+
+def test_p3p_recovers_a_pose_among_outliers():
+    rng = np.random.default_rng(1)
+    intr = Intrinsics(250.0, 250.0, 159.5, 119.5, 320, 240)
+    pose = look_at(np.array([0.5, -0.3, 1.4]), np.array([0.0, 2.0, 1.0]), np.array([0.0, 0.0, 1.0]))
+    cam = np.column_stack([rng.uniform(-1.5, 1.5, 300), rng.uniform(-1, 1, 300), rng.uniform(1.5, 4, 300)])
+    world = transform_points(pose, cam)
+    uv = np.column_stack([intr.fx * cam[:, 0] / cam[:, 2] + intr.cx, intr.fy * cam[:, 1] / cam[:, 2] + intr.cy])
+    uv += rng.normal(scale=1.0, size=uv.shape)
+    wrong = rng.random(300) < 0.6
+    uv[wrong] = rng.uniform([0, 0], [320, 240], size=(int(wrong.sum()), 2))
+    found, inliers = _p3p(uv, world, intr, 4.0, 5000, 0)
+    assert np.linalg.norm(found[:3, 3] - pose[:3, 3]) < 0.03
+    assert rotation_error_deg(found[:3, :3], pose[:3, :3]) < 1.0
+    assert inliers[~wrong].mean() > 0.9 and inliers[wrong].mean() < 0.1
+    assert np.allclose(invert_rigid(invert_rigid(found)), found)
+
+
+@pytest.fixture(scope="module")
+def colour_scene():
+    """The sample scene registered for 'colour' (its 'gatsloc' learned from 400 views)."""
+    ds = open_dataset(SAMPLE)
+    mesh = ds.reference_mesh("sample")
+    frames = list(ds.frames(ds.sequences()[0]))
+    gatsloc = build("gatsloc", overrides={"learn": {"views": 400}})
+    colour = build("colour", overrides={"gatsloc": {"learn": {"views": 400}}})
+    record = prepare_record(mesh, [gatsloc, colour], "sample")
+    record.version = 1
+    return colour, load_record(record, [gatsloc, colour]), frames
+
+
+def _error(pose: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    return float(np.linalg.norm(pose[:3, 3] - truth[:3, 3])), rotation_error_deg(pose[:3, :3], truth[:3, :3])
+
+
+@pytest.mark.slow
+def test_colour_localises_frames_without_depth_and_flags_what_it_cannot_trust(colour_scene):
+    method, scene, frames = colour_scene
+    right = wrong_ok = answered = 0
+    for f in frames:
+        out = method.localize(Frame(f.color, np.zeros_like(f.depth), f.intrinsics), scene)
+        assert out.method == "colour" and set(out.timing_ms) >= {"encode", "solve_pose", "refine"}
+        if out.world_from_camera is None:
+            assert out.status == "failed"
+            continue
+        answered += 1
+        t, r = _error(out.world_from_camera, f.world_from_camera)
+        right += t < 0.10 and r < 10
+        wrong_ok += out.status == "ok" and not (t < 0.25 and r < 10)
+        assert len(out.confidence_features or []) == 3 and 0.0 <= out.confidence <= 1.0
+    assert answered >= len(frames) // 2
+    assert right >= 2, f"{right} of {len(frames)} frames within 10 cm, 10 deg"
+    assert wrong_ok == 0
+
+
+@pytest.mark.slow
+def test_colour_refines_a_prior_without_searching_the_scene(colour_scene):
+    method, scene, frames = colour_scene
+    f = frames[0]
+    off = f.world_from_camera.copy()
+    off[:3, 3] += np.array([0.08, -0.05, 0.03])
+    near = method.track(Frame(f.color, np.zeros_like(f.depth), f.intrinsics, Prior(off, 0.5, 30.0)), scene,
+                        StageClock())
+    assert near is not None and near.world_from_camera is not None
+    assert "solve_pose" not in near.timing_ms and "refine" in near.timing_ms
+    t, r = _error(near.world_from_camera, f.world_from_camera)
+    assert t < _error(off, f.world_from_camera)[0] and r < 5
+    out = method.localize(Frame(f.color, np.zeros_like(f.depth), f.intrinsics, Prior(off, 0.5, 30.0)), scene)
+    assert "track" in out.timing_ms and out.world_from_camera is not None
