@@ -29,6 +29,9 @@ class Frame:
     intrinsics: Intrinsics
     world_from_camera: np.ndarray | None
     changes: dict | None = None
+    # the colour camera's, where it is not the depth camera's (`intrinsics`): what a client
+    # without depth sends with the colour image
+    color_intrinsics: Intrinsics | None = None
 
 
 @dataclass(frozen=True)

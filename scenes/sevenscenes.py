@@ -30,6 +30,9 @@ def is_sevenscenes(path: str) -> bool:
             and os.path.isfile(os.path.join(path, "mesh.ply")))
 
 
+COLOR_FOCAL = 525.0
+
+
 class SevenScenesDataset:
     """A `scenes.dataset.Dataset` over the redkitchen folder."""
 
@@ -43,6 +46,9 @@ class SevenScenesDataset:
         first = read_color(self._path(self._indices[0], "color.jpg"))
         h, w = first.shape[:2]
         self._intr = Intrinsics(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), w, h)
+        # the Kinect's colour camera is not the depth camera whose K the file holds: its nominal
+        # focal length, 525 pixels at 640 x 480 (as DSAC* and ACE set up 7-Scenes for RGB)
+        self._color_intr = Intrinsics(COLOR_FOCAL * w / 640, COLOR_FOCAL * w / 640, self._intr.cx, self._intr.cy, w, h)
         self._mesh: SceneMesh | None = None
 
     def _path(self, index: int, suffix: str) -> str:
@@ -83,7 +89,7 @@ class SevenScenesDataset:
         color = read_color(self._path(index, "color.jpg"))
         depth = read_depth(self._path(index, "depth.png"), 1000.0, (0, 65535))
         return Frame(f"{seq.sequence}/frame-{index:06d}", color, depth, self._intr,
-                     read_pose(self._path(index, "pose.txt")))
+                     read_pose(self._path(index, "pose.txt")), color_intrinsics=self._color_intr)
 
     def frames(self, seq: SequenceRef, stride: int = 1) -> Iterator[Frame]:
         for name in self.frame_names(seq)[::max(1, stride)]:

@@ -11,7 +11,8 @@ table) and stores nothing of its own.
    hypothesis is first turned about its camera centre to agree with it.
 3. Each hypothesis is refined by matching the frame's cells with the cells of a render of the
    mesh at it (colour and rendered depth through the same encoder: the pairs it is trained
-   on), lifted to 3D by the rendered depth, and P3P again, with a tighter threshold each round.
+   on), lifted to 3D by the rendered depth, and P3P again; the best after that first round goes
+   on through more rounds, each with a tighter threshold (a closer render matches finer).
 4. The answer is the refined hypothesis with the most inliers; its confidence is a logistic
    model of its inliers, their share and how close the best other place comes
    (`methods.colour.confidence`).
@@ -29,7 +30,6 @@ from core.geometry import Intrinsics, backproject_pixels, invert_rigid, rotation
 from core.render import MeshRenderer
 from core.timing import StageClock
 from methods.base import (
-    DEFAULT_THRESHOLD,
     Artifacts,
     Frame,
     LoadedScene,
@@ -53,16 +53,21 @@ class ColourConfig:
     """hypotheses: RANSAC poses over the table's matches that are refined; reprojection_px:
     RANSAC's inlier threshold in the encoder's input pixels (a cell is FINE_STRIDE of them, a
     row's point the mean of a few centimetres of surface); refine_px: one render-match round per
-    entry, each with its threshold; min_inliers: fewer and a pose is no hypothesis; distinct_m,
+    entry, each with its threshold; continue_best: hypotheses that go on past the first round
+    (the most inliers first; 0: all); min_inliers: fewer and a pose is no hypothesis; distinct_m,
     distinct_deg: a runner-up is another place when this far from the answer."""
 
     gatsloc: GatsLocConfig = field(default_factory=GatsLocConfig)
-    confidence_threshold: float = DEFAULT_THRESHOLD
+    # higher than the RGB-D methods': the answers it cannot place within 5 cm are mostly a few
+    # centimetres out, close in their statistics to right ones (`reloc eval --rgb-only --calibrate`
+    # prints what each threshold flags)
+    confidence_threshold: float = 0.9
     hypotheses: int = 3
     max_matches: int = 1500
-    reprojection_px: float = 10.0
-    ransac_iterations: int = 10000
-    refine_px: tuple[float, ...] = (8.0, 6.0, 4.0)
+    reprojection_px: float = 16.0
+    ransac_iterations: int = 3000
+    refine_px: tuple[float, ...] = (8.0, 6.0, 4.0, 3.0, 2.0)
+    continue_best: int = 1
     min_similarity: float = 0.3
     min_inliers: int = 12
     distinct_m: float = 0.25
@@ -118,7 +123,7 @@ def _p3p(uv: np.ndarray, world: np.ndarray, intr: Intrinsics, threshold: float, 
 class Colour(Method[ColourConfig, ColourState]):
     name = "colour"
     Config = ColourConfig
-    presets = {"default": {}, "sparse": {"gatsloc": {"learn": {"views": 96}}, "refine_px": [8.0, 5.0]}}
+    presets = {"default": {}, "sparse": {"gatsloc": {"learn": {"views": 96}}, "refine_px": [8.0, 4.0, 2.0]}}
     requires = ("gatsloc",)
     answers_without_depth = True
 
@@ -225,24 +230,36 @@ class Colour(Method[ColourConfig, ColourState]):
             return None
         return Refined(refined, int(inl.sum()), len(q))
 
-    def _refine(self, pose: np.ndarray, gi: GridInput, fine: np.ndarray, state: ColourState) -> Refined | None:
-        out: Refined | None = None
-        for i, threshold in enumerate(self.config.refine_px):
-            step = self._render_match(pose if out is None else out.world_from_camera, gi, fine, state, threshold,
-                                      self.config.seed + i)
-            if step is None:
-                break
-            out = step
-        return out
-
-    def _outcome(self, refined: list[Refined], clock: StageClock, correspondences: int) -> Outcome:
+    def _refine(self, poses: list[np.ndarray], gi: GridInput, fine: np.ndarray,
+                state: ColourState) -> tuple[Refined | None, float]:
+        """Every pose through the first render-match round; the `continue_best` with the most
+        inliers through the other rounds, and the one with the most at the end answers.
+        runner_up: the first-round inliers of the best hypothesis that is another place than
+        the answer, over the answer's own first-round inliers (0 when there is none)."""
         cfg = self.config
-        if not refined:
+        first = [r for r in (self._render_match(p, gi, fine, state, cfg.refine_px[0], cfg.seed) for p in poses)
+                 if r is not None]
+        if not first:
+            return None, 0.0
+        first.sort(key=lambda r: -r.inliers)
+        finals: list[tuple[Refined, Refined]] = []
+        for start in first[: cfg.continue_best or len(first)]:
+            out = start
+            for i, threshold in enumerate(cfg.refine_px[1:], 1):
+                step = self._render_match(out.world_from_camera, gi, fine, state, threshold, cfg.seed + i)
+                if step is None:
+                    break
+                out = step
+            finals.append((out, start))
+        best, best_first = max(finals, key=lambda f: f[0].inliers)
+        others = [r.inliers for r in first if not self._same_place(r.world_from_camera, best.world_from_camera)]
+        return best, max(others, default=0) / max(best_first.inliers, 1)
+
+    def _outcome(self, best: Refined | None, runner_up: float, clock: StageClock, correspondences: int) -> Outcome:
+        cfg = self.config
+        if best is None:
             return failed("no_hypothesis", clock, 0, correspondences)
-        refined = sorted(refined, key=lambda r: -r.inliers)
-        best = refined[0]
-        others = [r.inliers for r in refined[1:] if not self._same_place(r.world_from_camera, best.world_from_camera)]
-        features = confidence.confidence_features(best.inliers, best.matches, max(others, default=0))
+        features = confidence.confidence_features(best.inliers, best.matches, runner_up)
         conf = clipped(float(confidence.stored().predict(np.asarray(features))))
         clock.lap("confidence")
         status, reason = status_of(conf, cfg.confidence_threshold)
@@ -261,15 +278,15 @@ class Colour(Method[ColourConfig, ColourState]):
         prior = frame.prior.world_from_camera
         if frame.gravity is not None:
             prior = frame.gravity.align(prior)
-        refined = self._refine(prior, gi, fine, state)
+        best, runner_up = self._refine([prior], gi, fine, state)
         clock.lap("refine")
-        return self._outcome([refined] if refined is not None else [], clock, 0)
+        return self._outcome(best, runner_up, clock, 0)
 
     def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
         state: ColourState = scene.state(self.name)
         gi, fine, coarse = self._encoded(frame, state, clock)
         poses, correspondences = self._hypotheses(gi, fine, coarse, state, frame)
         clock.lap("solve_pose")
-        refined = [r for r in (self._refine(p, gi, fine, state) for p in poses) if r is not None]
+        best, runner_up = self._refine(poses, gi, fine, state)
         clock.lap("refine")
-        return self._outcome(refined, clock, correspondences)
+        return self._outcome(best, runner_up, clock, correspondences)

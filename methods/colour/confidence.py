@@ -2,8 +2,8 @@
 on this method's own answers with `reloc eval --rgb-only --calibrate`.
 
 Features: log(1 + inliers) of the final pose's match with the render at it; the share of that
-match's cell pairs the pose explains; runner_up: the inliers of the best other refined
-hypothesis that is another place, over the answer's (0 when there is none)."""
+match's cell pairs the pose explains; runner_up: the first-round inliers of the best hypothesis
+that is another place, over the answer's own first-round inliers (0 when there is none)."""
 from __future__ import annotations
 
 import math
@@ -25,5 +25,5 @@ def stored() -> ConfidenceModel:
     return load_model(PATH, prior())
 
 
-def confidence_features(inliers: int, matches: int, runner_up: int) -> list[float]:
-    return [math.log1p(max(inliers, 0)), inliers / max(matches, 1), runner_up / max(inliers, 1)]
+def confidence_features(inliers: int, matches: int, runner_up: float) -> list[float]:
+    return [math.log1p(max(inliers, 0)), inliers / max(matches, 1), float(runner_up)]

@@ -215,8 +215,10 @@ class OursMethod:
             up = self.scene.mesh.up
             reading = gravity_reading(frame.world_from_camera, up, self.gravity_noise, frame_seed(frame))
             gravity = Gravity.of(reading, up)
-        depth = np.zeros_like(frame.depth) if self.rgb_only else frame.depth
-        out = self.method.localize(Query(frame.color, depth, frame.intrinsics, None, gravity), self.scene)
+        depth, intr = frame.depth, frame.intrinsics
+        if self.rgb_only:
+            depth, intr = np.zeros_like(frame.depth), frame.color_intrinsics or frame.intrinsics
+        out = self.method.localize(Query(frame.color, depth, intr, None, gravity), self.scene)
         result = {"world_from_camera": out.world_from_camera, "confidence": float(out.confidence),
                   "reason": out.reason, "inliers": int(out.inliers), "status": out.status,
                   "timing_ms": dict(out.timing_ms), "icp_fitness": out.icp_fitness}
