@@ -30,7 +30,7 @@ def is_sevenscenes(path: str) -> bool:
             and os.path.isfile(os.path.join(path, "mesh.ply")))
 
 
-COLOR_FOCAL = 525.0
+COLOR_F, COLOR_C = 546.0, (317.0, 236.0)   # at 640 x 480
 
 
 class SevenScenesDataset:
@@ -46,9 +46,10 @@ class SevenScenesDataset:
         first = read_color(self._path(self._indices[0], "color.jpg"))
         h, w = first.shape[:2]
         self._intr = Intrinsics(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), w, h)
-        # the Kinect's colour camera is not the depth camera whose K the file holds: its nominal
-        # focal length, 525 pixels at 640 x 480 (as DSAC* and ACE set up 7-Scenes for RGB)
-        self._color_intr = Intrinsics(COLOR_FOCAL * w / 640, COLOR_FOCAL * w / 640, self._intr.cx, self._intr.cy, w, h)
+        # the Kinect's colour camera is not the depth camera whose K the file holds: its own,
+        # fitted on the train half (`python -m tools.eval.colour_camera <this folder> --stride 6`)
+        sx, sy = w / 640, h / 480
+        self._color_intr = Intrinsics(COLOR_F * sx, COLOR_F * sy, COLOR_C[0] * sx, COLOR_C[1] * sy, w, h)
         self._mesh: SceneMesh | None = None
 
     def _path(self, index: int, suffix: str) -> str:

@@ -464,8 +464,8 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None, kep
               ("7-Scenes redkitchen, real Kinect frames, test half", "eval-kitchen"),
               ("the same, each query with its gravity (the true one turned 2 deg)", "eval-kitchen-gravity"),
               ("the same, every 3rd frame, learned methods", "eval-kitchen-learned"),
-              ("the same, every 3rd frame, colour alone (no depth; the colour camera's nominal focal length, "
-               "525 px)", "eval-kitchen-rgb"),
+              ("the same, every 3rd frame, colour alone (no depth; the colour camera's intrinsics fitted on "
+               "the train half)", "eval-kitchen-rgb"),
               ("tiny synthetic set", "eval-tiny")]
     rows = [(label, by_key[key]) for label, key in labels if key in by_key]
     recipes = [s for s in steps if s.argv[0] == "synth"]

@@ -147,7 +147,7 @@ def test_sevenscenes_reader() -> None:
     assert frame.color.shape == (480, 640, 3) and frame.intrinsics.fx == 585.0
     # the colour camera is another camera: what a client without depth sends with the colour image
     c = frame.color_intrinsics
-    assert c is not None and (c.fx, c.fy, c.cx, c.cy, c.width) == (525.0, 525.0, 320.0, 240.0, 640)
+    assert c is not None and (c.fx, c.fy, c.cx, c.cy, c.width) == (546.0, 546.0, 317.0, 236.0, 640)
     r = frame.world_from_camera[:3, :3]
     np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-9)
     assert 0.5 < (frame.depth > 0).mean() and frame.depth.max() < 10
