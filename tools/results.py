@@ -132,6 +132,9 @@ def full_plan(work: str, data: str) -> list[Step]:
                                       "--out", f"{w}/bench-stages-gatsloc.json"], f"{w}/bench-stages-gatsloc.json"),
         Step("bench-http", ["bench", "http", *bench_scene, "--concurrency", "1,2,4,8", "--workers", "1,2",
                             "--requests", "60", "--out", f"{w}/bench-http.json"], f"{w}/bench-http.json"),
+        Step("bench-http-rgb", ["bench", "http", *bench_scene, "--concurrency", "1", "--workers", "1",
+                                "--requests", "40", "--methods", "views,colour", "--rgb-only",
+                                "--out", f"{w}/bench-http-rgb.json"], f"{w}/bench-http-rgb.json"),
         Step("bench-registration", ["bench", "registration", *bench_scene, "--sizes", "25000,50000,100000,200000",
                                     "--no-fpfh", "--out", f"{w}/bench-registration.json"],
              f"{w}/bench-registration.json"),
@@ -318,7 +321,8 @@ def speed_rows(steps: dict[str, Step], kept: Kept | None = None) -> list[str]:
             stages = ", ".join(f"{k} {v['median']:.1f}" for k, v in fig.get("stages_ms", {}).items())
             out.append(f"| {label} ({fig.get('frames')} frames) | {_ms(fig.get('total_ms'))}; stages (median ms): "
                        f"{stages}{_reference(fig)} | {command(key)} |")
-    for key, where in (("bench-http", ""), ("bench-http-hall", ", a generated hall (`halls` seq01)")):
+    for key, where in (("bench-http", ""), ("bench-http-hall", ", a generated hall (`halls` seq01)"),
+                       ("bench-http-rgb", ", colour alone (no depth: `colour`)")):
         fig = load(key)
         for r in (fig or {}).get("runs", []):
             if "latency_ms" in r:

@@ -54,7 +54,8 @@ class ColourConfig:
     RANSAC's inlier threshold in the encoder's input pixels (a cell is FINE_STRIDE of them, a
     row's point the mean of a few centimetres of surface); refine_px: one render-match round per
     entry, each with its threshold; continue_best: hypotheses that go on past the first round
-    (the most inliers first; 0: all); min_inliers: fewer and a pose is no hypothesis; distinct_m,
+    (the most inliers first; 0: all); render_step: the renders are ray cast on every k-th pixel
+    of each axis (1: every pixel); min_inliers: fewer and a pose is no hypothesis; distinct_m,
     distinct_deg: a runner-up is another place when this far from the answer."""
 
     gatsloc: GatsLocConfig = field(default_factory=GatsLocConfig)
@@ -68,6 +69,7 @@ class ColourConfig:
     ransac_iterations: int = 3000
     refine_px: tuple[float, ...] = (8.0, 6.0, 4.0, 3.0, 2.0)
     continue_best: int = 1
+    render_step: int = 2
     min_similarity: float = 0.3
     min_inliers: int = 12
     distinct_m: float = 0.25
@@ -118,6 +120,40 @@ def _p3p(uv: np.ndarray, world: np.ndarray, intr: Intrinsics, threshold: float, 
     camera_from_world[:3, :3], camera_from_world[:3, 3] = pose.R, pose.t
     inliers: np.ndarray = np.asarray(info["inliers"], bool)
     return invert_rigid(camera_from_world), inliers
+
+
+def _mutual_pairs(fine: np.ndarray, rendered: np.ndarray, real: np.ndarray, z: np.ndarray,
+                  min_similarity: float) -> tuple[np.ndarray, np.ndarray]:
+    """(frame cells, render cells) that are each other's most similar of all, with at least
+    min_similarity; render cells only where the render has a surface (z > 0)."""
+    seen = np.flatnonzero(z > 0)
+    sim = fine[real] @ rendered[seen].T
+    best = sim.argmax(axis=1)
+    keep = (sim.argmax(axis=0)[best] == np.arange(len(real))) & (sim[np.arange(len(real)), best] >= min_similarity)
+    return real[keep], seen[best[keep]]
+
+
+def _subcell(fine: np.ndarray, rendered: np.ndarray, q: np.ndarray, c: np.ndarray, uv: np.ndarray, z: np.ndarray,
+             hf: int, wf: int) -> np.ndarray:
+    """(N, 2) where in the render the centre of frame cell q lies, to a fraction of a cell: a
+    parabola through the similarities of the matched render cell c and its neighbours along
+    each axis (those with a surface), its peak at most half a cell away."""
+    at = uv[c].copy()
+    s0 = np.einsum("nd,nd->n", fine[q], rendered[c])
+    for axis, step, size in ((0, 1, wf), (1, wf, hf)):
+        pos = c % wf if axis == 0 else c // wf
+        i = np.flatnonzero((pos > 0) & (pos < size - 1))
+        surface = (z[c[i] - step] > 0) & (z[c[i] + step] > 0)
+        i = i[surface]
+        lo, hi = c[i] - step, c[i] + step
+        sa = np.einsum("nd,nd->n", fine[q[i]], rendered[lo])
+        sb = np.einsum("nd,nd->n", fine[q[i]], rendered[hi])
+        curve = sa - 2 * s0[i] + sb
+        bent = curve < -1e-6
+        shift = np.where(bent, 0.5 * (sa - sb) / np.where(bent, curve, -1.0), 0.0)
+        at[i, axis] += np.clip(shift, -0.5, 0.5) * FINE_STRIDE
+    out: np.ndarray = at
+    return out
 
 
 class Colour(Method[ColourConfig, ColourState]):
@@ -177,51 +213,44 @@ class Colour(Method[ColourConfig, ColourState]):
             poses = list(frame.gravity.align(np.stack(poses)))
         return poses, len(m)
 
+    def _render(self, state: ColourState, pose: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+        """Colour (H, W, 3) and depth (H, W) of the mesh at `pose` in `intr`: ray cast on every
+        `render_step`-th pixel of each axis and repeated to the full size (a cell is
+        FINE_STRIDE pixels across: the encoder sees the same surfaces)."""
+        step = self.config.render_step
+        if step <= 1:
+            r = state.renderer.render(pose, intr, with_vertex=False)
+            return r.color, r.depth
+        h, w = intr.height, intr.width
+        small = Intrinsics(intr.fx / step, intr.fy / step, (intr.cx + 0.5) / step - 0.5, (intr.cy + 0.5) / step - 0.5,
+                           -(-w // step), -(-h // step))
+        r = state.renderer.render(pose, small, with_vertex=False)
+        color = np.repeat(np.repeat(r.color, step, axis=0), step, axis=1)[:h, :w]
+        depth = np.repeat(np.repeat(r.depth, step, axis=0), step, axis=1)[:h, :w]
+        return np.ascontiguousarray(color), np.ascontiguousarray(depth)
+
     def _render_match(self, pose: np.ndarray, gi: GridInput, fine: np.ndarray, state: ColourState,
                       threshold: float, seed: int) -> Refined | None:
         """One round: the frame's cells matched with those of a render at `pose` (mutual best,
         at least min_similarity), lifted by the rendered depth, and P3P on them."""
         intr = gi.intrinsics
-        r = state.renderer.render(pose, intr, with_vertex=False)
-        rendered, _ = state.encoder.encode(grid_input(r.color, r.depth, intr).x)
+        color, depth = self._render(state, pose, intr)
+        rendered, _ = state.encoder.encode(grid_input(color, depth, intr).x)
         hf, wf = gi.grid_shape
         uv = cell_centres(hf, wf, FINE_STRIDE)
         iu, iv = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
         real = np.flatnonzero(iv < gi.depth.shape[0])          # cells of the frame, not of its padding
         z = np.zeros(len(uv), np.float32)
-        z[real] = r.depth[iv[real], iu[real]]
-        seen = np.flatnonzero(z > 0)
-        if len(seen) < self.config.min_inliers:
+        z[real] = depth[iv[real], iu[real]]
+        if np.count_nonzero(z) < self.config.min_inliers:
             return None
-        sim = fine[real] @ rendered[seen].T
-        best = sim.argmax(axis=1)
-        mutual = sim.argmax(axis=0)[best] == np.arange(len(real))
-        keep = mutual & (sim[np.arange(len(real)), best] >= self.config.min_similarity)
-        q, c = real[keep], seen[best[keep]]
+        q, c = _mutual_pairs(fine, rendered, real, z, self.config.min_similarity)
         if len(q) < self.config.min_inliers:
             return None
-        # where in the render the frame's cell centre lies, to a fraction of a cell: a parabola
-        # through the similarities of the matched cell and its neighbours, along each axis
-        col = np.full(len(uv), -1, np.int64)
-        col[seen] = np.arange(len(seen))
-        row_sim = sim[keep]
-        at = uv[c].copy()
-        for axis, step in ((0, 1), (1, wf)):
-            lo, hi = c - step, c + step
-            pos = c % wf if axis == 0 else c // wf
-            inside = (pos > 0) & (pos < (wf if axis == 0 else hf) - 1)
-            a = np.where(inside, col[np.clip(lo, 0, len(uv) - 1)], -1)
-            b = np.where(inside, col[np.clip(hi, 0, len(uv) - 1)], -1)
-            ok = (a >= 0) & (b >= 0)
-            i = np.flatnonzero(ok)
-            s0 = row_sim[i, col[c[i]]]
-            sa, sb = row_sim[i, a[i]], row_sim[i, b[i]]
-            curve = sa - 2 * s0 + sb
-            shift = np.where(curve < -1e-6, 0.5 * (sa - sb) / np.where(curve < -1e-6, curve, -1.0), 0.0)
-            at[i, axis] += np.clip(shift, -0.5, 0.5) * FINE_STRIDE
+        at = _subcell(fine, rendered, q, c, uv, z, hf, wf)
         ju = np.clip(np.round(at[:, 0]).astype(np.int64), 0, intr.width - 1)
-        jv = np.clip(np.round(at[:, 1]).astype(np.int64), 0, r.depth.shape[0] - 1)
-        zs = r.depth[jv, ju]
+        jv = np.clip(np.round(at[:, 1]).astype(np.int64), 0, depth.shape[0] - 1)
+        zs = depth[jv, ju]
         at = np.where((zs > 0)[:, None], at, uv[c])
         zs = np.where(zs > 0, zs, z[c])
         world = backproject_pixels(at, zs.astype(np.float64), intr) @ pose[:3, :3].T + pose[:3, 3]

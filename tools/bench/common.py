@@ -312,13 +312,17 @@ def frame_bytes(frame: Frame, jpeg_quality: int = 90) -> tuple[bytes, bytes]:
     return rgb.getvalue(), depth_png(depth_mm)
 
 
-def bench_uploads(bench: BenchScene, count: int) -> tuple[list[Frame], list[tuple[bytes, bytes, dict]]]:
-    """The first `count` frames and what a client uploads for each (closed_loop's uploads);
-    prints the scene line of the report."""
+def bench_uploads(bench: BenchScene, count: int,
+                  rgb_only: bool = False) -> tuple[list[Frame], list[tuple[bytes, bytes, dict]]]:
+    """The first `count` frames and what a client uploads for each (closed_loop's uploads;
+    rgb_only: no depth, b''); prints the scene line of the report."""
     frames = bench.frames[:count]
     uploads = [(*frame_bytes(f), localize_form(f)) for f in frames]
+    if rgb_only:
+        uploads = [(rgb, b"", {k: v for k, v in form.items() if k != "depth_scale"}) for rgb, _, form in uploads]
+    sent = "JPEG alone" if rgb_only else "JPEG + 16-bit PNG"
     print(f"scene: {bench.source} -> {len(bench.mesh.vertices)} vertices; {len(frames)} frames "
-          f"{frames[0].color.shape[1]}x{frames[0].color.shape[0]} (JPEG + 16-bit PNG, "
+          f"{frames[0].color.shape[1]}x{frames[0].color.shape[0]} ({sent}, "
           f"{np.mean([len(u[0]) + len(u[1]) for u in uploads]) / 1024:.0f} KiB per request)")
     return frames, uploads
 
@@ -329,7 +333,7 @@ def served_bench(args: argparse.Namespace):
     path = model_dir(args)
     settings = method_settings(args)
     bench = load_bench_scene(args.data, args.scene, args.vertices, max_frames=args.frames)
-    frames, uploads = bench_uploads(bench, args.frames)
+    frames, uploads = bench_uploads(bench, args.frames, getattr(args, "rgb_only", False))
     print(f"methods: {', '.join(settings.method_names)}, localising with {args.method} "
           f"(presets: {presets_line(settings)})")
     return path, settings, bench, frames, uploads
@@ -586,6 +590,20 @@ class ServerProcess(ChildProcess):
                       headers={"Authorization": f"Bearer {self.admin_token}"}, timeout=timeout_s)
         return r.status_code, time.perf_counter() - t, r.json()
 
+    def wait_for_method(self, scene_id: str, method: str, timeout_s: float = 900.0) -> float:
+        """Seconds until GET /scenes/{scene_id} lists `method` (a learn job lands); RuntimeError
+        past timeout_s."""
+        import httpx
+
+        t = time.perf_counter()
+        while True:
+            r = httpx.get(f"{self.url}/scenes/{scene_id}", timeout=30.0)
+            if r.status_code == 200 and method in r.json().get("methods", []):
+                return time.perf_counter() - t
+            if time.perf_counter() - t > timeout_s:
+                raise RuntimeError(f"scene {scene_id!r} has no {method!r} after {timeout_s:.0f} s: {r.text[:300]}")
+            time.sleep(1.0)
+
     def job(self, job_id: str) -> dict:
         """GET /admin/jobs/{job_id}; RuntimeError unless it answers 200."""
         import httpx
@@ -735,9 +753,10 @@ def closed_loop(url: str, scene_ids: list[str], uploads: list[tuple[bytes, bytes
                 scene_id, (rgb, depth, form) = order[i % len(order)]
                 t = time.perf_counter()
                 try:
-                    r = c.post(f"/scenes/{scene_id}/localize", data=form,
-                               files={"rgb": ("rgb.jpg", rgb, "image/jpeg"),
-                                      "depth": ("depth.png", depth, "image/png")})
+                    files = {"rgb": ("rgb.jpg", rgb, "image/jpeg")}
+                    if depth:
+                        files["depth"] = ("depth.png", depth, "image/png")
+                    r = c.post(f"/scenes/{scene_id}/localize", data=form, files=files)
                     ms = (time.perf_counter() - t) * 1000.0
                     body = r.json() if r.status_code == 200 else None
                     cause = None if r.status_code == 200 else f"http_{r.status_code}"

@@ -29,6 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", default="1,2", help="comma list of worker-process counts")
     p.add_argument("--requests", type=int, default=60, help="timed requests per (workers, concurrency)")
     p.add_argument("--frames", type=int, default=20, help="distinct query frames to cycle through")
+    p.add_argument("--rgb-only", action="store_true",
+                   help="the queries carry no depth (a client without a depth sensor): the service answers them "
+                        "with 'colour' (--methods views,colour); the timed runs wait for the scene's learn job")
     common.add_server_arguments(p)
     p.add_argument("--locust", type=float, default=0.0,
                    help="also run tests/load/locustfile.py this many seconds against the server with the most "
@@ -61,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     figures = {"machine": info, "model": os.path.basename(path), "vertices": int(len(bench.mesh.vertices)),
                "scene": bench.source, "frames": len(frames), "requests_per_level": args.requests,
                "encoder_alone_ms": encoder, "encoder_threads": base_threads, "runs": runs,
-               "blas_threads": args.blas_threads or None, "method": args.method,
+               "blas_threads": args.blas_threads or None, "method": args.method, "rgb_only": args.rgb_only,
                "methods": settings.method_names, "presets": settings.presets,
                "server_log": log}
     _report(figures)
@@ -87,6 +90,9 @@ def _run_workers(args, w: int, concurrency: list[int], bench, uploads, mesh_ply:
             if code not in (200, 201):
                 raise SystemExit(f"registration failed: {code} {body}")
             print(f"{w} worker(s) on {server.url}: scene registered over HTTP in {seconds:.1f} s")
+            if args.rgb_only:
+                learned = server.wait_for_method("bench", "colour")
+                print(f"  'colour' answers the scene {learned:.1f} s later (its learn job)")
             # every worker loads the scene (cache miss) before the timed runs
             common.closed_loop(server.url, ["bench"], uploads, max(2, 2 * w), 4 * w)
             for c in concurrency:
