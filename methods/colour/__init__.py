@@ -122,7 +122,7 @@ def _p3p(uv: np.ndarray, world: np.ndarray, intr: Intrinsics, threshold: float, 
     return invert_rigid(camera_from_world), inliers
 
 
-def _mutual_pairs(fine: np.ndarray, rendered: np.ndarray, real: np.ndarray, z: np.ndarray,
+def mutual_pairs(fine: np.ndarray, rendered: np.ndarray, real: np.ndarray, z: np.ndarray,
                   min_similarity: float) -> tuple[np.ndarray, np.ndarray]:
     """(frame cells, render cells) that are each other's most similar of all, with at least
     min_similarity; render cells only where the render has a surface (z > 0)."""
@@ -133,7 +133,7 @@ def _mutual_pairs(fine: np.ndarray, rendered: np.ndarray, real: np.ndarray, z: n
     return real[keep], seen[best[keep]]
 
 
-def _subcell(fine: np.ndarray, rendered: np.ndarray, q: np.ndarray, c: np.ndarray, uv: np.ndarray, z: np.ndarray,
+def subcell(fine: np.ndarray, rendered: np.ndarray, q: np.ndarray, c: np.ndarray, uv: np.ndarray, z: np.ndarray,
              hf: int, wf: int) -> np.ndarray:
     """(N, 2) where in the render the centre of frame cell q lies, to a fraction of a cell: a
     parabola through the similarities of the matched render cell c and its neighbours along
@@ -244,10 +244,10 @@ class Colour(Method[ColourConfig, ColourState]):
         z[real] = depth[iv[real], iu[real]]
         if np.count_nonzero(z) < self.config.min_inliers:
             return None
-        q, c = _mutual_pairs(fine, rendered, real, z, self.config.min_similarity)
+        q, c = mutual_pairs(fine, rendered, real, z, self.config.min_similarity)
         if len(q) < self.config.min_inliers:
             return None
-        at = _subcell(fine, rendered, q, c, uv, z, hf, wf)
+        at = subcell(fine, rendered, q, c, uv, z, hf, wf)
         ju = np.clip(np.round(at[:, 0]).astype(np.int64), 0, intr.width - 1)
         jv = np.clip(np.round(at[:, 1]).astype(np.int64), 0, depth.shape[0] - 1)
         zs = depth[jv, ju]

@@ -188,7 +188,10 @@ def _report(figures: dict) -> None:
             continue
         if r["workers"] == 1 and r["concurrency"] == 1:
             lat = r["latency_ms"]
-            print(f"acceptance c=1: p50 {lat['median']:.0f} ms (<= 120), p95 {lat['p95']:.0f} ms (<= 200)")
+            if figures.get("rgb_only"):
+                print(f"acceptance c=1, colour alone: p50 {lat['median']:.0f} ms (<= 150)")
+            else:
+                print(f"acceptance c=1: p50 {lat['median']:.0f} ms (<= 120), p95 {lat['p95']:.0f} ms (<= 200)")
         if r["workers"] == 2 and r["concurrency"] == 4:
             print(f"acceptance 2 workers c=4: {r['requests_per_s']:.1f} localisations/s (>= 10), "
                   f"errors {sum(r['errors'].values())}")

@@ -19,6 +19,7 @@ def fit(data: str, split: str, stride: int, rounds: int, start_focal: float) -> 
     from core.geometry import Intrinsics
     from methods import build
     from methods.base import Artifacts
+    from methods.colour import mutual_pairs
     from methods.gatsloc.encoder import FINE_STRIDE, cell_centres, grid_input
     from scenes import open_dataset
     from service.scene.registration import load_record, prepare_record
@@ -46,13 +47,9 @@ def fit(data: str, split: str, stride: int, rounds: int, start_focal: float) -> 
             uv = cell_centres(hf, wf, FINE_STRIDE)
             iu, iv = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
             real = np.flatnonzero(iv < gi.depth.shape[0])
-            z = np.zeros(len(uv))
+            z = np.zeros(len(uv), np.float32)
             z[real] = render.depth[iv[real], iu[real]]
-            seen = np.flatnonzero(z > 0)
-            sim = fine[real] @ rendered[seen].T
-            best = sim.argmax(axis=1)
-            keep = (sim.argmax(axis=0)[best] == np.arange(len(real))) & (sim[np.arange(len(real)), best] > 0.3)
-            q, c = real[keep], seen[best[keep]]
+            q, c = mutual_pairs(fine, rendered, real, z, colour.config.min_similarity)
             # the render's surface point in the (true) camera frame, and the frame's pixel
             x, y = (uv[c, 0] - intr.cx) / intr.fx, (uv[c, 1] - intr.cy) / intr.fy
             scale = w / intr.width
