@@ -7,8 +7,8 @@ table) and stores nothing of its own.
    dropped from a share of its camera frames). Without depth a cell has no distance, so it is
    routed against the table with each row's distance bins merged into one embedding.
 2. Pose hypotheses: LO-RANSAC with P3P (poselib) on the cells' centres and the rows' points,
-   then again on what the pose before left unexplained, a few times. With gravity, each
-   hypothesis is first turned about its camera centre to agree with it.
+   then again on what the pose before left unexplained, a few times. With gravity, a pose far
+   from it is dropped.
 3. Each hypothesis is refined by matching the frame's cells with the cells of a render of the
    mesh at it (colour and rendered depth through the same encoder: the pairs it is trained
    on), lifted to 3D by the rendered depth, and P3P again; the best after that first round goes
@@ -55,8 +55,9 @@ class ColourConfig:
     row's point the mean of a few centimetres of surface); refine_px: one render-match round per
     entry, each with its threshold; continue_best: hypotheses that go on past the first round
     (the most inliers first; 0: all); render_step: the renders are ray cast on every k-th pixel
-    of each axis (1: every pixel); min_inliers: fewer and a pose is no hypothesis; distinct_m,
-    distinct_deg: a runner-up is another place when this far from the answer."""
+    of each axis (1: every pixel); min_inliers: fewer and a pose is no hypothesis;
+    gravity_slack_deg: with the client's gravity, a RANSAC pose further from it is dropped;
+    distinct_m, distinct_deg: a runner-up is another place when this far from the answer."""
 
     gatsloc: GatsLocConfig = field(default_factory=GatsLocConfig)
     # higher than the RGB-D methods': the answers it cannot place within 5 cm are mostly a few
@@ -72,6 +73,7 @@ class ColourConfig:
     render_step: int = 2
     min_similarity: float = 0.3
     min_inliers: int = 12
+    gravity_slack_deg: float = 15.0
     distinct_m: float = 0.25
     distinct_deg: float = 10.0
     seed: int = 0
@@ -191,7 +193,10 @@ class Colour(Method[ColourConfig, ColourState]):
     def _hypotheses(self, gi: GridInput, fine: np.ndarray, coarse: np.ndarray, state: ColourState,
                     frame: Frame) -> tuple[list[np.ndarray], int]:
         """Up to `hypotheses` P3P poses over the table's matches, each on what the ones before
-        left unexplained, and the number of matches."""
+        left unexplained, and the number of matches. With gravity, a pose more than
+        `gravity_slack_deg` from it is no hypothesis (the search goes on, up to twice as many
+        draws). Those kept are not turned to agree with it: the render matching that follows
+        places them better than a client's gravity, which is off by a degree or two."""
         cfg = self.config
         # every cell enters the routing, at the one distance bin of the merged table
         m = route(replace(gi, depth=np.ones_like(gi.depth)), fine, coarse, state.table, state.matrices,
@@ -200,17 +205,17 @@ class Colour(Method[ColourConfig, ColourState]):
         uv, world = cell_centres(hf, wf, FINE_STRIDE)[m.cell], m.world
         poses: list[np.ndarray] = []
         left = np.arange(len(m))
-        for h in range(cfg.hypotheses):
-            if len(left) < cfg.min_inliers:
+        gravity = frame.gravity
+        for h in range(cfg.hypotheses if gravity is None else 2 * cfg.hypotheses):
+            if len(left) < cfg.min_inliers or len(poses) == cfg.hypotheses:
                 break
             pose, inl = _p3p(uv[left], world[left], gi.intrinsics, cfg.reprojection_px, cfg.ransac_iterations,
                              cfg.seed + h)
             if inl.sum() < cfg.min_inliers:
                 break
-            poses.append(pose)
+            if gravity is None or float(gravity.angle_deg(pose)) <= cfg.gravity_slack_deg:
+                poses.append(pose)
             left = left[~inl]
-        if frame.gravity is not None and poses:
-            poses = list(frame.gravity.align(np.stack(poses)))
         return poses, len(m)
 
     def _render(self, state: ColourState, pose: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from core.geometry import Intrinsics, invert_rigid, look_at, rotation_error_deg, transform_points
+from core.gravity import Gravity
 from core.timing import StageClock
 from methods import build
 from methods.base import Frame, Prior
@@ -100,3 +101,20 @@ def test_colour_refines_a_prior_without_searching_the_scene(colour_scene):
     assert t < _error(off, f.world_from_camera)[0] and r < 5
     out = method.localize(Frame(f.color, np.zeros_like(f.depth), f.intrinsics, Prior(off, 0.5, 30.0)), scene)
     assert "track" in out.timing_ms and out.world_from_camera is not None
+
+
+@pytest.mark.slow
+def test_gravity_keeps_only_hypotheses_that_agree_with_it(colour_scene):
+    """A client's gravity drops the RANSAC poses that disagree with it by more than the slack;
+    a gravity that no pose can agree with (the camera upside down) leaves no hypothesis."""
+    method, scene, frames = colour_scene
+    state = scene.state("colour")
+    f = frames[0]
+    up = scene.mesh.up
+    true = f.world_from_camera[:3, :3].T @ -up
+    for camera, expect_some in ((true, True), (-true, False)):
+        frame = Frame(f.color, np.zeros_like(f.depth), f.intrinsics, gravity=Gravity.of(camera, up))
+        gi, fine, coarse = method._encoded(frame, state, StageClock())
+        poses, _ = method._hypotheses(gi, fine, coarse, state, frame)
+        assert bool(poses) == expect_some
+        assert all(frame.gravity.angle_deg(p) <= method.config.gravity_slack_deg for p in poses)
