@@ -32,6 +32,9 @@ class Frame:
     # the colour camera's, where it is not the depth camera's (`intrinsics`): what a client
     # without depth sends with the colour image
     color_intrinsics: Intrinsics | None = None
+    # (4, 4) the colour camera's pose in the depth camera's frame, where they differ: the
+    # colour camera is at world_from_camera @ depth_from_color
+    depth_from_color: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ import re
 from collections.abc import Iterator
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from core.geometry import Intrinsics
 from scenes.dataset import Frame, SceneMesh, SequenceRef
@@ -31,6 +32,8 @@ def is_sevenscenes(path: str) -> bool:
 
 
 COLOR_F, COLOR_C = 546.0, (317.0, 236.0)   # at 640 x 480
+# the colour camera's pose in the depth camera's frame: rotation vector (degrees), metres
+COLOR_ROTVEC_DEG, COLOR_T = (-0.74, -0.15, -0.01), (0.015, -0.029, 0.016)
 
 
 class SevenScenesDataset:
@@ -46,10 +49,14 @@ class SevenScenesDataset:
         first = read_color(self._path(self._indices[0], "color.jpg"))
         h, w = first.shape[:2]
         self._intr = Intrinsics(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), w, h)
-        # the Kinect's colour camera is not the depth camera whose K the file holds: its own,
-        # fitted on the train half (`python -m tools.eval.colour_camera <this folder> --stride 6`)
+        # the Kinect's colour camera is not the depth camera whose K and poses the files hold:
+        # its own K and pose, fitted on the train half
+        # (`python -m tools.eval.colour_camera <this folder> --stride 6`)
         sx, sy = w / 640, h / 480
         self._color_intr = Intrinsics(COLOR_F * sx, COLOR_F * sy, COLOR_C[0] * sx, COLOR_C[1] * sy, w, h)
+        self._depth_from_color = np.eye(4)
+        self._depth_from_color[:3, :3] = Rotation.from_rotvec(np.radians(COLOR_ROTVEC_DEG)).as_matrix()
+        self._depth_from_color[:3, 3] = COLOR_T
         self._mesh: SceneMesh | None = None
 
     def _path(self, index: int, suffix: str) -> str:
@@ -90,7 +97,8 @@ class SevenScenesDataset:
         color = read_color(self._path(index, "color.jpg"))
         depth = read_depth(self._path(index, "depth.png"), 1000.0, (0, 65535))
         return Frame(f"{seq.sequence}/frame-{index:06d}", color, depth, self._intr,
-                     read_pose(self._path(index, "pose.txt")), color_intrinsics=self._color_intr)
+                     read_pose(self._path(index, "pose.txt")), color_intrinsics=self._color_intr,
+                     depth_from_color=self._depth_from_color.copy())
 
     def frames(self, seq: SequenceRef, stride: int = 1) -> Iterator[Frame]:
         for name in self.frame_names(seq)[::max(1, stride)]:

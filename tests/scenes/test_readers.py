@@ -148,6 +148,8 @@ def test_sevenscenes_reader() -> None:
     # the colour camera is another camera: what a client without depth sends with the colour image
     c = frame.color_intrinsics
     assert c is not None and (c.fx, c.fy, c.cx, c.cy, c.width) == (546.0, 546.0, 317.0, 236.0, 640)
+    d = frame.depth_from_color
+    assert d is not None and np.allclose(d[:3, :3] @ d[:3, :3].T, np.eye(3)) and 0.01 < np.linalg.norm(d[:3, 3]) < 0.06
     r = frame.world_from_camera[:3, :3]
     np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-9)
     assert 0.5 < (frame.depth > 0).mean() and frame.depth.max() < 10

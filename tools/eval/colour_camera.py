@@ -1,8 +1,13 @@
-"""The focal length and principal point of a dataset's colour camera, fitted on its train split:
-for frames with known poses (the depth camera's), the frame's cells are matched with the cells of
-a render of the scene's mesh at the true pose ('colour''s render matching, at the true pose), and
-the pinhole u = f X / Z + cx, v = f Y / Z + cy is fitted to the matched points by least squares,
-the worst 40 % of matches left out; repeated from the fitted camera until it settles.
+"""The focal length, principal point and pose of a dataset's colour camera, fitted on its train
+split, where its known poses are another camera's (7-Scenes: the depth camera's).
+
+1. Intrinsics: the frame's cells are matched with the cells of a render of the scene's mesh at
+   the true pose ('colour''s render matching, at the true pose), and the pinhole
+   u = f X / Z + cx, v = f Y / Z + cy is fitted to the matched points by least squares, the
+   worst 40 % of matches left out; repeated from the fitted camera until it settles.
+2. Pose: 'colour' localises the same frames without depth in that camera; the colour camera's
+   pose in the depth camera's frame is the median offset (rotation vector and translation) of
+   the answers within `--near` metres of the known poses.
 
 Used where the colour camera is not the depth camera whose intrinsics a dataset gives (7-Scenes):
 `python -m tools.eval.colour_camera ../shared/data/7scenes-redkitchen --stride 6`.
@@ -15,10 +20,13 @@ import sys
 import numpy as np
 
 
-def fit(data: str, split: str, stride: int, rounds: int, start_focal: float) -> tuple[float, float, float]:
-    from core.geometry import Intrinsics
+def fit(data: str, split: str, stride: int, rounds: int, start_focal: float,
+        near: float) -> tuple[float, float, float, np.ndarray, np.ndarray]:
+    from scipy.spatial.transform import Rotation
+
+    from core.geometry import Intrinsics, invert_rigid
     from methods import build
-    from methods.base import Artifacts
+    from methods.base import Artifacts, Frame
     from methods.colour import mutual_pairs
     from methods.gatsloc.encoder import FINE_STRIDE, cell_centres, grid_input
     from scenes import open_dataset
@@ -67,7 +75,21 @@ def fit(data: str, split: str, stride: int, rounds: int, start_focal: float) -> 
             sol = np.linalg.lstsq(a[kept], b[kept], rcond=None)[0]
         f, cx, cy = (float(v) for v in sol)
         print(f"round {r + 1}/{rounds}: f {f:.1f}, cx {cx:.1f}, cy {cy:.1f} ({len(b) // 2} matches)", file=sys.stderr)
-    return f, cx, cy
+    scene.states["colour"] = state
+    offsets = []
+    for frame in frames:
+        out = colour.localize(Frame(frame.color, np.zeros_like(frame.depth), Intrinsics(f, f, cx, cy, w, h)), scene)
+        if out.world_from_camera is not None and \
+                np.linalg.norm(out.world_from_camera[:3, 3] - frame.world_from_camera[:3, 3]) < near:
+            offsets.append(invert_rigid(frame.world_from_camera) @ out.world_from_camera)
+    if not offsets:
+        raise SystemExit("no frame was localised near its known pose: no colour camera pose")
+    d = np.stack(offsets)
+    rotvec = np.median(Rotation.from_matrix(d[:, :3, :3]).as_rotvec(), axis=0)
+    t = np.median(d[:, :3, 3], axis=0)
+    print(f"colour camera pose from {len(d)} of {len(frames)} frames: rotation vector "
+          f"{np.degrees(rotvec).round(2).tolist()} deg, translation {t.round(3).tolist()} m", file=sys.stderr)
+    return f, cx, cy, np.degrees(rotvec), t
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -77,9 +99,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stride", type=int, default=6, help="every K-th frame of the split")
     p.add_argument("--rounds", type=int, default=4)
     p.add_argument("--start-focal", type=float, default=525.0)
+    p.add_argument("--near", type=float, default=0.15, help="answers within this many metres give the pose")
     args = p.parse_args(argv)
-    f, cx, cy = fit(args.data, args.split, args.stride, args.rounds, args.start_focal)
-    print(f"f {f:.1f} cx {cx:.1f} cy {cy:.1f}")
+    f, cx, cy, rotvec_deg, t = fit(args.data, args.split, args.stride, args.rounds, args.start_focal, args.near)
+    print(f"f {f:.1f} cx {cx:.1f} cy {cy:.1f} rotation_deg {rotvec_deg.round(2).tolist()} translation_m "
+          f"{t.round(3).tolist()}")
     return 0
 
 

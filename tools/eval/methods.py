@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.geometry import Intrinsics
+from core.geometry import Intrinsics, invert_rigid
 from core.icp import IcpConfig, IcpTarget, icp_source_points, refine_icp
 from core.ransac import RansacConfig, solve_pose
 from methods.paper.confidence import confidence_features, pose_confidence
@@ -219,7 +219,11 @@ class OursMethod:
         if self.rgb_only:
             depth, intr = np.zeros_like(frame.depth), frame.color_intrinsics or frame.intrinsics
         out = self.method.localize(Query(frame.color, depth, intr, None, gravity), self.scene)
-        result = {"world_from_camera": out.world_from_camera, "confidence": float(out.confidence),
+        pose = out.world_from_camera
+        if self.rgb_only and pose is not None and frame.depth_from_color is not None:
+            # the answer is the colour camera's pose, the ground truth the depth camera's
+            pose = pose @ invert_rigid(frame.depth_from_color)
+        result = {"world_from_camera": pose, "confidence": float(out.confidence),
                   "reason": out.reason, "inliers": int(out.inliers), "status": out.status,
                   "timing_ms": dict(out.timing_ms), "icp_fitness": out.icp_fitness}
         if out.confidence_features is not None:
