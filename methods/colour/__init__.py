@@ -36,7 +36,6 @@ from methods.base import (
     Method,
     Outcome,
     Registration,
-    Resources,
     clipped,
     failed,
     status_of,
@@ -124,6 +123,19 @@ def _p3p(uv: np.ndarray, world: np.ndarray, intr: Intrinsics, threshold: float, 
     return invert_rigid(camera_from_world), inliers
 
 
+def render_cells(gi: GridInput, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The grid's cell centres (N, 2) in the encoder's input pixels, the indices of the cells of
+    the frame (not of its padding) and each cell's rendered depth at its centre (N,; 0: no
+    surface or padding), from a render `depth` in the grid's intrinsics."""
+    hf, wf = gi.grid_shape
+    uv = cell_centres(hf, wf, FINE_STRIDE)
+    iu, iv = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+    real = np.flatnonzero(iv < gi.depth.shape[0])
+    z = np.zeros(len(uv), np.float32)
+    z[real] = depth[iv[real], iu[real]]
+    return uv, real, z
+
+
 def mutual_pairs(fine: np.ndarray, rendered: np.ndarray, real: np.ndarray, z: np.ndarray,
                   min_similarity: float) -> tuple[np.ndarray, np.ndarray]:
     """(frame cells, render cells) that are each other's most similar of all, with at least
@@ -165,17 +177,13 @@ class Colour(Method[ColourConfig, ColourState]):
     requires = ("gatsloc",)
     answers_without_depth = True
 
-    def __init__(self, config: ColourConfig, resources: Resources | None = None) -> None:
-        super().__init__(config, resources)
-        self.gatsloc = GatsLoc(config.gatsloc, self.resources)
-
     @override
     def prepare(self, registration: Registration, clock: StageClock) -> Artifacts:
         return Artifacts(format=self.format)
 
     @override
     def load(self, scene: LoadedScene) -> ColourState:
-        learned: GatsLocState = scene.state(self.gatsloc.name)
+        learned: GatsLocState = scene.state(GatsLoc.name)
         table = merged_bins(learned.table)
         mesh = scene.mesh
         renderer = scene.shared("renderer", lambda: MeshRenderer(mesh.vertices, mesh.faces, mesh.colors))
@@ -242,11 +250,7 @@ class Colour(Method[ColourConfig, ColourState]):
         color, depth = self._render(state, pose, intr)
         rendered, _ = state.encoder.encode(grid_input(color, depth, intr).x)
         hf, wf = gi.grid_shape
-        uv = cell_centres(hf, wf, FINE_STRIDE)
-        iu, iv = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
-        real = np.flatnonzero(iv < gi.depth.shape[0])          # cells of the frame, not of its padding
-        z = np.zeros(len(uv), np.float32)
-        z[real] = depth[iv[real], iu[real]]
+        uv, real, z = render_cells(gi, depth)
         if np.count_nonzero(z) < self.config.min_inliers:
             return None
         q, c = mutual_pairs(fine, rendered, real, z, self.config.min_similarity)

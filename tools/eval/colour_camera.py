@@ -9,6 +9,12 @@ split, where its known poses are another camera's (7-Scenes: the depth camera's)
    pose in the depth camera's frame is the median offset (rotation vector and translation) of
    the answers within `--near` metres of the known poses.
 
+The cell matches pull the intrinsics towards the camera they are rendered in (the encoder is
+trained on aligned pairs and favours the render cell at the frame cell's own place), so the fit
+stops short of the true focal length by a part of its start's error; the fitted pose absorbs
+most of what is left along the optical axis, and 'colour''s accuracy on the fitted camera changes
+little across a few per cent of focal length.
+
 Used where the colour camera is not the depth camera whose intrinsics a dataset gives (7-Scenes):
 `python -m tools.eval.colour_camera ../shared/data/7scenes-redkitchen --stride 6`.
 """
@@ -20,21 +26,25 @@ import sys
 import numpy as np
 
 
-def fit(data: str, split: str, stride: int, rounds: int, start_focal: float,
-        near: float) -> tuple[float, float, float, np.ndarray, np.ndarray]:
+def fit(data: str, split: str, stride: int, rounds: int, start_focal: float, near: float,
+        views: int | None = None) -> tuple[float, float, float, np.ndarray, np.ndarray]:
+    """f, cx, cy and the colour camera's pose in the known camera's frame (rotation vector in
+    degrees, translation in metres); `views`: the renders 'gatsloc' learns the mesh from (None:
+    its default)."""
     from scipy.spatial.transform import Rotation
 
     from core.geometry import Intrinsics, invert_rigid
     from methods import build
     from methods.base import Artifacts, Frame
-    from methods.colour import mutual_pairs
-    from methods.gatsloc.encoder import FINE_STRIDE, cell_centres, grid_input
+    from methods.colour import mutual_pairs, render_cells
+    from methods.gatsloc.encoder import grid_input
     from scenes import open_dataset
     from service.scene.registration import load_record, prepare_record
 
     ds = open_dataset(data)
     seq = ds.sequences(split=split)[0]
-    gatsloc, colour = build("gatsloc"), build("colour")
+    learn = {} if views is None else {"learn": {"views": views}}
+    gatsloc, colour = build("gatsloc", overrides=learn), build("colour", overrides={"gatsloc": learn})
     record = prepare_record(ds.reference_mesh(seq.scene), [gatsloc], seq.scene)
     record.version = 1
     scene = load_record(record, [gatsloc])
@@ -51,12 +61,7 @@ def fit(data: str, split: str, stride: int, rounds: int, start_focal: float,
             intr = gi.intrinsics
             render = state.renderer.render(frame.world_from_camera, intr, with_vertex=False)
             rendered, _ = state.encoder.encode(grid_input(render.color, render.depth, intr).x)
-            hf, wf = gi.grid_shape
-            uv = cell_centres(hf, wf, FINE_STRIDE)
-            iu, iv = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
-            real = np.flatnonzero(iv < gi.depth.shape[0])
-            z = np.zeros(len(uv), np.float32)
-            z[real] = render.depth[iv[real], iu[real]]
+            uv, real, z = render_cells(gi, render.depth)
             q, c = mutual_pairs(fine, rendered, real, z, colour.config.min_similarity)
             # the render's surface point in the (true) camera frame, and the frame's pixel
             x, y = (uv[c, 0] - intr.cx) / intr.fx, (uv[c, 1] - intr.cy) / intr.fy
