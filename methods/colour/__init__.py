@@ -8,7 +8,7 @@ table) and stores nothing of its own.
    routed against the table with each row's distance bins merged into one embedding.
 2. Pose hypotheses: LO-RANSAC with P3P (poselib) on the cells' centres and the rows' points,
    then again on what the pose before left unexplained, a few times. With gravity, a pose far
-   from it is dropped.
+   from it is dropped; so is one with far fewer inliers than the best.
 3. Each hypothesis is refined by matching the frame's cells with the cells of a render of the
    mesh at it (colour and rendered depth through the same encoder: the pairs it is trained
    on), lifted to 3D by the rendered depth, and P3P again; the best after that first round goes
@@ -55,7 +55,10 @@ class ColourConfig:
     entry, each with its threshold; continue_best: hypotheses that go on past the first round
     (the most inliers first; 0: all); render_step: the renders are ray cast on every k-th pixel
     of each axis (1: every pixel); min_inliers: fewer and a pose is no hypothesis;
-    gravity_slack_deg: with the client's gravity, a RANSAC pose further from it is dropped;
+    refine_share: a hypothesis with fewer RANSAC inliers than this share of the most any has is
+    not refined (the rare answer it would give is seldom right, and each round costs a render
+    and an encoding); gravity_slack_deg: with the client's gravity, a RANSAC pose further from
+    it is dropped;
     distinct_m, distinct_deg: a runner-up is another place when this far from the answer."""
 
     gatsloc: GatsLocConfig = field(default_factory=GatsLocConfig)
@@ -72,6 +75,7 @@ class ColourConfig:
     render_step: int = 2
     min_similarity: float = 0.3
     min_inliers: int = 12
+    refine_share: float = 0.6
     gravity_slack_deg: float = 15.0
     distinct_m: float = 0.25
     distinct_deg: float = 10.0
@@ -201,7 +205,8 @@ class Colour(Method[ColourConfig, ColourState]):
     def _hypotheses(self, gi: GridInput, fine: np.ndarray, coarse: np.ndarray, state: ColourState,
                     frame: Frame) -> tuple[list[np.ndarray], int]:
         """Up to `hypotheses` P3P poses over the table's matches, each on what the ones before
-        left unexplained, and the number of matches. With gravity, a pose more than
+        left unexplained, and the number of matches; those with fewer inliers than
+        `refine_share` of the most any has are left out. With gravity, a pose more than
         `gravity_slack_deg` from it is no hypothesis (the search goes on, up to twice as many
         draws). Those kept are not turned to agree with it: the render matching that follows
         places them better than a client's gravity, which is off by a degree or two."""
@@ -212,6 +217,7 @@ class Colour(Method[ColourConfig, ColourState]):
         hf, wf = gi.grid_shape
         uv, world = cell_centres(hf, wf, FINE_STRIDE)[m.cell], m.world
         poses: list[np.ndarray] = []
+        counts: list[int] = []
         left = np.arange(len(m))
         gravity = frame.gravity
         for h in range(cfg.hypotheses if gravity is None else 2 * cfg.hypotheses):
@@ -223,8 +229,10 @@ class Colour(Method[ColourConfig, ColourState]):
                 break
             if gravity is None or float(gravity.angle_deg(pose)) <= cfg.gravity_slack_deg:
                 poses.append(pose)
+                counts.append(int(inl.sum()))
             left = left[~inl]
-        return poses, len(m)
+        kept = [p for p, n in zip(poses, counts, strict=True) if n >= cfg.refine_share * max(counts, default=0)]
+        return kept, len(m)
 
     def _render(self, state: ColourState, pose: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
         """Colour (H, W, 3) and depth (H, W) of the mesh at `pose` in `intr`: ray cast on every

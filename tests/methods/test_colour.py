@@ -2,6 +2,8 @@
 sample scene with the depth left out (a changed configuration the encoder never saw)."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -118,3 +120,24 @@ def test_gravity_keeps_only_hypotheses_that_agree_with_it(colour_scene):
         poses, _ = method._hypotheses(gi, fine, coarse, state, frame)
         assert bool(poses) == expect_some
         assert all(frame.gravity.angle_deg(p) <= method.config.gravity_slack_deg for p in poses)
+
+
+@pytest.mark.slow
+def test_hypotheses_far_below_the_best_are_not_refined(colour_scene):
+    """refine_share 1 keeps only the hypothesis with the most RANSAC inliers, one of those that
+    share 0 keeps; the default keeps no more than share 0 and at least that one."""
+    method, scene, frames = colour_scene
+    state = scene.state("colour")
+    f = frames[0]
+    frame = Frame(f.color, np.zeros_like(f.depth), f.intrinsics)
+    gi, fine, coarse = method._encoded(frame, state, StageClock())
+    config = method.config
+    kept = {}
+    try:
+        for share in (0.0, config.refine_share, 1.0):
+            method.config = replace(config, refine_share=share)
+            kept[share], _ = method._hypotheses(gi, fine, coarse, state, frame)
+    finally:
+        method.config = config
+    assert len(kept[1.0]) == 1 and len(kept[0.0]) >= len(kept[config.refine_share]) >= 1
+    assert any(np.allclose(kept[1.0][0], p) for p in kept[0.0])
