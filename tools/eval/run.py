@@ -318,7 +318,7 @@ def evaluate(args: argparse.Namespace) -> dict:
         if args.calibrate_pool:
             pool = {name: [_unclean(dict(r)) for r in _load_cache(cache_path).values() if r["method"] == name]
                     for name in records}
-        report["calibration"] = calibrate(pool, primary, args)
+        report["calibration"] = calibrate(pool, primary, args, cache_path if args.calibrate_pool else None)
     with open(out, "w") as f:
         json.dump(_clean(report), f, indent=2)
         f.write("\n")
@@ -336,9 +336,12 @@ def evaluate(args: argparse.Namespace) -> dict:
     return report
 
 
-def calibrate(records: dict[str, list[dict]], primary: str, args: argparse.Namespace) -> dict:
+def calibrate(records: dict[str, list[dict]], primary: str, args: argparse.Namespace,
+              pool: str | None = None) -> dict:
     """Fit the confidence model on the frames of the first method (primary first) that
-    reports confidence features; print and return AUCs (prior, fitted, 2-fold)."""
+    reports confidence features; print and return AUCs (prior, fitted, 2-fold). pool: the
+    cache the frames were pooled from (`--calibrate-pool`), whose sequences the model's meta
+    then names, since they are not only those of `args.data`."""
     from core.confidence import fit_model, roc_auc, save_model
     from methods.colour import confidence as colour_confidence
     from methods.paper import confidence as paper_confidence
@@ -382,6 +385,9 @@ def calibrate(records: dict[str, list[dict]], primary: str, args: argparse.Names
                   f"auc_2fold_mean_of_{CV_REPEATS}": repeated, "auc_prior": prior_auc,
                   f"auc_2fold_mean_of_{CV_REPEATS}_without": without, "thresholds_out_of_fold": thresholds,
                   "fitted_at": datetime.now(UTC).isoformat(timespec="seconds")}
+    if pool is not None:
+        model.meta["pooled_from"] = pool
+        model.meta["sequences"] = sorted({str(r.get("sequence")) for r in recs})
     path = save_model(model, args.calibration_out or known[names].PATH)
     print(f"calibrated confidence on {len(y)} frames of {name} ({int(y.sum())} correct): AUC prior {prior_auc:.3f}, "
           f"fitted {fitted_auc:.3f}, 2-fold {cv_auc:.3f} (mean of {CV_REPEATS} splits {repeated:.3f}) -> {path}")

@@ -68,3 +68,18 @@ def test_calibrate_writes_the_model_and_reports_thresholds(tmp_path, capsys):
     assert meta["auc_fitted"] > 0.85 and len(meta["thresholds_out_of_fold"]) == len(THRESHOLDS)
     printed = capsys.readouterr().out
     assert "status threshold, on out-of-fold confidences" in printed and "0.80: wrong" in printed
+
+
+def test_a_pooled_fit_names_its_cache_and_sequences(tmp_path):
+    """--calibrate-pool fits on frames of other runs too: the model's meta says where from."""
+    out = tmp_path / "views.json"
+    args = argparse.Namespace(data="kitchen", split="train", seed=0, calibration_out=str(out))
+    recs = _records()
+    for i, r in enumerate(recs):
+        r["sequence"] = "calib_val" if i % 2 else "kitchen_train"
+    calibrate({"ours": recs}, "ours", args, "data/results/pool.frames.jsonl")
+    meta = json.loads(out.read_text())["meta"]
+    assert meta["pooled_from"] == "data/results/pool.frames.jsonl"
+    assert meta["sequences"] == ["calib_val", "kitchen_train"]
+    calibrate({"ours": recs}, "ours", args)
+    assert "pooled_from" not in json.loads(out.read_text())["meta"]
