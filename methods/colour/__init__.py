@@ -58,8 +58,8 @@ class ColourConfig:
     refine_share: a hypothesis with fewer RANSAC inliers than this share of the most any has is
     not refined (the rare answer it would give is seldom right, and each round costs a render
     and an encoding); gravity_slack_deg: with the client's gravity, a RANSAC pose further from
-    it is dropped;
-    distinct_m, distinct_deg: a runner-up is another place when this far from the answer."""
+    it is dropped; distinct_m, distinct_deg: a runner-up is another place when this far from
+    the answer."""
 
     gatsloc: GatsLocConfig = field(default_factory=GatsLocConfig)
     # higher than the RGB-D methods': the answers it cannot place within 5 cm are mostly a few
