@@ -13,7 +13,9 @@ table) and stores nothing of its own.
    mesh at it (colour and rendered depth through the same encoder: the pairs it is trained
    on), lifted to 3D by the rendered depth, and P3P again; the best after that first round goes
    on through more rounds, each with a tighter threshold (a closer render matches finer).
-4. The answer is the refined hypothesis with the most inliers; its confidence is a logistic
+4. The refined hypothesis with the most inliers is aligned photometrically with renders at it
+   (`methods.colour.photometric`): the frame's own pixels place it finer than its cells do.
+5. Its confidence is a logistic
    model of its inliers, their share and how close the best other place comes
    (`methods.colour.confidence`).
 With a prior, the prior alone is refined first (no encoder routing, no RANSAC over the table).
@@ -41,6 +43,7 @@ from methods.base import (
     status_of,
 )
 from methods.colour import confidence
+from methods.colour.photometric import PhotometricConfig, align
 from methods.gatsloc import GatsLoc, GatsLocConfig, GatsLocState
 from methods.gatsloc.encoder import FINE_STRIDE, GridEncoder, GridInput, cell_centres, grid_input
 from methods.gatsloc.match import TableMatrices, route
@@ -52,8 +55,9 @@ class ColourConfig:
     """hypotheses: RANSAC poses over the table's matches that are refined; reprojection_px:
     RANSAC's inlier threshold in the encoder's input pixels (a cell is FINE_STRIDE of them, a
     row's point the mean of a few centimetres of surface); refine_px: one render-match round per
-    entry, each with its threshold; continue_best: hypotheses that go on past the first round
-    (the most inliers first; 0: all); render_step: the renders are ray cast on every k-th pixel
+    entry, each with its threshold; photometric: the alignment that places the answer last
+    (`methods.colour.photometric`; no widths: none); continue_best: hypotheses that go on past
+    the first round (the most inliers first; 0: all); render_step: the renders are ray cast on every k-th pixel
     of each axis (1: every pixel); min_inliers: fewer and a pose is no hypothesis;
     refine_share: a hypothesis with fewer RANSAC inliers than this share of the most any has is
     not refined (the rare answer it would give is seldom right, and each round costs a render
@@ -70,7 +74,8 @@ class ColourConfig:
     max_matches: int = 1500
     reprojection_px: float = 16.0
     ransac_iterations: int = 3000
-    refine_px: tuple[float, ...] = (8.0, 6.0, 4.0, 3.0, 2.0)
+    refine_px: tuple[float, ...] = (8.0, 6.0, 4.0)
+    photometric: PhotometricConfig = field(default_factory=PhotometricConfig)
     continue_best: int = 1
     render_step: int = 2
     min_similarity: float = 0.3
@@ -95,6 +100,7 @@ class Refined:
     world_from_camera: np.ndarray
     inliers: int
     matches: int
+    residual: float = confidence.UNALIGNED   # the photometric alignment's, once aligned
 
 
 def merged_bins(table: VertexTable) -> VertexTable:
@@ -301,11 +307,22 @@ class Colour(Method[ColourConfig, ColourState]):
         others = [r.inliers for r in first if not self._same_place(r.world_from_camera, best.world_from_camera)]
         return best, max(others, default=0) / max(best_first.inliers, 1)
 
+    def _aligned(self, best: Refined | None, frame: Frame, state: ColourState, clock: StageClock) -> Refined | None:
+        """The answer aligned photometrically; as it was where the alignment finds too little
+        texture or slides too far."""
+        if best is None or not self.config.photometric.widths:
+            return best
+        aligned = align(frame.color, frame.intrinsics, best.world_from_camera, state.renderer, self.config.photometric)
+        clock.lap("align")
+        if aligned is None:
+            return best
+        return replace(best, world_from_camera=aligned.world_from_camera, residual=aligned.residual)
+
     def _outcome(self, best: Refined | None, runner_up: float, clock: StageClock, correspondences: int) -> Outcome:
         cfg = self.config
         if best is None:
             return failed("no_hypothesis", clock, 0, correspondences)
-        features = confidence.confidence_features(best.inliers, best.matches, runner_up)
+        features = confidence.confidence_features(best.inliers, best.matches, runner_up, best.residual)
         conf = clipped(float(confidence.stored().predict(np.asarray(features))))
         clock.lap("confidence")
         status, reason = status_of(conf, cfg.confidence_threshold)
@@ -326,6 +343,7 @@ class Colour(Method[ColourConfig, ColourState]):
             prior = frame.gravity.align(prior)
         best, runner_up = self._refine([prior], gi, fine, state)
         clock.lap("refine")
+        best = self._aligned(best, frame, state, clock)
         return self._outcome(best, runner_up, clock, 0)
 
     def answer(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome:
@@ -335,4 +353,5 @@ class Colour(Method[ColourConfig, ColourState]):
         clock.lap("solve_pose")
         best, runner_up = self._refine(poses, gi, fine, state)
         clock.lap("refine")
+        best = self._aligned(best, frame, state, clock)
         return self._outcome(best, runner_up, clock, correspondences)

@@ -75,7 +75,7 @@ def test_colour_localises_frames_without_depth_and_flags_what_it_cannot_trust(co
     right = wrong_ok = answered = 0
     for f in frames:
         out = method.localize(Frame(f.color, np.zeros_like(f.depth), f.intrinsics), scene)
-        assert out.method == "colour" and set(out.timing_ms) >= {"encode", "solve_pose", "refine"}
+        assert out.method == "colour" and set(out.timing_ms) >= {"encode", "solve_pose", "refine", "align"}
         if out.world_from_camera is None:
             assert out.status == "failed"
             continue
@@ -83,7 +83,7 @@ def test_colour_localises_frames_without_depth_and_flags_what_it_cannot_trust(co
         t, r = _error(out.world_from_camera, f.world_from_camera)
         right += t < 0.10 and r < 10
         wrong_ok += out.status == "ok" and not (t < 0.25 and r < 10)
-        assert len(out.confidence_features or []) == 3 and 0.0 <= out.confidence <= 1.0
+        assert len(out.confidence_features or []) == 4 and 0.0 <= out.confidence <= 1.0
     assert answered >= len(frames) // 2
     assert right >= 2, f"{right} of {len(frames)} frames within 10 cm, 10 deg"
     assert wrong_ok == 0
