@@ -54,16 +54,18 @@ from methods.gatsloc.table import SCALE, VertexTable
 class ColourConfig:
     """hypotheses: RANSAC poses over the table's matches that are refined; reprojection_px:
     RANSAC's inlier threshold in the encoder's input pixels (a cell is FINE_STRIDE of them, a
-    row's point the mean of a few centimetres of surface); refine_px: one render-match round per
-    entry, each with its threshold; photometric: the alignment that places the answer last
-    (`methods.colour.photometric`; no widths: none); continue_best: hypotheses that go on past
-    the first round (the most inliers first; 0: all); render_step: the renders are ray cast on every k-th pixel
-    of each axis (1: every pixel); min_inliers: fewer and a pose is no hypothesis;
-    refine_share: a hypothesis with fewer RANSAC inliers than this share of the most any has is
-    not refined (the rare answer it would give is seldom right, and each round costs a render
-    and an encoding); gravity_slack_deg: with the client's gravity, a RANSAC pose further from
-    it is dropped; distinct_m, distinct_deg: a runner-up is another place when this far from
-    the answer."""
+    row's point the mean of a few centimetres of surface); ransac_iterations: the most RANSAC
+    draws for the first hypothesis, later_iterations for each after it (what the first left
+    unexplained seldom holds the answer, and a full search there costs as much as the first);
+    refine_px: one render-match round per entry, each with its threshold; photometric: the
+    alignment that places the answer last (`methods.colour.photometric`; no widths: none);
+    continue_best: hypotheses that go on past the first round (the most inliers first; 0: all);
+    render_step: the renders are ray cast on every k-th pixel of each axis (1: every pixel);
+    min_inliers: fewer and a pose is no hypothesis; refine_share: a hypothesis with fewer RANSAC
+    inliers than this share of the most any has is not refined (the rare answer it would give is
+    seldom right, and each round costs a render and an encoding); gravity_slack_deg: with the
+    client's gravity, a RANSAC pose further from it is dropped; distinct_m, distinct_deg: a
+    runner-up is another place when this far from the answer."""
 
     gatsloc: GatsLocConfig = field(default_factory=GatsLocConfig)
     # higher than the RGB-D methods': the answers it cannot place within 5 cm are mostly a few
@@ -74,6 +76,7 @@ class ColourConfig:
     max_matches: int = 1500
     reprojection_px: float = 16.0
     ransac_iterations: int = 3000
+    later_iterations: int = 1000
     refine_px: tuple[float, ...] = (8.0, 6.0, 4.0)
     photometric: PhotometricConfig = field(default_factory=PhotometricConfig)
     continue_best: int = 1
@@ -229,8 +232,8 @@ class Colour(Method[ColourConfig, ColourState]):
         for h in range(cfg.hypotheses if gravity is None else 2 * cfg.hypotheses):
             if len(left) < cfg.min_inliers or len(poses) == cfg.hypotheses:
                 break
-            pose, inl = _p3p(uv[left], world[left], gi.intrinsics, cfg.reprojection_px, cfg.ransac_iterations,
-                             cfg.seed + h)
+            pose, inl = _p3p(uv[left], world[left], gi.intrinsics, cfg.reprojection_px,
+                             cfg.ransac_iterations if h == 0 else cfg.later_iterations, cfg.seed + h)
             if inl.sum() < cfg.min_inliers:
                 break
             if gravity is None or float(gravity.angle_deg(pose)) <= cfg.gravity_slack_deg:

@@ -29,15 +29,17 @@ class PhotometricConfig:
     render and Gauss-Newton pass each (empty: no alignment); iterations: Gauss-Newton steps per
     level; sigma_px: the Gaussian of the local normalisation, in the level's pixels; keep: the
     share of the render's pixels with a surface that enter at most, those of the strongest
-    normalised gradient; min_gradient: a pixel of a weaker gradient (normalised intensity per
-    pixel) is no texture and does not enter; huber: where the robust weight starts to fall, in
-    normalised intensity; max_move_m, max_move_deg: an alignment that moves the pose further is
-    not taken (it has slid off the surface it started on)."""
+    normalised gradient, and max_points the most of them; min_gradient: a pixel of a weaker
+    gradient (normalised intensity per pixel) is no texture and does not enter; huber: where the
+    robust weight starts to fall, in normalised intensity; max_move_m, max_move_deg: an
+    alignment that moves the pose further is not taken (it has slid off the surface it started
+    on)."""
 
     widths: tuple[int, ...] = (80, 160)
     iterations: int = 10
     sigma_px: float = 3.0
     keep: float = 0.4
+    max_points: int = 3000
     min_gradient: float = 0.05
     huber: float = 0.5
     max_move_m: float = 0.15
@@ -130,7 +132,7 @@ def _gauss_newton(points: np.ndarray, template: np.ndarray, frame: np.ndarray, i
     h, w = frame.shape[:2]
     residual, inside = float("inf"), 0
     for _ in range(iterations):
-        y = points @ m[:3, :3].T + m[:3, 3]
+        y = points @ m[:3, :3].T.astype(np.float32) + m[:3, 3].astype(np.float32)
         z = y[:, 2]
         front = z > 0.05
         u = np.where(front, intr.fx * y[:, 0] / np.where(front, z, 1) + intr.cx, -1.0)
@@ -151,9 +153,9 @@ def _gauss_newton(points: np.ndarray, template: np.ndarray, frame: np.ndarray, i
         # d(exp(xi) y)/d xi = [I | -[y]x], and jp . (w x y) = w . (y x jp)
         jac = np.concatenate([jp, np.cross(yi, jp)], axis=1)
         jw = jac * wt[:, None]
-        hess = jw.T @ jac
+        hess = (jw.T @ jac).astype(np.float64)
         hess += np.eye(6) * (1e-6 * np.trace(hess) + 1e-9)
-        step = np.linalg.solve(hess, -(jw.T @ r))
+        step = np.linalg.solve(hess, -(jw.T @ r).astype(np.float64))
         m = _exp(step) @ m
         if np.linalg.norm(step[:3]) < 1e-5 and np.linalg.norm(step[3:]) < 1e-5:
             break
@@ -175,7 +177,7 @@ def align(color: np.ndarray, intr: Intrinsics, world_from_camera: np.ndarray, re
         li = level_intrinsics(intr, k)
         frame = normalised(box_down(gray, k), None, cfg.sigma_px)
         gy, gx = np.gradient(frame)
-        stacked = np.ascontiguousarray(np.stack([frame, gx, gy], axis=-1), np.float64)
+        stacked = np.ascontiguousarray(np.stack([frame, gx, gy], axis=-1), np.float32)
         r = renderer.render(pose, li, with_vertex=False)
         valid = r.depth > 0
         if valid.sum() < 100:
@@ -186,15 +188,15 @@ def align(color: np.ndarray, intr: Intrinsics, world_from_camera: np.ndarray, re
         # away from the render's silhouette, where the normalisation sees no surface
         inner = valid & (gaussian_filter(valid.astype(np.float32), 1.0) > 0.99)
         textured = inner & (mag >= cfg.min_gradient)
-        n = min(int(cfg.keep * inner.sum()), int(textured.sum()))
+        n = min(int(cfg.keep * inner.sum()), int(textured.sum()), cfg.max_points)
         if n < 50:
             return None
         score = np.where(textured, mag, -1.0)
         idx = np.argpartition(-score.ravel(), n - 1)[:n]
         rows, cols = np.unravel_index(idx, score.shape)
-        z = r.depth[rows, cols].astype(np.float64)
+        z = r.depth[rows, cols].astype(np.float32)
         pts = np.stack([(cols + 0.5 - li.cx) / li.fx * z, (rows + 0.5 - li.cy) / li.fy * z, z], axis=1)
-        m, residual, points = _gauss_newton(pts, tmpl[rows, cols].astype(np.float64), stacked, li, cfg.iterations,
+        m, residual, points = _gauss_newton(pts, tmpl[rows, cols], stacked, li, cfg.iterations,
                                             cfg.huber)
         pose = pose @ invert_rigid(m)
     d = invert_rigid(world_from_camera) @ pose
