@@ -69,9 +69,11 @@ class ColourConfig:
 
     gatsloc: GatsLocConfig = field(default_factory=GatsLocConfig)
     # higher than the RGB-D methods': the answers it cannot place within 5 cm are mostly a few
-    # centimetres out, close in their statistics to right ones (`reloc eval --rgb-only --calibrate`
-    # prints what each threshold flags)
-    confidence_threshold: float = 0.9
+    # centimetres out, close in their statistics to right ones. `reloc eval --rgb-only
+    # --calibrate` prints what each threshold flags out of fold on the fitting frames; this is the
+    # lowest that leaves at most half the tolerated share of wrong answers 'ok' there, a margin
+    # for rooms and cameras unlike them
+    confidence_threshold: float = 0.95
     hypotheses: int = 3
     max_matches: int = 1500
     reprojection_px: float = 16.0

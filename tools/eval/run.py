@@ -402,7 +402,7 @@ def calibrate(records: dict[str, list[dict]], primary: str, args: argparse.Names
     return model.meta
 
 
-THRESHOLDS = (0.5, 0.6, 0.7, 0.8, 0.9)
+THRESHOLDS = (0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.97)
 
 
 def _out_of_fold(x: np.ndarray, y: np.ndarray, names: tuple[str, ...], idx: np.ndarray,
