@@ -51,7 +51,7 @@ class SevenScenesDataset:
         self._intr = Intrinsics(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), w, h)
         # the Kinect's colour camera is not the depth camera whose K and poses the files hold:
         # its own K and pose, fitted on the train half
-        # (`python -m tools.eval.colour_camera <this folder> --stride 6`)
+        # (`python -m tools.eval.colour_camera <this folder> --stride 6 --render-match-only`)
         sx, sy = w / 640, h / 480
         self._color_intr = Intrinsics(COLOR_F * sx, COLOR_F * sy, COLOR_C[0] * sx, COLOR_C[1] * sy, w, h)
         self._depth_from_color = np.eye(4)

@@ -474,7 +474,8 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None, kep
               ("the same, each query with its gravity (the true one turned 2 deg)", "eval-kitchen-gravity"),
               ("the same, every 3rd frame, learned methods", "eval-kitchen-learned"),
               ("the same, every 3rd frame, colour alone (no depth; the colour camera's intrinsics and its pose "
-               "beside the depth camera fitted on the train half: `python -m tools.eval.colour_camera`)",
+               "beside the depth camera fitted on the train half: "
+               "`python -m tools.eval.colour_camera --render-match-only`)",
                "eval-kitchen-rgb"),
               ("tiny synthetic set", "eval-tiny")]
     rows = [(label, by_key[key]) for label, key in labels if key in by_key]

@@ -7,7 +7,11 @@ split, where its known poses are another camera's (7-Scenes: the depth camera's)
    worst 40 % of matches left out; repeated from the fitted camera until it settles.
 2. Pose: 'colour' localises the same frames without depth in that camera; the colour camera's
    pose in the depth camera's frame is the median offset (rotation vector and translation) of
-   the answers within `--near` metres of the known poses.
+   the answers within `--near` metres of the known poses. `--render-match-only` takes answers
+   placed by render matching alone, as the constants of `scenes/sevenscenes.py` are: on the
+   kitchen, the offset fitted to the photometrically aligned answers of the train half (1.8 deg
+   of yaw and 6 cm sideways from it, along the trade of rotation for translation at its depth)
+   places the test half worse.
 
 The cell matches pull the intrinsics towards the camera they are rendered in (the encoder is
 trained on aligned pairs and favours the render cell at the frame cell's own place), so the fit
@@ -16,7 +20,7 @@ most of what is left along the optical axis, and 'colour''s accuracy on the fitt
 little across a few per cent of focal length.
 
 Used where the colour camera is not the depth camera whose intrinsics a dataset gives (7-Scenes):
-`python -m tools.eval.colour_camera ../shared/data/7scenes-redkitchen --stride 6`.
+`python -m tools.eval.colour_camera ../shared/data/7scenes-redkitchen --stride 6 --render-match-only`.
 """
 from __future__ import annotations
 
@@ -26,11 +30,12 @@ import sys
 import numpy as np
 
 
-def fit(data: str, split: str, stride: int, rounds: int, start_focal: float, near: float,
-        views: int | None = None) -> tuple[float, float, float, np.ndarray, np.ndarray]:
+def fit(data: str, split: str, stride: int, rounds: int, start_focal: float, near: float, views: int | None = None,
+        render_match_only: bool = False) -> tuple[float, float, float, np.ndarray, np.ndarray]:
     """f, cx, cy and the colour camera's pose in the known camera's frame (rotation vector in
     degrees, translation in metres); `views`: the renders 'gatsloc' learns the mesh from (None:
-    its default)."""
+    its default); render_match_only: the pose from 'colour''s answers placed by render matching
+    alone (five rounds, 8 to 2 px, no photometric alignment)."""
     from scipy.spatial.transform import Rotation
 
     from core.geometry import Intrinsics, invert_rigid
@@ -44,7 +49,10 @@ def fit(data: str, split: str, stride: int, rounds: int, start_focal: float, nea
     ds = open_dataset(data)
     seq = ds.sequences(split=split)[0]
     learn = {} if views is None else {"learn": {"views": views}}
-    gatsloc, colour = build("gatsloc", overrides=learn), build("colour", overrides={"gatsloc": learn})
+    overrides: dict = {"gatsloc": learn}
+    if render_match_only:
+        overrides |= {"photometric": {"widths": []}, "refine_px": [8.0, 6.0, 4.0, 3.0, 2.0]}
+    gatsloc, colour = build("gatsloc", overrides=learn), build("colour", overrides=overrides)
     record = prepare_record(ds.reference_mesh(seq.scene), [gatsloc], seq.scene)
     record.version = 1
     scene = load_record(record, [gatsloc])
@@ -105,8 +113,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=4)
     p.add_argument("--start-focal", type=float, default=525.0)
     p.add_argument("--near", type=float, default=0.15, help="answers within this many metres give the pose")
+    p.add_argument("--render-match-only", action="store_true",
+                   help="the pose from answers placed by render matching alone (no photometric alignment)")
     args = p.parse_args(argv)
-    f, cx, cy, rotvec_deg, t = fit(args.data, args.split, args.stride, args.rounds, args.start_focal, args.near)
+    f, cx, cy, rotvec_deg, t = fit(args.data, args.split, args.stride, args.rounds, args.start_focal, args.near,
+                                   render_match_only=args.render_match_only)
     print(f"f {f:.1f} cx {cx:.1f} cy {cy:.1f} rotation_deg {rotvec_deg.round(2).tolist()} translation_m "
           f"{t.round(3).tolist()}")
     return 0
