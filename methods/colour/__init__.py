@@ -15,9 +15,8 @@ table) and stores nothing of its own.
    on through more rounds, each with a tighter threshold (a closer render matches finer).
 4. The refined hypothesis with the most inliers is aligned photometrically with renders at it
    (`methods.colour.photometric`): the frame's own pixels place it finer than its cells do.
-5. Its confidence is a logistic
-   model of its inliers, their share and how close the best other place comes
-   (`methods.colour.confidence`).
+5. Its confidence is a logistic model of its inliers, their share, how close the best other
+   place comes and the alignment's residual (`methods.colour.confidence`).
 With a prior, the prior alone is refined first (no encoder routing, no RANSAC over the table).
 """
 from __future__ import annotations
