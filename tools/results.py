@@ -128,6 +128,9 @@ def full_plan(work: str, data: str) -> list[Step]:
         Step("eval-kitchen-rgb", [*ev, os.path.relpath(KITCHEN), "--split", "test", "--rgb-only", "--stride", "3",
                                   "--fresh", "--out", f"{w}/eval-kitchen-rgb.json"], f"{w}/eval-kitchen-rgb.json",
              needs=_kitchen_missing),
+        Step("eval-kitchen-rgb-train", [*ev, os.path.relpath(KITCHEN), "--split", "train", "--rgb-only", "--stride",
+                                        "3", "--fresh", "--out", f"{w}/eval-kitchen-rgb-train.json"],
+             f"{w}/eval-kitchen-rgb-train.json", needs=_kitchen_missing),
         Step("bench-stages", ["bench", "stages", *bench_scene, "--out", f"{w}/bench-stages.json"],
              f"{w}/bench-stages.json"),
         Step("bench-stages-paper", ["bench", "stages", *bench_scene, "--fpfh-runs", "0", "--method", "paper",
@@ -477,6 +480,9 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None, kep
                "beside the depth camera fitted on the train half: "
                "`python -m tools.eval.colour_camera --render-match-only`)",
                "eval-kitchen-rgb"),
+              ("the same on the train half, which the colour camera's constants are fitted on (with answers "
+               "placed by render matching alone; the photometric alignment places them elsewhere, mostly 5-11 cm off "
+               "the truth those constants give)", "eval-kitchen-rgb-train"),
               ("tiny synthetic set", "eval-tiny")]
     rows = [(label, by_key[key]) for label, key in labels if key in by_key]
     recipes = [s for s in steps if s.argv[0] == "synth"]
