@@ -166,7 +166,8 @@ def align(color: np.ndarray, intr: Intrinsics, world_from_camera: np.ndarray, re
           cfg: PhotometricConfig) -> Aligned | None:
     """The pose of the frame (color (H, W, 3) uint8 in `intr`) aligned with renders of the mesh,
     from `world_from_camera`; None when the config has no level, when too little of the render
-    has a surface or texture, or when the alignment moves further than the config allows."""
+    has a surface or texture, or when the alignment moves further than the config allows (or
+    diverges)."""
     if not cfg.widths:
         return None
     gray = luminance(color)
@@ -198,6 +199,8 @@ def align(color: np.ndarray, intr: Intrinsics, world_from_camera: np.ndarray, re
         pts = np.stack([(cols + 0.5 - li.cx) / li.fx * z, (rows + 0.5 - li.cy) / li.fy * z, z], axis=1)
         m, residual, points = _gauss_newton(pts, tmpl[rows, cols], stacked, li, cfg.iterations,
                                             cfg.huber)
+        if not np.isfinite(m).all():
+            return None
         pose = pose @ invert_rigid(m)
     d = invert_rigid(world_from_camera) @ pose
     moved_m = float(np.linalg.norm(d[:3, 3]))

@@ -78,6 +78,8 @@ def test_no_texture_and_sliding_too_far_give_nothing(sample):
     start = _moved(f.world_from_camera, 0.03, 1.0, 0)
     assert align(image, f.intrinsics, start, renderer, PhotometricConfig(max_move_m=0.01)) is None
     assert align(image, f.intrinsics, start, renderer, PhotometricConfig(widths=())) is None
+    # a pose that is not one renders nothing
+    assert align(image, f.intrinsics, np.full((4, 4), np.nan), renderer, PhotometricConfig()) is None
 
 
 def test_levels_keep_the_camera_and_the_normalisation_cancels_gain_and_offset():
