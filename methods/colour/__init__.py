@@ -312,9 +312,9 @@ class Colour(Method[ColourConfig, ColourState]):
         return best, max(others, default=0) / max(best_first.inliers, 1)
 
     def _aligned(self, best: Refined | None, frame: Frame, state: ColourState, clock: StageClock) -> Refined | None:
-        """The answer aligned photometrically; as it was where the alignment finds too little
-        texture or slides too far."""
-        if best is None or not self.config.photometric.widths:
+        """The answer aligned photometrically; as it was where the alignment takes nothing (no
+        levels configured, too little texture, or it slides too far)."""
+        if best is None:
             return best
         aligned = align(frame.color, frame.intrinsics, best.world_from_camera, state.renderer, self.config.photometric)
         clock.lap("align")

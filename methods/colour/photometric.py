@@ -19,7 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from core.geometry import Intrinsics, invert_rigid
+from core.geometry import Intrinsics, invert_rigid, rotation_error_deg
+from core.icp import luminance
 from core.render import MeshRenderer
 
 
@@ -53,13 +54,6 @@ class Aligned:
     moved_deg: float
     residual: float     # robust mean absolute residual at the finest level, normalised units
     points: int         # template pixels that project into the frame at the end
-
-
-def luminance(color: np.ndarray) -> np.ndarray:
-    """(H, W) float32 luma of an (H, W, 3) uint8 image."""
-    c = color.astype(np.float32)
-    out: np.ndarray = 0.299 * c[..., 0] + 0.587 * c[..., 1] + 0.114 * c[..., 2]
-    return out
 
 
 def box_down(image: np.ndarray, k: int) -> np.ndarray:
@@ -202,9 +196,8 @@ def align(color: np.ndarray, intr: Intrinsics, world_from_camera: np.ndarray, re
         if not np.isfinite(m).all():
             return None
         pose = pose @ invert_rigid(m)
-    d = invert_rigid(world_from_camera) @ pose
-    moved_m = float(np.linalg.norm(d[:3, 3]))
-    moved_deg = float(np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))))
+    moved_m = float(np.linalg.norm(pose[:3, 3] - world_from_camera[:3, 3]))
+    moved_deg = rotation_error_deg(world_from_camera[:3, :3], pose[:3, :3])
     if moved_m > cfg.max_move_m or moved_deg > cfg.max_move_deg:
         return None
     return Aligned(pose, moved_m, moved_deg, residual, points)
