@@ -26,18 +26,19 @@ from core.render import MeshRenderer
 
 @dataclass
 class PhotometricConfig:
-    """widths: the widths (pixels) the frame is shrunk to by block means, coarse to fine, one
-    render and Gauss-Newton pass each (empty: no alignment); iterations: Gauss-Newton steps per
-    level; sigma_px: the Gaussian of the local normalisation, in the level's pixels; keep: the
-    share of the render's pixels with a surface that enter at most, those of the strongest
-    normalised gradient, and max_points the most of them; min_gradient: a pixel of a weaker
-    gradient (normalised intensity per pixel) is no texture and does not enter; huber: where the
-    robust weight starts to fall, in normalised intensity; max_move_m, max_move_deg: an
-    alignment that moves the pose further is not taken (it has slid off the surface it started
-    on)."""
+    """widths: the widths (pixels) the frame is shrunk to by block means, coarse to fine, one render
+    and Gauss-Newton pass each (empty: no alignment); iterations: Gauss-Newton steps per level,
+    fewer once a step moves the pose less than `settled` (metres and radians: well below what the
+    alignment can tell apart); sigma_px: the Gaussian of the local normalisation, in the level's
+    pixels; keep: the share of the render's pixels with a surface that enter at most, those of the
+    strongest normalised gradient, and max_points the most of them; min_gradient: a pixel of a
+    weaker gradient (normalised intensity per pixel) is no texture and does not enter; huber: where
+    the robust weight starts to fall, in normalised intensity; max_move_m, max_move_deg: an
+    alignment that moves the pose further is not taken (it has slid off the surface it started on)."""
 
     widths: tuple[int, ...] = (80, 160)
     iterations: int = 10
+    settled: float = 3e-4
     sigma_px: float = 3.0
     keep: float = 0.4
     max_points: int = 3000
@@ -117,7 +118,7 @@ def _sample(stack: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def _gauss_newton(points: np.ndarray, template: np.ndarray, frame: np.ndarray, intr: Intrinsics, iterations: int,
-                  huber: float) -> tuple[np.ndarray, float, int]:
+                  huber: float, settled: float) -> tuple[np.ndarray, float, int]:
     """camera_from_render (4, 4) that moves the template's points (N, 3, in the render's camera)
     to where the frame's normalised intensity matches theirs; `frame` (H, W, 3): the normalised
     intensity and its gradients along u and v. Returns also the robust mean absolute residual
@@ -151,7 +152,7 @@ def _gauss_newton(points: np.ndarray, template: np.ndarray, frame: np.ndarray, i
         hess += np.eye(6) * (1e-6 * np.trace(hess) + 1e-9)
         step = np.linalg.solve(hess, -(jw.T @ r).astype(np.float64))
         m = _exp(step) @ m
-        if np.linalg.norm(step[:3]) < 1e-5 and np.linalg.norm(step[3:]) < 1e-5:
+        if np.linalg.norm(step[:3]) < settled and np.linalg.norm(step[3:]) < settled:
             break
     return m, residual, inside
 
@@ -192,7 +193,7 @@ def align(color: np.ndarray, intr: Intrinsics, world_from_camera: np.ndarray, re
         z = r.depth[rows, cols].astype(np.float32)
         pts = np.stack([(cols + 0.5 - li.cx) / li.fx * z, (rows + 0.5 - li.cy) / li.fy * z, z], axis=1)
         m, residual, points = _gauss_newton(pts, tmpl[rows, cols], stacked, li, cfg.iterations,
-                                            cfg.huber)
+                                            cfg.huber, cfg.settled)
         if not np.isfinite(m).all():
             return None
         pose = pose @ invert_rigid(m)
