@@ -57,6 +57,9 @@ def full_plan(work: str, data: str) -> list[Step]:
                                "--seed", "11", "--held-out", "3"], done_when=f"{d}/heldout/.complete"),
         Step("synth-calib48", ["synth", "--out", f"{d}/calib48", "--scenes", "48", "--configs", "2", "--frames", "30",
                                "--seed", "12", "--held-out", "47"], done_when=f"{d}/calib48/.complete"),
+        Step("synth-heldout-stark", ["synth", "--out", f"{d}/heldout-stark", "--scenes", "4", "--configs", "4",
+                                     "--frames", "30", "--seed", "31", "--held-out", "3", "--look", "stark"],
+             done_when=f"{d}/heldout-stark/.complete"),
         Step("synth-envelope", ["synth", "--out", f"{d}/envelope", "--scenes", "3", "--configs", "2", "--frames", "30",
                                 "--seed", "13", "--held-out", "2", "--cameras", "envelope"],
              done_when=f"{d}/envelope/.complete"),
@@ -90,6 +93,10 @@ def full_plan(work: str, data: str) -> list[Step]:
         Step("eval-envelope-preset", [*ev, f"{d}/envelope", "--split", "val", "--methods", "ours",
                                       "--preset", "views=envelope", "--gravity-noise", "2", "--fresh",
                                       "--out", f"{w}/eval-envelope-preset.json"], f"{w}/eval-envelope-preset.json"),
+        # rooms in another look than every other set's: what of a figure survives the generator's look
+        Step("eval-heldout-stark", [*ev, f"{d}/heldout-stark", "--split", "test", "--methods", "ours", "gatsloc",
+                                    "--stride", "3", "--fresh", "--out", f"{w}/eval-heldout-stark.json"],
+             f"{w}/eval-heldout-stark.json"),
         Step("eval-halls", [*ev, f"{d}/halls", "--split", "val", "--methods", "ours", "--fresh",
                             "--out", f"{w}/eval-halls.json"], f"{w}/eval-halls.json"),
         Step("eval-halls-by-area", [*ev, f"{d}/halls", "--split", "val", "--methods", "ours", "--preset",
@@ -105,6 +112,9 @@ def full_plan(work: str, data: str) -> list[Step]:
                                  "--out", f"{w}/eval-calib8-rgb.json"], f"{w}/eval-calib8-rgb.json"),
         Step("eval-heldout-rgb", [*ev, f"{d}/heldout", "--split", "test", "--rgb-only", "--stride", "3", "--fresh",
                                   "--out", f"{w}/eval-heldout-rgb.json"], f"{w}/eval-heldout-rgb.json"),
+        Step("eval-heldout-stark-rgb", [*ev, f"{d}/heldout-stark", "--split", "test", "--rgb-only", "--stride", "3",
+                                        "--fresh", "--out", f"{w}/eval-heldout-stark-rgb.json"],
+             f"{w}/eval-heldout-stark-rgb.json"),
         Step("eval-heldout-rgb-gravity", [*ev, f"{d}/heldout", "--split", "test", "--rgb-only", "--stride", "3",
                                           "--gravity-noise", "2", "--fresh",
                                           "--out", f"{w}/eval-heldout-rgb-gravity.json"],
@@ -460,6 +470,9 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None, kep
                "eval-heldout-paper-protocol"),
               ("the same rooms decimated to 30k vertices", "eval-heldout-30k"),
               ("the same, each query with its gravity (the true one turned 2 deg)", "eval-heldout-gravity"),
+              ("unseen rooms in another look (`--look stark`: harder, more saturated colours, marble, hexagonal "
+               "tiles, concrete and wallpaper motifs on half the surfaces, dimmer ambient light, more lamps), "
+               "`heldout-stark` test, every 3rd frame", "eval-heldout-stark"),
               ("unseen rooms, cameras anywhere (0.25 m over the floor to under the ceiling, pitch and roll to "
                "60 deg), `envelope` val", "eval-envelope"),
               ("the same, each query with its gravity (the true one turned 2 deg)", "eval-envelope-gravity"),
@@ -473,6 +486,8 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None, kep
                "eval-calib8-rgb"),
               ("colour alone (no depth): unseen rooms, `heldout` test, every 3rd frame", "eval-heldout-rgb"),
               ("the same, each query with its gravity (the true one turned 2 deg)", "eval-heldout-rgb-gravity"),
+              ("colour alone (no depth): unseen rooms in another look (`--look stark`), `heldout-stark` test, every "
+               "3rd frame", "eval-heldout-stark-rgb"),
               ("7-Scenes redkitchen, real Kinect frames, test half", "eval-kitchen"),
               ("the same, each query with its gravity (the true one turned 2 deg)", "eval-kitchen-gravity"),
               ("the same, every 3rd frame, learned methods", "eval-kitchen-learned"),
@@ -498,7 +513,10 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None, kep
              "configurations move, remove and add objects and change the light, and `envelope`'s are seen from "
              "anywhere in the room (low, high, pitched and rolled cameras); `halls` are open-plan halls of 150 m^2 "
              "or more (`reloc synth --kind hall`) and `suites` 2-4 rooms joined by doorways, 45-90 m^2 in all "
-             "(`reloc synth --kind suite`), none of them trained on either. `calib48` validation frames fit the "
+             "(`reloc synth --kind suite`), none of them trained on either. `heldout-stark` is made as `heldout` "
+             "is, in another look (`reloc synth --look stark`, `scenes/synth/looks.py`): the palette, texture "
+             "families and light that every other set, the encoder's training rooms and every fitted constant "
+             "share are not its. `calib48` validation frames fit the "
              "views method's confidence model (`reloc eval ... --calibrate`); the held-out rooms and the kitchen's "
              "test half are used for neither training nor fitting. `gatsloc` and `hybrid` learn each scene from "
              "renders of its mesh in the learn job (`models/gatsloc-grid/MODEL_CARD.md`). Pose(5 cm, 5 deg) is the "

@@ -11,6 +11,7 @@ import argparse  # noqa: E402
 import sys
 import time
 
+from scenes.synth.looks import LOOKS
 from scenes.synth.rooms import KINDS
 from scenes.synth.writer import write_dataset
 
@@ -32,13 +33,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="room: 3 x 3 m up to 36 m^2; hall: an open-plan hall of 150 m^2 or more "
                              "(12.5-16 x 8-12 m, 3-4.5 m high); suite: 2-4 rooms joined by doorways, 45-90 m^2 "
                              "in all (8-12 x 5.5-8 m, 2.4-3 m high)")
+    parser.add_argument("--look", choices=tuple(LOOKS), default="classic",
+                        help="the palette, texture families and light the rooms are made in: classic (every "
+                             "other set's) or stark (harder, more saturated colours, marble, hexagonal tiles, "
+                             "concrete and wallpaper motifs on half the surfaces, dimmer ambient, more lamps)")
 
 
 def run(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     write_dataset(args.out, args.scenes, args.configs, args.frames, args.seed, args.width, args.height,
                   args.held_out, log=lambda s: print(s, file=sys.stderr, flush=True), cameras=args.cameras,
-                  kind=args.kind)
+                  kind=args.kind, look=args.look)
     print(f"wrote {args.out}: {args.scenes} scenes x {args.configs} configurations x {args.frames} frames "
           f"in {time.monotonic() - t0:.1f} s")
     return 0

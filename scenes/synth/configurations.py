@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from scenes.synth import looks
 from scenes.synth.objects import CLASSES, build, class_color
 from scenes.synth.primitives import rotation_z, vertex_normals
 from scenes.synth.rooms import (
@@ -75,18 +76,20 @@ class SceneArrays:
     normals: np.ndarray
 
 
-def _color_temperature(rng: np.random.Generator) -> np.ndarray:
-    warm = rng.uniform(-1, 1)
+def _color_temperature(rng: np.random.Generator, spread: float = 1.0) -> np.ndarray:
+    warm = rng.uniform(-1, 1) * spread
     return np.clip(np.array([1.0 + 0.18 * warm, 1.0 + 0.02 * warm, 1.0 - 0.22 * warm]), 0.6, 1.2)
 
 
 def random_lighting(rng: np.random.Generator, layout: Layout) -> Lighting:
-    room = layout.room
-    ambient = rng.uniform(0.25, 0.5) * _color_temperature(rng)
+    """The ambient light, one lamp or more under the ceiling and now and then the sun through a
+    window, in the current look's ranges (`scenes.synth.looks`)."""
+    room, look = layout.room, looks.current()
+    ambient = rng.uniform(*look.ambient) * _color_temperature(rng, look.warmth)
     lights = []
-    for _ in range(int(rng.integers(1, 3))):
+    for _ in range(int(rng.integers(*look.point_lights))):
         pos = np.array([rng.uniform(0.2, 0.8) * room.width, rng.uniform(0.2, 0.8) * room.depth, room.height - 0.1])
-        lights.append(Light("point", pos, _color_temperature(rng), float(rng.uniform(0.5, 1.0))))
+        lights.append(Light("point", pos, _color_temperature(rng, look.warmth), float(rng.uniform(*look.intensity))))
     if room.windows and rng.random() < 0.6:
         w = room.windows[int(rng.integers(len(room.windows)))]
         center = np.array([room.width / 2, room.depth / 2, 0.0])

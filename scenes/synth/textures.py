@@ -3,13 +3,17 @@
 A texture maps (N, 2) float surface coordinates in metres (along a face) to (N, 3) float32
 albedo in [0, 1]. Textures are drawn at random from a few families (plain with grain,
 stripes, checkers, tiles, wood, fabric noise, bricks) so that appearance varies across rooms
-and a network cannot key on one look.
+and a network cannot key on one look; a look other than classic (`scenes.synth.looks`) swaps
+in families of its own (marble, hexagonal tiles, concrete, wallpaper motifs) and grades the
+colours.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from scenes.synth import looks
 
 
 def _hash2(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
@@ -104,9 +108,52 @@ class Texture:
         elif k == "fabric":
             n = fbm(q, p.get("size", 0.15), self.seed + 3, octaves=4)
             out = _mix(c0, c1, (n - 0.25) * 1.6)
+        elif k == "marble":
+            # thin veins where a warped sine crosses zero
+            n = fbm(q, p["size"], self.seed + 5, octaves=4)
+            vein = np.exp(-((np.sin(2 * np.pi * (q[:, 0] / p["size"] + 2.5 * n)) / 0.12) ** 2))
+            out = _mix(c0, c1, 0.85 * vein + 0.15 * grain)
+        elif k == "hexagons":
+            out = _hexagons(q, p["size"], c0, c1, grain, self.seed)
+        elif k == "concrete":
+            # blotches a few times the size across, and darker pits of the size
+            pits = (value_noise(q, p["size"], self.seed + 9) > 0.8).astype(np.float32)
+            out = _mix(c0, c0 * 0.55, 0.6 * fbm(q, p["size"] * 4, self.seed + 11) + 0.4 * pits)
+        elif k == "motif":
+            # a wallpaper: a disc in each cell of a staggered lattice, a ring around it
+            size = p["size"]
+            row = np.floor(q[:, 1] / size)
+            x = q[:, 0] / size + 0.5 * (row % 2)
+            local = np.stack([x - np.floor(x), q[:, 1] / size - row], axis=1) - 0.5
+            r = np.linalg.norm(local, axis=1)
+            ink = ((r < 0.18) | ((r > 0.3) & (r < 0.34))).astype(np.float32)
+            out = _mix(c0, c1, 0.9 * ink + 0.1 * grain)
         else:
             raise ValueError(f"unknown texture kind {k!r}")
         return np.clip(out, 0.0, 1.0)
+
+
+def _hexagons(q: np.ndarray, size: float, c0: np.ndarray, c1: np.ndarray, grain: np.ndarray,
+              seed: int) -> np.ndarray:
+    """Pointy-top hexagonal tiles of circumradius `size`, each a shade of c0, with grout of c1."""
+    x, y = q[:, 0] / size, q[:, 1] / size
+    # axial coordinates, rounded to the nearest hexagon in cube coordinates
+    a, c = np.sqrt(3) / 3 * x - y / 3, 2 * y / 3
+    b = -a - c
+    ra, rb, rc = np.round(a), np.round(b), np.round(c)
+    da, db, dc = np.abs(ra - a), np.abs(rb - b), np.abs(rc - c)
+    fix_a = (da > db) & (da > dc)
+    fix_c = ~fix_a & (dc > db)
+    ra = np.where(fix_a, -rb - rc, ra)
+    rc = np.where(fix_c, -ra - rb, rc)
+    centre = np.stack([np.sqrt(3) * (ra + rc / 2), 1.5 * rc], axis=1)
+    d = np.stack([x, y], axis=1) - centre
+    normals = np.array([[np.cos(t), np.sin(t)] for t in np.radians([30.0, 90.0, 150.0])])
+    edge = np.sqrt(3) / 2 - np.abs(d @ normals.T).max(axis=1)
+    shade = _hash2(ra.astype(np.int64), rc.astype(np.int64), seed)
+    out = _mix(c0, c0 * 0.7 + 0.3 * c1, 0.7 * shade + 0.3 * grain)
+    out[edge * size < 0.015] = c1
+    return out
 
 
 # Palettes keep the colours plausible for indoor surfaces while varying them widely.
@@ -129,7 +176,12 @@ def random_color(rng: np.random.Generator, saturation: tuple[float, float] = (0.
 
 def random_texture(rng: np.random.Generator, role: str) -> Texture:
     """A random texture for a surface role: 'wall', 'floor', 'ceiling', 'wood', 'fabric',
-    'paint' (painted furniture), 'poster', 'cardboard', 'metal', 'plastic'."""
+    'paint' (painted furniture), 'poster', 'cardboard', 'metal', 'plastic'; in the current look
+    (`scenes.synth.looks`)."""
+    return looks.current().restyle(_classic_texture(rng, role), rng, role)
+
+
+def _classic_texture(rng: np.random.Generator, role: str) -> Texture:
     seed = int(rng.integers(0, 2**31 - 1))
     jitter = lambda c, a=0.06: np.clip(c + rng.normal(0, a, 3), 0, 1).astype(np.float32)  # noqa: E731
     if role == "wall":

@@ -29,6 +29,7 @@ from core.geometry import Intrinsics
 from core.progress import Progress
 from core.render import MeshRenderer
 from scenes.plyio import write_ply
+from scenes.synth import looks
 from scenes.synth.configurations import (
     Configuration,
     SceneArrays,
@@ -201,21 +202,30 @@ class SequenceWriter:
 
 def write_dataset(root: str, n_scenes: int, n_configs: int, n_frames: int, seed: int, width: int = 640,
                   height: int = 480, held_out: int = 1, log=print, cameras: str = "handheld",
-                  kind: str = "room") -> dict:
+                  kind: str = "room", look: str = "classic") -> dict:
     """Generate (or finish generating) a dataset; returns the manifest. cameras: 'handheld'
     (every sequence walks a handheld path), 'envelope' (configuration 01 does; the changed
     ones are independent poses over the whole envelope, `trajectories.envelope_poses`) or
     'tracked' (the changed ones walk a path sampled at a tracker's rate, `densified`); kind:
     what each scene is, a room, an open-plan hall or a suite of rooms joined by doorways
-    (`rooms.KINDS`)."""
+    (`rooms.KINDS`); look: the palette, texture families and light the rooms are made in
+    (`looks.LOOKS`; a folder holds one look)."""
     if n_configs < 2:
         raise ValueError("at least two configurations are needed (01 reference, 02 changed)")
+    if look not in looks.LOOKS:
+        raise ValueError(f"unknown look {look!r}; looks: {', '.join(looks.LOOKS)}")
+    old = os.path.join(root, "manifest.json")
+    if os.path.exists(old):
+        with open(old) as f:
+            was = json.load(f).get("look", "classic")
+        if was != look:
+            raise ValueError(f"{root} holds a dataset in the look {was!r}, not {look!r}: another folder is needed")
     held_out = min(held_out, max(0, n_scenes - 1))
     os.makedirs(root, exist_ok=True)
     scenes = [scene_name(i) for i in range(1, n_scenes + 1)]
     held = scenes[n_scenes - held_out:] if held_out else []
     manifest = {
-        "format": FORMAT, "version": 1, "seed": seed, "cameras": cameras, "kind": kind, "width": width,
+        "format": FORMAT, "version": 1, "seed": seed, "cameras": cameras, "kind": kind, "look": look, "width": width,
         "height": height,
         "frames_per_sequence": n_frames,
         "up": UP, "train_scenes": [s for s in scenes if s not in held], "held_out_scenes": held,
@@ -237,20 +247,22 @@ def write_dataset(root: str, n_scenes: int, n_configs: int, n_frames: int, seed:
     order = ([i for pair in zip(train_idx, held_idx, strict=False) for i in pair]
              + train_idx[len(held_idx):] + held_idx[len(train_idx):])
     pending = {i for i, _ in todo}
-    for i in [i for i in order if i in pending]:
-        spec = generate_scene(seed, i, n_configs, kind)
-        ref_arrays = assemble(spec.layout, spec.configs[0])
-        ref_renderer = MeshRenderer(ref_arrays.vertices, ref_arrays.faces)
-        r = spec.layout.room
-        os.makedirs(os.path.join(root, scene_name(i)), exist_ok=True)
-        _write_json(os.path.join(root, scene_name(i), "scene.json"), {
-            "scene": scene_name(i), "up": UP, "dynamic_classes": dynamic_colors().tolist(),
-            "classes": {k: {"color": list(v[0]), "movable": v[1]} for k, v in CLASSES.items()},
-            "room": {"width": round(r.width, 4), "depth": round(r.depth, 4), "height": round(r.height, 4),
-                     "spacing": round(r.spacing, 4), "rooms": len(r.zones)},
-            "held_out": scene_name(i) in held, "configurations": n_configs})
-        writer = SequenceWriter(spec, i, ref_arrays, ref_renderer, cameras, kind)
-        for c in [c for j, c in todo if j == i]:
-            info = writer.write(root, c, n_frames, width, height, seed, progress)
-            log(f"{sequence_name(i, c)}: {info['vertices']} vertices, {n_frames} frames")
+    # the look is read by the texture and light draws of every scene made here
+    with looks.using(look):
+        for i in [i for i in order if i in pending]:
+            spec = generate_scene(seed, i, n_configs, kind)
+            ref_arrays = assemble(spec.layout, spec.configs[0])
+            ref_renderer = MeshRenderer(ref_arrays.vertices, ref_arrays.faces)
+            r = spec.layout.room
+            os.makedirs(os.path.join(root, scene_name(i)), exist_ok=True)
+            _write_json(os.path.join(root, scene_name(i), "scene.json"), {
+                "scene": scene_name(i), "up": UP, "dynamic_classes": dynamic_colors().tolist(),
+                "classes": {k: {"color": list(v[0]), "movable": v[1]} for k, v in CLASSES.items()},
+                "room": {"width": round(r.width, 4), "depth": round(r.depth, 4), "height": round(r.height, 4),
+                         "spacing": round(r.spacing, 4), "rooms": len(r.zones)},
+                "held_out": scene_name(i) in held, "configurations": n_configs})
+            writer = SequenceWriter(spec, i, ref_arrays, ref_renderer, cameras, kind)
+            for c in [c for j, c in todo if j == i]:
+                info = writer.write(root, c, n_frames, width, height, seed, progress)
+                log(f"{sequence_name(i, c)}: {info['vertices']} vertices, {n_frames} frames")
     return manifest
