@@ -140,6 +140,15 @@ class MeshRenderer:
         t_hit: np.ndarray = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays))["t_hit"].numpy()
         return t_hit
 
+    def first_hit_normals(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`first_hit`'s (N,) hit parameters and (N, 3) float32 unit normals of the faces hit
+        (as the faces wind; 0 where the ray hits nothing)."""
+        rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
+        ans = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        t_hit: np.ndarray = ans["t_hit"].numpy()
+        normals: np.ndarray = ans["primitive_normals"].numpy()
+        return t_hit, normals
+
     def ray_hits(self, origins: np.ndarray, dirs: np.ndarray, max_range: float = 15.0) -> np.ndarray:
         """(O, D) bool: does the ray from each of origins (O, 3) along each unit direction of
         dirs (D, 3) hit the mesh within max_range metres."""

@@ -40,7 +40,7 @@ from methods.views.retrieve import (
     rolled_candidates,
     verify_poses,
 )
-from methods.views.twins import twin_turns
+from methods.views.twins import Twins, measure_rooms
 
 
 @dataclass
@@ -70,7 +70,7 @@ class ViewsState:
     target: IcpTarget
     full_target: IcpTarget | None
     renderer: MeshRenderer | None = None
-    twins: np.ndarray | None = None   # (S, 4, 4) `twins.twin_turns` of the static surfaces
+    twins: Twins | None = None   # the static surfaces' `twins.Twins`
 
 
 class Views(Method[ViewsConfig, ViewsState]):
@@ -110,8 +110,12 @@ class Views(Method[ViewsConfig, ViewsState]):
             packed_grid(mesh.vertices, mesh.faces, mesh.normals, None)
         clock.lap("icp_grid")
         registration.progress(1.0)
+        # the box-like rooms of the static surfaces, for the answers' twins (`twins.Twins`)
+        rooms = measure_rooms(mesh.vertices[mesh.static], mesh.up, static_renderer(mesh)) \
+            if self.config.retrieve.twins and mesh.static.sum() >= 4 else np.zeros((0, 4))
+        clock.lap("rooms")
         arrays = {**index.arrays(), "coarse_depth": coarse_depth, "coarse_color": coarse_color,
-                  "icp_grid": grid, "icp_grid_all": all_grid}
+                  "icp_grid": grid, "icp_grid_all": all_grid, "twin_rooms": rooms}
         return Artifacts(arrays, {"icp_grid": grid_meta, "icp_grid_all": all_meta, "views": len(index)}, self.format)
 
     def load(self, scene: LoadedScene) -> ViewsState:
@@ -136,7 +140,9 @@ class Views(Method[ViewsConfig, ViewsState]):
         if self.config.retrieve.projective > 0:
             renderer = scene.shared("renderer", lambda: MeshRenderer(mesh.vertices, mesh.faces, mesh.colors)) \
                 if mesh.static.all() else scene.shared("renderer:static", lambda: static_renderer(mesh))
-        twins = scene.shared("twins", lambda: twin_turns(mesh.vertices[mesh.static], mesh.up)) \
+        # a registration made before rooms were measured has none: its twins are the footprint's
+        rooms = a.get("twin_rooms")
+        twins = scene.shared("twins", lambda: Twins.of_scene(mesh.vertices[mesh.static], mesh.up, rooms)) \
             if self.config.retrieve.twins and mesh.static.sum() >= 4 else None
         return ViewsState(views, static, full, renderer, twins)
 
@@ -220,7 +226,7 @@ def verified_outcome(out: RetrieveOutcome, frame: Frame, clock: StageClock, corr
 def verified_answer(poses: np.ndarray, frame: Frame, target: IcpTarget, full_target: IcpTarget | None,
                     cfg: RetrieveConfig, seed: int, clock: StageClock, correspondences: int, threshold: float,
                     ambiguity_margin: float, local: bool = False, renderer: MeshRenderer | None = None,
-                    twins: np.ndarray | None = None) -> Outcome:
+                    twins: Twins | None = None) -> Outcome:
     """The answer of candidate poses (K, 4, 4) for the frame: the best after verification
     (`verify_poses`, along the frame's rays too with the scene's `renderer`, its margin over the
     scene's `twins` of it too), with its confidence and status (`verified_outcome`)."""

@@ -71,6 +71,7 @@ from methods.views.index import (
     box_down,
     query_thumbnail,
 )
+from methods.views.twins import Twins
 
 # From a retrieved view (within ~0.3 m and ~15 degrees): a wide capture range for every
 # candidate, then a narrower one for the better half. Two steps at each of the wide gates: with
@@ -117,7 +118,7 @@ class RetrieveConfig:
     # the answer's fit (the confidence features) from the k-d tree's nearest vertices rather
     # than the grid's
     exact_fit: bool = True
-    # the answer's twins (`twins.twin_turns` of the scene) verified as well, for the margin
+    # the answer's twins (`twins.Twins` of the scene) verified as well, for the margin
     twins: bool = True
     narrow_keep: int = 10
     narrow_schedule: tuple[float, ...] = NARROW_SCHEDULE
@@ -628,20 +629,24 @@ def slide_search(pose: np.ndarray, source: np.ndarray, luma: np.ndarray, score: 
 # ICP) exceeds the answer's by more than this shows the frame a different room: it is not
 # refined. The twins that refine to within reach of the answer's score start well inside it.
 TWIN_ROUGH_MARGIN = 0.15
+# a twin that scores better than the answer by more than this, before and after its full ICP, is
+# the answer: less is within what the ICP's stopping point moves a score of one place
+TWIN_SWITCH = 0.05
 
 
-def _twin_probes(pose: np.ndarray, twins: np.ndarray | None, small: np.ndarray, luma: np.ndarray | None,
+def _twin_probes(pose: np.ndarray, twins: Twins | None, small: np.ndarray, luma: np.ndarray | None,
                  score: Scorer, cfg: RetrieveConfig, bound: float) -> tuple[np.ndarray, np.ndarray]:
-    """(T, 4, 4) the answer's twins (`twins.twin_turns` (S, 4, 4) times it) that fit the
+    """(T, 4, 4) the answer's twins (`Twins.of` it, times it) that fit the
     frame's points about as the room's shell would, refined by ICP, and (T,)
     their scores as the narrow stage's candidates are scored: the poses where the room looks
     the same, for the margin. The projective term is added to the twins whose score without it
     is below `bound` (the best score elsewhere so far): it only raises a score, so the others
     cannot be the margin's. A scene that is no box, or a frame that shows what tells the
     corners apart, has twins that fit worse from the start, and costs one score of them."""
-    if twins is None or len(twins) == 0:
+    turns = np.zeros((0, 4, 4)) if twins is None else twins.of(pose)
+    if len(turns) == 0:
         return np.zeros((0, 4, 4)), np.zeros(0)
-    probes = np.asarray(twins) @ pose
+    probes = turns @ pose
     rough = score.static_fit(np.concatenate([pose[None], probes]), small, 2.0 * cfg.icp.fit_threshold)
     probes = probes[rough[1:] < rough[0] + TWIN_ROUGH_MARGIN]
     if len(probes) == 0:
@@ -664,27 +669,36 @@ def _far(pose: np.ndarray, candidates: np.ndarray, cfg: RetrieveConfig) -> list[
 
 
 def _margin(pose: np.ndarray, candidates: np.ndarray, scores: np.ndarray, source: np.ndarray,
-            luma: np.ndarray | None, cfg: RetrieveConfig, score: Scorer, twins: np.ndarray | None = None) -> float:
+            luma: np.ndarray | None, cfg: RetrieveConfig, score: Scorer, twins: Twins | None = None
+            ) -> tuple[float, np.ndarray | None]:
     """How much better the answer scores than the best verified candidate that is a different
     place (further than cfg.separation), the answer's twins among them (`_twin_probes` of the
-    scene's `twins`): 1 when every candidate agrees with the answer."""
+    scene's `twins`): 1 when every candidate agrees with the answer. And the twin that scores
+    better than the answer by more than TWIN_SWITCH, if one does, else None: the place
+    retrieval should have found."""
     far = _far(pose, candidates, cfg)
     best = float(np.min(scores[far])) if far else float("inf")
-    probes, probe_costs = _twin_probes(pose, twins, source, luma, score, cfg, best)
-    far_probes = _far(pose, probes, cfg)
-    if far_probes:
-        best = min(best, float(np.min(probe_costs[far_probes])))
-    if not np.isfinite(best):
-        return 1.0
     own = score(pose[None], source, luma, cfg.icp.fit_threshold)[0] + score.projective(pose[None])[0]
-    return float(np.clip(best - own, 0.0, 1.0))
+    # the projective term counts for the twins that may score under the best elsewhere or under
+    # the answer by TWIN_SWITCH, the only ones that can change the margin or the answer
+    probes, probe_costs = _twin_probes(pose, twins, source, luma, score, cfg, max(best, own - TWIN_SWITCH))
+    far_probes = _far(pose, probes, cfg)
+    better = None
+    if far_probes:
+        k = far_probes[int(np.argmin(probe_costs[far_probes]))]
+        best = min(best, float(probe_costs[k]))
+        if probe_costs[k] < own - TWIN_SWITCH:
+            better = probes[k]
+    if not np.isfinite(best):
+        return 1.0, better
+    return float(np.clip(best - own, 0.0, 1.0)), better
 
 
 def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray | None, depth: np.ndarray,
                       intr: Intrinsics, rng: np.random.Generator, config: RetrieveConfig | None = None,
                       extra_poses: np.ndarray | None = None, full_target: IcpTarget | None = None,
                       gravity: Gravity | None = None, renderer: MeshRenderer | None = None,
-                      twins: np.ndarray | None = None) -> RetrieveOutcome:
+                      twins: Twins | None = None) -> RetrieveOutcome:
     """The pose of one RGB-D frame from the scene's views (and any extra candidate poses,
     (E, 4, 4), e.g. from correspondences), verified against the static mesh `target` and,
     when given, the whole mesh `full_target` (module docstring, step 4). With the client's
@@ -726,7 +740,7 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
                  intr: Intrinsics, rng: np.random.Generator, cfg: RetrieveConfig,
                  full_target: IcpTarget | None = None, clock: StageClock | None = None,
                  gravity: Gravity | None = None, renderer: MeshRenderer | None = None,
-                 twins: np.ndarray | None = None) -> RetrieveOutcome:
+                 twins: Twins | None = None) -> RetrieveOutcome:
     """The best of candidate poses init (K, 4, 4) for one RGB-D frame: each refined by a batched
     ICP on a few hundred of its points and scored, the best `narrow_keep` refined further, the
     best `refine` given the full ICP, the lowest score the answer (module docstring, step 4).
@@ -736,8 +750,9 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
     the candidates back after each batched ICP as well pins them to the client's error (a
     degree or two) and loses right answers. With the scene's `renderer`, the candidates of the
     narrow stage on are scored along the frame's rays as well (`DepthCheck`). With the scene's
-    `twins` (`twins.twin_turns`, (S, 4, 4)) and cfg.twins, the answer's twins are refined and
-    scored as the narrow stage's candidates are, and count in its margin."""
+    `twins` (`twins.Twins`) and cfg.twins, the answer's twins are refined and scored as the
+    narrow stage's candidates are and count in its margin, and a twin that fits better than the
+    answer is refined and, if it still does, is the answer."""
     check = None if renderer is None or cfg.projective <= 0 else \
         DepthCheck.of(renderer, depth, intr, cfg.projective_width)
     score = Scorer(target, full_target, cfg, check)
@@ -777,13 +792,24 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
     if source_luma is not None and cfg.photometric > 0 and cfg.slide_steps:
         pose = slide_search(pose, source, source_luma, score, cfg, answer,
                             (small, small_luma) if cfg.slide_sample and small_luma is not None else None)
+    lap("refine")
+    margin, better = _margin(pose, verified, costs, small, small_luma, cfg, score, twins if cfg.twins else None)
+    if better is not None:
+        # a twin of the answer fits better: retrieval found the wrong one of two places that
+        # look alike, and the twin, refined, is the answer if it still fits better; the first
+        # answer then counts against it in the margin
+        turned = refine_icp(better, source, fit, cfg.icp).world_from_camera
+        pair = np.stack([pose, turned])
+        own = score(pair, small, small_luma, cfg.icp.fit_threshold) + score.projective(pair)
+        if own[1] < own[0] - TWIN_SWITCH:
+            margin = _margin(turned, np.concatenate([verified, pose[None]]), np.append(costs, own[0]),
+                             small, small_luma, cfg, score, twins if cfg.twins else None)[0]
+            pose = turned
     if gravity is not None and float(gravity.angle_deg(pose)) > TOLERANCE_DEG:
         pose = gravity.align(pose)
-    lap("refine")
     cost, fitness, rmse = exact.result() if exact is not None and pose is refined_pose else \
         fit_cost(pose, source, target, cfg.icp.fit_threshold, cfg.icp.search_radius, exact=cfg.exact_fit)
     agree = answer.photometric(pose)
-    margin = _margin(pose, verified, costs, small, small_luma, cfg, score, twins if cfg.twins else None)
     bound = scatter_constraint(answer.scatter(pose))
     lap("confidence")   # the confidence model's features of the answer
     return RetrieveOutcome(pose, fitness, rmse, cost, int(round(fitness * len(source))),

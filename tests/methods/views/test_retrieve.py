@@ -570,9 +570,64 @@ def test_twin_turns_take_a_corner_of_a_box_room_to_the_others():
     assert 0 < len(square) < len(turns)
 
 
+def _two_rooms(ceiling: bool = True):
+    """An 8 x 4 x 2.6 m box (z up, centred on the origin) split at x = 1 by a 0.1 m wall with a
+    1 m wide, 2 m high doorway in its middle: rooms of 4.95 x 4 and 2.95 x 4 m; without its
+    ceiling when asked."""
+    import trimesh
+
+    shell = trimesh.creation.box(extents=(8.0, 4.0, 2.6))
+    shell.invert()
+    if not ceiling:
+        shell.update_faces(~(shell.vertices[shell.faces][:, :, 2] > 1.29).all(axis=1))
+    pieces = [shell]
+    for lo, hi in (((0.95, -2.0, -1.3), (1.05, -0.5, 1.3)), ((0.95, 0.5, -1.3), (1.05, 2.0, 1.3)),
+                   ((0.95, -0.5, 0.7), (1.05, 0.5, 1.3))):   # beside the doorway, and over it
+        box = trimesh.creation.box(bounds=(lo, hi))
+        pieces.append(box)
+    parts = [trimesh.remesh.subdivide_to_size(m.vertices, m.faces, max_edge=0.2) for m in pieces]
+    v = np.concatenate([p[0] for p in parts]).astype(np.float32)
+    offsets = np.cumsum([0] + [len(p[0]) for p in parts[:-1]])
+    f = np.concatenate([p[1] + o for p, o in zip(parts, offsets, strict=True)]).astype(np.int32)
+    return v, f
+
+
+def test_the_room_around_a_camera_is_measured_under_the_ceiling():
+    from methods.views.twins import Twins, footprint_rectangle, measure_rooms, room_rectangle
+
+    v, f = _two_rooms()
+    renderer = MeshRenderer(v, f)
+    _, u, w, length, width = footprint_rectangle(v, UP)
+    assert length * width == pytest.approx(32.0, rel=1e-3)
+    for eye, centre, area in (((-2.0, 1.0, 0.2), (-1.525, 0.0), 4.95 * 4.0),   # the larger room
+                              ((2.5, -1.0, -0.4), (2.525, 0.0), 2.95 * 4.0)):  # the smaller
+        corner, ru, rv, rl, rw = room_rectangle(renderer, np.array(eye), UP, u, w)
+        mid = corner + rl / 2 * ru + rw / 2 * rv
+        np.testing.assert_allclose(mid[:2], centre, atol=0.02)
+        assert rl * rw == pytest.approx(area, rel=0.01)
+    open_top = _two_rooms(ceiling=False)
+    assert room_rectangle(MeshRenderer(*open_top), np.array([-2.0, 1.0, 0.2]), UP, u, w) is None
+
+    twins = Twins.of_scene(v, UP, measure_rooms(v, UP, renderer))
+    assert len(twins.rooms) == 2
+    assert sorted(round(float(np.prod(hi - lo)), 1) for lo, hi in twins.rooms) == [11.8, 19.8]
+    pose = look_at(np.array([-2.0, 1.0, 0.2]), np.array([-4.0, 2.0, -1.0]), UP)   # into a corner
+    turns = twins.of(pose)
+    np.testing.assert_allclose(turns[: len(twins.turns)], twins.turns)
+    corner = np.array([-4.0, 2.0, -1.3])
+    images = {tuple(np.round(t[:3, :3] @ corner + t[:3, 3], 2)) for t in turns}
+    # every corner of both rooms, the other room's taken with its walls onto this corner's walls
+    assert {(0.95, 2.0, -1.3), (0.95, -2.0, -1.3), (-4.0, -2.0, -1.3), (1.05, 2.0, -1.3), (4.0, -2.0, -1.3),
+            (1.05, -2.0, -1.3), (4.0, 2.0, -1.3)} <= images
+    slid = sorted(np.round(t[:3, 3], 2).tolist() for t in turns if np.allclose(t[:3, :3], np.eye(3), atol=1e-6))
+    assert slid == [[3.05, 0.0, 0.0], [5.05, 0.0, 0.0]]   # the same corners one room on: no turn
+    assert len(Twins.of_scene(v, UP).of(pose)) == len(twins.turns)   # no rooms: the footprint's alone
+    assert len(measure_rooms(*open_top[:1], UP, MeshRenderer(*open_top))) == 0
+
+
 @pytest.mark.parametrize("crate", [False, True])
 def test_the_margin_counts_the_twins_of_a_corner_of_a_box_room(crate):
-    from methods.views.twins import twin_turns
+    from methods.views.twins import Twins, twin_turns
 
     v, f, a = _box_room(crate)
     renderer = MeshRenderer(v, f)
@@ -587,7 +642,7 @@ def test_the_margin_counts_the_twins_of_a_corner_of_a_box_room(crate):
 
     alone = verified(None)
     assert alone.margin == 1.0   # one candidate: nothing else was verified
-    with_twins = verified(twin_turns(v, UP))
+    with_twins = verified(Twins(twin_turns(v, UP)))
     np.testing.assert_allclose(with_twins.world_from_camera, alone.world_from_camera, atol=1e-9)
     if crate:   # the crate tells the corner from the others
         assert with_twins.margin > 0.05
