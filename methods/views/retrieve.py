@@ -798,7 +798,14 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
         # a twin of the answer fits better: retrieval found the wrong one of two places that
         # look alike, and the twin, refined, is the answer if it still fits better; the first
         # answer then counts against it in the margin
-        turned = refine_icp(better, source, fit, cfg.icp).world_from_camera
+        # it starts where the room's symmetry puts it, as far from the true pose as the first
+        # answer was from the first answer's twin: the candidates' wide gates first, then the
+        # answer's refinement
+        wide = batch_icp(better[None], small, fit, cfg.verify_schedule + cfg.narrow_schedule)[0]
+        turned = refine_icp(wide, source, fit, cfg.icp).world_from_camera
+        if source_luma is not None and cfg.photometric > 0 and cfg.slide_steps:
+            turned = slide_search(turned, source, source_luma, score, cfg, answer,
+                                  (small, small_luma) if cfg.slide_sample and small_luma is not None else None)
         pair = np.stack([pose, turned])
         own = score(pair, small, small_luma, cfg.icp.fit_threshold) + score.projective(pair)
         if own[1] < own[0] - TWIN_SWITCH:

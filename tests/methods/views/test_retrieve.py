@@ -650,6 +650,32 @@ def test_the_margin_counts_the_twins_of_a_corner_of_a_box_room(crate):
         assert with_twins.margin < 0.01
 
 
+def test_a_twin_that_fits_better_is_the_answer():
+    """Retrieval found only the half-turned twin of the true pose; the crate in one corner tells
+    them apart, and the answer is the true pose."""
+    from methods.views.twins import Twins, twin_turns
+
+    v, f, a = _box_room(True)
+    renderer = MeshRenderer(v, f)
+    intr = Intrinsics(160.0, 160.0, 79.5, 59.5, 160, 120)
+    depth = renderer.render(a, intr).depth
+    target = IcpTarget.from_arrays(v, _normals(v, f), grid_voxel=0.03)
+    cfg = RetrieveConfig(photometric=0.0, slide_steps=())
+    half = np.diag([-1.0, -1.0, 1.0, 1.0])   # half a turn about the room's centre
+    twin = half @ a
+
+    def verified(twins):
+        return verify_poses(twin[None], target, None, depth, intr, np.random.default_rng(0), cfg, renderer=renderer,
+                            twins=twins)
+
+    alone = verified(None)
+    assert np.linalg.norm(alone.world_from_camera[:3, 3] - a[:3, 3]) > 2.0   # no other place was tried
+    found = verified(Twins(twin_turns(v, UP)))
+    assert np.linalg.norm(found.world_from_camera[:3, 3] - a[:3, 3]) < 0.02
+    assert rotation_error_deg(found.world_from_camera[:3, :3], a[:3, :3]) < 1.0
+    assert found.margin > 0.05   # the twin it started from counts against it, and scores clearly worse
+
+
 def test_a_forked_child_gets_its_own_exact_fit_threads():
     """A job's work horse is forked from a worker that may have localised already: the exact
     fits must run there too, not wait on threads that stayed in the parent."""
