@@ -57,6 +57,10 @@ def full_plan(work: str, data: str) -> list[Step]:
                                "--seed", "11", "--held-out", "3"], done_when=f"{d}/heldout/.complete"),
         Step("synth-calib48", ["synth", "--out", f"{d}/calib48", "--scenes", "48", "--configs", "2", "--frames", "30",
                                "--seed", "12", "--held-out", "47"], done_when=f"{d}/calib48/.complete"),
+        # the rooms in the other look whose validation frames fit the views method's confidence beside calib48's
+        Step("synth-calib24-stark", ["synth", "--out", f"{d}/calib24-stark", "--scenes", "24", "--configs", "2",
+                                     "--frames", "30", "--seed", "32", "--held-out", "23", "--look", "stark"],
+             done_when=f"{d}/calib24-stark/.complete"),
         Step("synth-heldout-stark", ["synth", "--out", f"{d}/heldout-stark", "--scenes", "4", "--configs", "4",
                                      "--frames", "30", "--seed", "31", "--held-out", "3", "--look", "stark"],
              done_when=f"{d}/heldout-stark/.complete"),
@@ -72,6 +76,8 @@ def full_plan(work: str, data: str) -> list[Step]:
                               "--seed", "12", "--held-out", "7"], done_when=f"{d}/calib8/.complete"),
         Step("eval-calib48", [*ev, f"{d}/calib48", "--split", "val", "--methods", "ours", "--fresh",
                               "--out", f"{w}/eval-calib48.json"], f"{w}/eval-calib48.json"),
+        Step("eval-calib24-stark", [*ev, f"{d}/calib24-stark", "--split", "val", "--methods", "ours", "--fresh",
+                                    "--out", f"{w}/eval-calib24-stark.json"], f"{w}/eval-calib24-stark.json"),
         Step("eval-heldout", [*ev, f"{d}/heldout", "--split", "test", "--methods", "ours", "gatsloc", "hybrid",
                               "paper", "retrieval", "--stride", "3", "--fresh", "--out", f"{w}/eval-heldout.json"],
              f"{w}/eval-heldout.json"),
@@ -128,6 +134,9 @@ def full_plan(work: str, data: str) -> list[Step]:
         Step("eval-kitchen", [*ev, os.path.relpath(KITCHEN), "--split", "test", "--methods", "ours", "--stride", "1",
                               "--fresh", "--out", f"{w}/eval-kitchen.json"], f"{w}/eval-kitchen.json",
              needs=_kitchen_missing),
+        Step("eval-kitchen-train", [*ev, os.path.relpath(KITCHEN), "--split", "train", "--methods", "ours",
+                                    "--stride", "1", "--fresh", "--out", f"{w}/eval-kitchen-train.json"],
+             f"{w}/eval-kitchen-train.json", needs=_kitchen_missing),
         Step("eval-kitchen-learned", [*ev, os.path.relpath(KITCHEN), "--split", "test", "--methods", "gatsloc",
                                       "hybrid", "--stride", "3", "--fresh", "--out", f"{w}/eval-kitchen-learned.json"],
              f"{w}/eval-kitchen-learned.json", needs=_kitchen_missing),
@@ -465,6 +474,8 @@ def plots(steps: list[Step], folder: Path, redraw: bool = True) -> list[str]:
 def page(steps: list[Step], machine: str, pictures: list[str] | None = None, kept: Kept | None = None) -> str:
     by_key = {s.key: s for s in steps}
     labels = [("48 unseen rooms, `calib48` val, changed configuration", "eval-calib48"),
+              ("24 unseen rooms in another look (`--look stark`), `calib24-stark` val, changed configuration",
+               "eval-calib24-stark"),
               ("unseen rooms, `heldout` test, every 3rd frame", "eval-heldout"),
               ("the same, learning also from configuration 01's frames (the paper's protocol)",
                "eval-heldout-paper-protocol"),
@@ -490,6 +501,7 @@ def page(steps: list[Step], machine: str, pictures: list[str] | None = None, kep
                "3rd frame", "eval-heldout-stark-rgb"),
               ("7-Scenes redkitchen, real Kinect frames, test half", "eval-kitchen"),
               ("the same, each query with its gravity (the true one turned 2 deg)", "eval-kitchen-gravity"),
+              ("the same on the train half", "eval-kitchen-train"),
               ("the same, every 3rd frame, learned methods", "eval-kitchen-learned"),
               ("the same, every 3rd frame, colour alone (no depth; the colour camera's intrinsics and its pose "
                "beside the depth camera fitted on the train half: "

@@ -58,6 +58,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calibrate-pool", action="store_true",
                    help="--calibrate on every cached frame of the method in <out>.frames.jsonl, whatever its "
                         "settings (e.g. several oracle outlier ratios), not only this run's")
+    p.add_argument("--calibrate-also", nargs="+", default=[], metavar="FRAMES_JSONL",
+                   help="--calibrate on these runs' cached frames too (the <out>.frames.jsonl of evaluations "
+                        "of other sets: another generator's look, real frames), with this run's")
     p.add_argument("--score", choices=["msac", "inliers", "inverse_mse"], help="RANSAC score for the oracle")
     p.add_argument("--max-draws", type=int, help="RANSAC triplets drawn at most for the oracle (paper: 1024)")
     p.add_argument("--no-local-refine", action="store_true", help="oracle: no Kabsch refit on the inliers")
@@ -149,6 +152,26 @@ def _select_frames(ds, seqs, stride: int, max_frames: int | None) -> list[tuple]
         keep = np.unique(np.round(np.linspace(0, len(items) - 1, max_frames)).astype(int))
         items = [items[i] for i in keep]
     return items
+
+
+def calibration_pool(records: dict[str, list[dict]], primary: str, cache: str | None, also: list[str]
+                     ) -> tuple[dict[str, list[dict]], dict[str, int]]:
+    """The frames `--calibrate` fits on: this run's records of each method, or with `cache`
+    (`--calibrate-pool`) every frame of each in that cache; and the primary method's frames of
+    each cache in `also` (`--calibrate-also`: evaluations of other sets), with how many each
+    gave."""
+    pool = records
+    if cache is not None:
+        pool = {name: [_unclean(dict(r)) for r in _load_cache(cache).values() if r["method"] == name]
+                for name in records}
+    given: dict[str, int] = {}
+    for path in also:
+        if not os.path.exists(path):
+            raise SystemExit(f"--calibrate-also: no such file {path}")
+        extra = [_unclean(dict(r)) for r in _load_cache(path).values() if r["method"] == primary]
+        pool = {**pool, primary: pool[primary] + extra}
+        given[path] = len(extra)
+    return pool, given
 
 
 def _load_cache(path: str) -> dict[tuple[str, str, str], dict]:
@@ -314,11 +337,9 @@ def evaluate(args: argparse.Namespace) -> dict:
         print("note: these frames have no ground-truth poses (e.g. RIO10's hidden test split): the metrics above "
               "are not measurements; use --submission for the benchmark's server")
     if args.calibrate:
-        pool = records
-        if args.calibrate_pool:
-            pool = {name: [_unclean(dict(r)) for r in _load_cache(cache_path).values() if r["method"] == name]
-                    for name in records}
-        report["calibration"] = calibrate(pool, primary, args, cache_path if args.calibrate_pool else None)
+        pool, also = calibration_pool(records, primary, cache_path if args.calibrate_pool else None,
+                                      args.calibrate_also)
+        report["calibration"] = calibrate(pool, primary, args, cache_path if args.calibrate_pool else None, also)
     with open(out, "w") as f:
         json.dump(_clean(report), f, indent=2)
         f.write("\n")
@@ -337,11 +358,13 @@ def evaluate(args: argparse.Namespace) -> dict:
 
 
 def calibrate(records: dict[str, list[dict]], primary: str, args: argparse.Namespace,
-              pool: str | None = None) -> dict:
+              pool: str | None = None, also: dict[str, int] | None = None) -> dict:
     """Fit the confidence model on the frames of the first method (primary first) that
     reports confidence features; print and return AUCs (prior, fitted, 2-fold). pool: the
     cache the frames were pooled from (`--calibrate-pool`), whose sequences the model's meta
-    then names, since they are not only those of `args.data`."""
+    then names, since they are not only those of `args.data`; also: the caches of other sets
+    whose frames of the primary method are among them (`--calibrate-also`) and how many each
+    gave, which the meta names."""
     from core.confidence import fit_model, roc_auc, save_model
     from methods.colour import confidence as colour_confidence
     from methods.paper import confidence as paper_confidence
@@ -388,6 +411,8 @@ def calibrate(records: dict[str, list[dict]], primary: str, args: argparse.Names
     if pool is not None:
         model.meta["pooled_from"] = pool
         model.meta["sequences"] = sorted({str(r.get("sequence")) for r in recs})
+    if also:
+        model.meta["also"] = also
     path = save_model(model, args.calibration_out or known[names].PATH)
     print(f"calibrated confidence on {len(y)} frames of {name} ({int(y.sum())} correct): AUC prior {prior_auc:.3f}, "
           f"fitted {fitted_auc:.3f}, 2-fold {cv_auc:.3f} (mean of {CV_REPEATS} splits {repeated:.3f}) -> {path}")

@@ -625,10 +625,9 @@ def test_the_room_around_a_camera_is_measured_under_the_ceiling():
     assert len(measure_rooms(*open_top[:1], UP, MeshRenderer(*open_top))) == 0
 
 
-@pytest.mark.parametrize("crate", [False, True])
-def test_the_margin_counts_the_twins_of_a_corner_of_a_box_room(crate):
-    from methods.views.twins import Twins, twin_turns
-
+def _verified_in_box_room(crate: bool, start: np.ndarray):
+    """verify_poses of camera A's frame of `_box_room(crate)` from the one candidate start,
+    as a function of the twins it is given."""
     v, f, a = _box_room(crate)
     renderer = MeshRenderer(v, f)
     intr = Intrinsics(160.0, 160.0, 79.5, 59.5, 160, 120)
@@ -637,9 +636,18 @@ def test_the_margin_counts_the_twins_of_a_corner_of_a_box_room(crate):
     cfg = RetrieveConfig(photometric=0.0, slide_steps=())
 
     def verified(twins):
-        return verify_poses(a[None], target, None, depth, intr, np.random.default_rng(0), cfg, renderer=renderer,
+        return verify_poses(start[None], target, None, depth, intr, np.random.default_rng(0), cfg, renderer=renderer,
                             twins=twins)
 
+    return verified
+
+
+@pytest.mark.parametrize("crate", [False, True])
+def test_the_margin_counts_the_twins_of_a_corner_of_a_box_room(crate):
+    from methods.views.twins import Twins, twin_turns
+
+    v, _, a = _box_room(crate)
+    verified = _verified_in_box_room(crate, a)
     alone = verified(None)
     assert alone.margin == 1.0   # one candidate: nothing else was verified
     with_twins = verified(Twins(twin_turns(v, UP)))
@@ -655,19 +663,9 @@ def test_a_twin_that_fits_better_is_the_answer():
     them apart, and the answer is the true pose."""
     from methods.views.twins import Twins, twin_turns
 
-    v, f, a = _box_room(True)
-    renderer = MeshRenderer(v, f)
-    intr = Intrinsics(160.0, 160.0, 79.5, 59.5, 160, 120)
-    depth = renderer.render(a, intr).depth
-    target = IcpTarget.from_arrays(v, _normals(v, f), grid_voxel=0.03)
-    cfg = RetrieveConfig(photometric=0.0, slide_steps=())
-    half = np.diag([-1.0, -1.0, 1.0, 1.0])   # half a turn about the room's centre
-    twin = half @ a
-
-    def verified(twins):
-        return verify_poses(twin[None], target, None, depth, intr, np.random.default_rng(0), cfg, renderer=renderer,
-                            twins=twins)
-
+    v, _, a = _box_room(True)
+    twin = np.diag([-1.0, -1.0, 1.0, 1.0]) @ a   # half a turn about the room's centre
+    verified = _verified_in_box_room(True, twin)
     alone = verified(None)
     assert np.linalg.norm(alone.world_from_camera[:3, 3] - a[:3, 3]) > 2.0   # no other place was tried
     found = verified(Twins(twin_turns(v, UP)))

@@ -6,10 +6,11 @@ import argparse
 import json
 
 import numpy as np
+import pytest
 
 from methods.views.confidence import FEATURES as VIEW_FEATURES
 from tools.eval.report import GROSS_M, flag_counts, flags_line
-from tools.eval.run import THRESHOLDS, _threshold_table, _two_fold_scores, calibrate
+from tools.eval.run import THRESHOLDS, _threshold_table, _two_fold_scores, calibrate, calibration_pool
 
 
 def _records(n: int = 400, seed: int = 0) -> list[dict]:
@@ -83,3 +84,24 @@ def test_a_pooled_fit_names_its_cache_and_sequences(tmp_path):
     assert meta["sequences"] == ["calib_val", "kitchen_train"]
     calibrate({"ours": recs}, "ours", args)
     assert "pooled_from" not in json.loads(out.read_text())["meta"]
+
+
+def test_frames_of_other_sets_join_the_fit(tmp_path):
+    """--calibrate-also adds the primary method's cached frames of other evaluations (another
+    look, real frames), sequences named alike or not; the meta counts what each gave."""
+    recs = _records(200, seed=1)
+    other = _records(100, seed=2)
+    stark = tmp_path / "stark.frames.jsonl"
+    with stark.open("w") as f:
+        for i, r in enumerate(other):   # the same sequence and frame names as this run's: kept apart
+            f.write(json.dumps({**r, "method": "ours" if i % 4 else "gatsloc", "signature": "ours:x",
+                                "sequence": "seq01_02", "frame_key": f"seq01_02/frame-{i:06d}"}) + "\n")
+    pool, given = calibration_pool({"ours": recs}, "ours", None, [str(stark)])
+    assert given == {str(stark): 75} and len(pool["ours"]) == 275
+    out = tmp_path / "views.json"
+    args = argparse.Namespace(data="calib", split="val", seed=0, calibration_out=str(out))
+    calibrate(pool, "ours", args, None, given)
+    meta = json.loads(out.read_text())["meta"]
+    assert meta["frames"] == 275 and meta["also"] == {str(stark): 75}
+    with pytest.raises(SystemExit, match="no such file"):
+        calibration_pool({"ours": recs}, "ours", None, [str(tmp_path / "missing.jsonl")])
