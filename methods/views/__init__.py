@@ -29,14 +29,23 @@ from methods.base import (
     status_of,
 )
 from methods.views import confidence
-from methods.views.index import ViewIndex, ViewIndexConfig, build_view_index, concatenate, keyframe_index
+from methods.views.index import (
+    ViewIndex,
+    ViewIndexConfig,
+    build_view_index,
+    concatenate,
+    keyframe_index,
+    query_thumbnail,
+)
 from methods.views.retrieve import (
     PreparedViews,
     RetrieveConfig,
     RetrieveOutcome,
     coarse_thumbnails,
+    distinct,
     localize_by_views,
     near_config,
+    nearest_views,
     rolled_candidates,
     verify_poses,
 )
@@ -164,19 +173,26 @@ class Views(Method[ViewsConfig, ViewsState]):
                                 np.random.default_rng(cfg.seed), cfg.retrieve, extra_poses, state.full_target,
                                 frame.gravity, state.renderer, state.twins)
         first = verified_outcome(out, frame, clock, correspondences, cfg.confidence_threshold, cfg.ambiguity_margin)
-        if first.status == "ok" or first.reason == "underconstrained" or frame.gravity is not None \
-                or not cfg.retrieve.rolls_deg:
+        if first.status == "ok" or frame.gravity is not None:
             return first
-        # no answer that fits well and no gravity: the frame may be rolled, which the index's views
-        # are not (an answer that fits but is underconstrained was found, and a search of more
-        # candidates would only find more places on its planes; an ambiguous one may be the twin
-        # of a pose the index holds no view near, which a rolled view may be). The
-        # rolled candidates are verified with the answer and the first search's best views, so
-        # that a place the first search found about as good still counts against the new answer
+        # no answer that is ok and no gravity: the frame may be rolled, which the index's views
+        # are not (an ambiguous answer may be the twin of a pose the index holds no view near,
+        # which a rolled view may be), or the view nearest its pose may rank past the first
+        # search's candidates, whose best then slid somewhere along a plane like the frame's (an
+        # underconstrained answer, whose frame a roll would only fit on more places of its
+        # planes). The further candidates are verified with the answer and the first search's
+        # best views, so that a place the first search found about as good still counts against
+        # the new answer
+        rolled = bool(cfg.retrieve.rolls_deg) and first.reason != "underconstrained"
+        if not rolled and not cfg.retrieve.deeper:
+            return first
         rolls = StageClock()
-        poses = np.concatenate([state.views.poses[out.views],
-                                rolled_candidates(state.views, frame.depth, frame.color, frame.intrinsics,
-                                                  cfg.retrieve)])
+        further = [state.views.poses[out.views]]
+        if rolled:
+            further.append(rolled_candidates(state.views, frame.depth, frame.color, frame.intrinsics, cfg.retrieve))
+        if cfg.retrieve.deeper:
+            further.append(state.views.poses[deeper_views(state.views, frame, cfg.retrieve)])
+        poses = np.concatenate(further)
         if first.world_from_camera is not None:
             poses = np.concatenate([first.world_from_camera[None], poses])
         second = verified_answer(poses, frame, state.target, state.full_target, cfg.retrieve, cfg.seed, rolls,
@@ -185,6 +201,13 @@ class Views(Method[ViewsConfig, ViewsState]):
         best = second if second.confidence > first.confidence else first
         best.timing_ms = {**first.timing_ms, "rolls": round(sum(rolls.times.values()), 3)}
         return best
+
+
+def deeper_views(views: PreparedViews, frame: Frame, cfg: RetrieveConfig) -> np.ndarray:
+    """The indices of the cfg.deeper distinct views of the frame's retrieval (`nearest_views`,
+    `distinct`) that rank after the cfg.candidates the first search verified."""
+    order = nearest_views(views, query_thumbnail(frame.depth, frame.color, frame.intrinsics), cfg)
+    return distinct(views, order, cfg.candidates + cfg.deeper, cfg.separation)[cfg.candidates:]
 
 
 def static_renderer(mesh: MeshArrays) -> MeshRenderer:

@@ -142,6 +142,9 @@ class RetrieveConfig:
     # optical axis by each of these (degrees): the index holds no rolled views
     rolls_deg: tuple[float, ...] = (-40.0, 40.0)
     roll_candidates: int = 32
+    # and the next distinct views of its retrieval, past the `candidates` verified first: a
+    # camera between the index's views may rank the one near it further down
+    deeper: int = 48
 
 
 def near_config() -> RetrieveConfig:

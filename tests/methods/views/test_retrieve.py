@@ -25,6 +25,7 @@ from methods.views.retrieve import (
     PreparedViews,
     RetrieveConfig,
     batch_icp,
+    distinct,
     localize_by_views,
     nearest_views,
     query_thumbnail,
@@ -195,6 +196,22 @@ def test_query_thumbnail_without_a_turn_is_the_plain_one(room):
     np.testing.assert_array_equal(a.depth, b.depth)
     np.testing.assert_array_equal(a.known, b.known)
     np.testing.assert_allclose(a.color, b.color, atol=1e-4)
+
+
+def test_a_deeper_search_takes_the_next_distinct_views(room):
+    from methods.base import Frame
+    from methods.views import deeper_views
+
+    v, f, c, renderer, index, views, _ = room
+    intr = Intrinsics(160.0, 160.0, 79.5, 59.5, 160, 120)
+    r = renderer.render(look_at(np.array([0.6, 0.9, 0.2]), np.array([2.5, -1.0, -0.5]), UP), intr)
+    frame = Frame(r.color, r.depth, intr)
+    cfg = RetrieveConfig(candidates=12, deeper=20)
+    order = nearest_views(views, query_thumbnail(r.depth, r.color, intr), cfg)
+    first = distinct(views, order, cfg.candidates, cfg.separation)
+    more = deeper_views(views, frame, cfg)
+    assert len(more) == cfg.deeper and not set(more) & set(first)
+    np.testing.assert_array_equal(np.concatenate([first, more]), distinct(views, order, 32, cfg.separation))
 
 
 def test_gravity_finds_rolled_cameras(room):
