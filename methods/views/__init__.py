@@ -184,13 +184,14 @@ class Views(Method[ViewsConfig, ViewsState]):
         # best views, so that a place the first search found about as good still counts against
         # the new answer
         rolled = bool(cfg.retrieve.rolls_deg) and first.reason != "underconstrained"
-        if not rolled and not cfg.retrieve.deeper:
+        deeper = searches_deeper(frame, cfg.retrieve)
+        if not rolled and not deeper:
             return first
         rolls = StageClock()
         further = [state.views.poses[out.views]]
         if rolled:
             further.append(rolled_candidates(state.views, frame.depth, frame.color, frame.intrinsics, cfg.retrieve))
-        if cfg.retrieve.deeper:
+        if deeper:
             further.append(state.views.poses[deeper_views(state.views, frame, cfg.retrieve)])
         poses = np.concatenate(further)
         if first.world_from_camera is not None:
@@ -201,6 +202,12 @@ class Views(Method[ViewsConfig, ViewsState]):
         best = second if second.confidence > first.confidence else first
         best.timing_ms = {**first.timing_ms, "rolls": round(sum(rolls.times.values()), 3)}
         return best
+
+
+def searches_deeper(frame: Frame, cfg: RetrieveConfig) -> bool:
+    """Whether a frame not answered `ok` is searched again with cfg.deeper further views: when
+    its depth covers at least cfg.deeper_min_coverage of it."""
+    return cfg.deeper > 0 and frame.depth_coverage >= cfg.deeper_min_coverage
 
 
 def deeper_views(views: PreparedViews, frame: Frame, cfg: RetrieveConfig) -> np.ndarray:

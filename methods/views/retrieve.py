@@ -145,6 +145,10 @@ class RetrieveConfig:
     # and the next distinct views of its retrieval, past the `candidates` verified first: a
     # camera between the index's views may rank the one near it further down
     deeper: int = 48
+    # ... when the frame's depth covers at least this share of it: where it does not (a hall's
+    # far walls beyond the sensor's range) what it measures is mostly floor, which the further
+    # views do not place, and the search only doubles the time of the answer
+    deeper_min_coverage: float = 0.85
 
 
 def near_config() -> RetrieveConfig:

@@ -200,7 +200,7 @@ def test_query_thumbnail_without_a_turn_is_the_plain_one(room):
 
 def test_a_deeper_search_takes_the_next_distinct_views(room):
     from methods.base import Frame
-    from methods.views import deeper_views
+    from methods.views import deeper_views, searches_deeper
 
     v, f, c, renderer, index, views, _ = room
     intr = Intrinsics(160.0, 160.0, 79.5, 59.5, 160, 120)
@@ -212,6 +212,11 @@ def test_a_deeper_search_takes_the_next_distinct_views(room):
     more = deeper_views(views, frame, cfg)
     assert len(more) == cfg.deeper and not set(more) & set(first)
     np.testing.assert_array_equal(np.concatenate([first, more]), distinct(views, order, 32, cfg.separation))
+    assert searches_deeper(frame, cfg)
+    far = r.depth.copy()
+    far[:, : far.shape[1] // 2] = 0.0   # half the frame beyond the sensor's range
+    assert not searches_deeper(Frame(r.color, far, intr), cfg)
+    assert not searches_deeper(frame, RetrieveConfig(deeper=0))
 
 
 def test_gravity_finds_rolled_cameras(room):
