@@ -29,14 +29,7 @@ from methods.base import (
     status_of,
 )
 from methods.views import confidence
-from methods.views.index import (
-    ViewIndex,
-    ViewIndexConfig,
-    build_view_index,
-    concatenate,
-    keyframe_index,
-    query_thumbnail,
-)
+from methods.views.index import ViewIndex, ViewIndexConfig, build_view_index, concatenate, keyframe_index
 from methods.views.retrieve import (
     PreparedViews,
     RetrieveConfig,
@@ -45,7 +38,6 @@ from methods.views.retrieve import (
     distinct,
     localize_by_views,
     near_config,
-    nearest_views,
     rolled_candidates,
     verify_poses,
 )
@@ -192,7 +184,7 @@ class Views(Method[ViewsConfig, ViewsState]):
         if rolled:
             further.append(rolled_candidates(state.views, frame.depth, frame.color, frame.intrinsics, cfg.retrieve))
         if deeper:
-            further.append(state.views.poses[deeper_views(state.views, frame, cfg.retrieve)])
+            further.append(state.views.poses[deeper_views(state.views, out.retrieved, cfg.retrieve)])
         poses = np.concatenate(further)
         if first.world_from_camera is not None:
             poses = np.concatenate([first.world_from_camera[None], poses])
@@ -210,11 +202,11 @@ def searches_deeper(frame: Frame, cfg: RetrieveConfig) -> bool:
     return cfg.deeper > 0 and frame.depth_coverage >= cfg.deeper_min_coverage
 
 
-def deeper_views(views: PreparedViews, frame: Frame, cfg: RetrieveConfig) -> np.ndarray:
-    """The indices of the cfg.deeper distinct views of the frame's retrieval (`nearest_views`,
-    `distinct`) that rank after the cfg.candidates the first search verified."""
-    order = nearest_views(views, query_thumbnail(frame.depth, frame.color, frame.intrinsics), cfg)
-    return distinct(views, order, cfg.candidates + cfg.deeper, cfg.separation)[cfg.candidates:]
+def deeper_views(views: PreparedViews, retrieved: np.ndarray, cfg: RetrieveConfig) -> np.ndarray:
+    """The indices of the cfg.deeper distinct views of a frame's retrieval (`retrieved`,
+    `RetrieveOutcome.retrieved`) that rank after the cfg.candidates the first search verified
+    (`distinct`)."""
+    return distinct(views, retrieved, cfg.candidates + cfg.deeper, cfg.separation)[cfg.candidates:]
 
 
 def static_renderer(mesh: MeshArrays) -> MeshRenderer:

@@ -179,6 +179,8 @@ class RetrieveOutcome:
     margin: float = 1.0        # score of the best verified candidate far from the answer minus the answer's
     constraint: float = 1.0    # smallest / largest eigenvalue of the matched normals' scatter (0: a plane)
     timing_ms: dict[str, float] = field(default_factory=dict)
+    # the views nearest the frame as it is, nearest first (`nearest_views`; empty with gravity)
+    retrieved: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 @dataclass
@@ -717,7 +719,8 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
     if gravity is None:
         query = query_thumbnail(depth, color, intr)
         clock.lap("thumbnail")
-        chosen = distinct(views, nearest_views(views, query, cfg), cfg.candidates, cfg.separation)
+        retrieved = nearest_views(views, query, cfg)
+        chosen = distinct(views, retrieved, cfg.candidates, cfg.separation)
         init = views.poses[chosen]
     else:
         # the views of the index's gravity nearest the frame's against the frame turned to it,
@@ -740,6 +743,8 @@ def localize_by_views(views: PreparedViews, target: IcpTarget, color: np.ndarray
     out = verify_poses(init, target, color, depth, intr, rng, cfg, full_target, clock, gravity, renderer, twins)
     ranked = out.views
     out.views = chosen if out.world_from_camera is None else chosen[ranked[ranked < len(chosen)]]
+    if gravity is None:
+        out.retrieved = retrieved
     return out
 
 
@@ -796,28 +801,30 @@ def verify_poses(init: np.ndarray, target: IcpTarget, color: np.ndarray | None, 
     # own while the slide search runs: most slides leave the pose where it is
     exact = _exact_fit_pool().submit(fit_cost, pose, source, target, cfg.icp.fit_threshold,
                                      cfg.icp.search_radius, True) if cfg.exact_fit else None
-    if source_luma is not None and cfg.photometric > 0 and cfg.slide_steps:
-        pose = slide_search(pose, source, source_luma, score, cfg, answer,
+
+    def slid(p: np.ndarray) -> np.ndarray:
+        if source_luma is None or cfg.photometric <= 0 or not cfg.slide_steps:
+            return p
+        return slide_search(p, source, source_luma, score, cfg, answer,
                             (small, small_luma) if cfg.slide_sample and small_luma is not None else None)
+
+    pose = slid(pose)
     lap("refine")
-    margin, better = _margin(pose, verified, costs, small, small_luma, cfg, score, twins if cfg.twins else None)
+    scene_twins = twins if cfg.twins else None
+    margin, better = _margin(pose, verified, costs, small, small_luma, cfg, score, scene_twins)
     if better is not None:
         # a twin of the answer fits better: retrieval found the wrong one of two places that
         # look alike, and the twin, refined, is the answer if it still fits better; the first
-        # answer then counts against it in the margin
-        # it starts where the room's symmetry puts it, as far from the true pose as the first
-        # answer was from the first answer's twin: the candidates' wide gates first, then the
-        # answer's refinement
+        # answer then counts against it in the margin. The twin starts where the room's
+        # symmetry puts it, as far from the true pose as the first answer was from the first
+        # answer's twin: the candidates' wide gates first, then the answer's refinement
         wide = batch_icp(better[None], small, fit, cfg.verify_schedule + cfg.narrow_schedule)[0]
-        turned = refine_icp(wide, source, fit, cfg.icp).world_from_camera
-        if source_luma is not None and cfg.photometric > 0 and cfg.slide_steps:
-            turned = slide_search(turned, source, source_luma, score, cfg, answer,
-                                  (small, small_luma) if cfg.slide_sample and small_luma is not None else None)
+        turned = slid(refine_icp(wide, source, fit, cfg.icp).world_from_camera)
         pair = np.stack([pose, turned])
         own = score(pair, small, small_luma, cfg.icp.fit_threshold) + score.projective(pair)
         if own[1] < own[0] - TWIN_SWITCH:
             margin = _margin(turned, np.concatenate([verified, pose[None]]), np.append(costs, own[0]),
-                             small, small_luma, cfg, score, twins if cfg.twins else None)[0]
+                             small, small_luma, cfg, score, scene_twins)[0]
             pose = turned
     if gravity is not None and float(gravity.angle_deg(pose)) > TOLERANCE_DEG:
         pose = gravity.align(pose)

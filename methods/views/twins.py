@@ -135,9 +135,6 @@ class Twins:
                                            for r in np.asarray(rooms, np.float64).reshape(-1, 4)]
         return cls(rectangle_turns(corner, u, v, length, width), listed, np.cross(u, v), u, v)
 
-    def __len__(self) -> int:
-        return len(self.turns)
-
     def of(self, pose: np.ndarray) -> np.ndarray:
         """(T, 4, 4) the turns that take pose (4, 4) world_from_camera to its twins: the
         footprint's, then the corner-to-corner turns from the room around its centre (the
@@ -209,8 +206,8 @@ def scene_rooms(renderer: MeshRenderer, corner: np.ndarray, u: np.ndarray, v: np
     """The box-like rooms of a scene whose footprint rectangle is corner + [0, length] u +
     [0, width] v (`footprint_rectangle`): (lo, hi) in (u, v) of each rectangle that
     `room_rectangle` measures alike from at least ROOM_VOTES points ROOM_PROBE_SPACING apart
-    over the footprint, 1 m over its floor; sides under min_side are no room. None for a scan
-    without a ceiling."""
+    over the footprint, 1 m over its floor; sides under min_side are no room. An empty list for
+    a scan without a ceiling."""
     up = np.cross(u, v)
     base = np.asarray(corner, np.float64) + 1.0 * up
     grid = [(a, b) for a in np.arange(ROOM_PROBE_SPACING / 2, length, ROOM_PROBE_SPACING)

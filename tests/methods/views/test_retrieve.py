@@ -209,7 +209,7 @@ def test_a_deeper_search_takes_the_next_distinct_views(room):
     cfg = RetrieveConfig(candidates=12, deeper=20)
     order = nearest_views(views, query_thumbnail(r.depth, r.color, intr), cfg)
     first = distinct(views, order, cfg.candidates, cfg.separation)
-    more = deeper_views(views, frame, cfg)
+    more = deeper_views(views, order, cfg)
     assert len(more) == cfg.deeper and not set(more) & set(first)
     np.testing.assert_array_equal(np.concatenate([first, more]), distinct(views, order, 32, cfg.separation))
     assert searches_deeper(frame, cfg)
