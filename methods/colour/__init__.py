@@ -2,7 +2,7 @@
 with the project's own cell matcher).
 
 A composition: it reads the state of 'gatsloc' (the frozen grid encoder and the scene's vertex
-table) and stores nothing of its own.
+table) and stores its own retrieval views, learned in the same job.
 1. The frame is encoded with its depth channels empty (the encoder is trained with depth
    dropped from a share of its camera frames). Without depth a cell has no distance, so it is
    routed against the table with each row's distance bins merged into one embedding.
@@ -11,8 +11,12 @@ table) and stores nothing of its own.
    from it is dropped; so is one with far fewer inliers than the best.
 3. Each hypothesis is refined by matching the frame's cells with the cells of a render of the
    mesh at it (colour and rendered depth through the same encoder: the pairs it is trained
-   on), lifted to 3D by the rendered depth, and P3P again; the best after that first round goes
-   on through more rounds, each with a tighter threshold (a closer render matches finer).
+   on), lifted to 3D by the rendered depth, and P3P again. When no hypothesis explains much of
+   the frame in that first round (the table's routing found too little), the poses of a few
+   distinct views of the scene that look most like the frame go through it too
+   (`methods.colour.retrieval`: descriptors of renders kept at registration; render matching
+   converges from a metre or more away). The best after the first round goes on through more
+   rounds, each with a tighter threshold (a closer render matches finer).
 4. The refined hypothesis with the most inliers is aligned photometrically with renders at it
    (`methods.colour.photometric`): the frame's own pixels place it finer than its cells do.
 5. Its confidence is a logistic model of its inliers, their share, how close the best other
@@ -21,6 +25,7 @@ With a prior, the prior alone is refined first (no encoder routing, no RANSAC ov
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -43,7 +48,8 @@ from methods.base import (
 )
 from methods.colour import confidence
 from methods.colour.photometric import PhotometricConfig, align
-from methods.gatsloc import GatsLoc, GatsLocConfig, GatsLocState
+from methods.colour.retrieval import RetrievalConfig, ViewDescriptors, build_descriptors
+from methods.gatsloc import GatsLoc, GatsLocConfig, GatsLocState, grid_encoder
 from methods.gatsloc.encoder import FINE_STRIDE, GridEncoder, GridInput, cell_centres, grid_input
 from methods.gatsloc.match import TableMatrices, route
 from methods.gatsloc.table import SCALE, VertexTable
@@ -56,7 +62,9 @@ class ColourConfig:
     row's point the mean of a few centimetres of surface); ransac_iterations: the most RANSAC
     draws for the first hypothesis, later_iterations for each after it (what the first left
     unexplained seldom holds the answer, and a full search there costs as much as the first);
-    refine_px: one render-match round per entry, each with its threshold; photometric: the
+    refine_px: one render-match round per entry, each with its threshold; retrieval: the views
+    that start render matching when the table's hypotheses find too little
+    (`methods.colour.retrieval`); photometric: the
     alignment that places the answer last (`methods.colour.photometric`; no widths: none);
     continue_best: hypotheses that go on past the first round (the most inliers first; 0: all);
     render_step: the renders are ray cast on every k-th pixel of each axis (1: every pixel);
@@ -79,6 +87,7 @@ class ColourConfig:
     ransac_iterations: int = 3000
     later_iterations: int = 1000
     refine_px: tuple[float, ...] = (8.0, 6.0, 4.0)
+    retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
     photometric: PhotometricConfig = field(default_factory=PhotometricConfig)
     continue_best: int = 1
     render_step: int = 2
@@ -97,6 +106,7 @@ class ColourState:
     matrices: TableMatrices
     encoder: GridEncoder
     renderer: MeshRenderer
+    views: ViewDescriptors
 
 
 @dataclass
@@ -187,13 +197,20 @@ def subcell(fine: np.ndarray, rendered: np.ndarray, q: np.ndarray, c: np.ndarray
 class Colour(Method[ColourConfig, ColourState]):
     name = "colour"
     Config = ColourConfig
-    presets = {"default": {}, "sparse": {"gatsloc": {"learn": {"views": 96}}, "refine_px": [8.0, 4.0, 2.0]}}
+    presets = {"default": {}, "sparse": {"gatsloc": {"learn": {"views": 96}}, "refine_px": [8.0, 4.0, 2.0],
+                                         "retrieval": {"views": 96}}}
     requires = ("gatsloc",)
     answers_without_depth = True
+    format = 2
 
     @override
     def prepare(self, registration: Registration, clock: StageClock) -> Artifacts:
-        return Artifacts(format=self.format)
+        mesh = registration.mesh
+        encoder = grid_encoder(self.resources.models_dir, self.config.gatsloc.encoder)
+        views = build_descriptors(mesh.vertices, mesh.up, MeshRenderer(mesh.vertices, mesh.faces, mesh.colors),
+                                  encoder, self.config.gatsloc.learn, self.config.retrieval, registration.progress)
+        clock.lap("retrieval_views")
+        return Artifacts(views.arrays(), {"views": len(views)}, self.format)
 
     @override
     def load(self, scene: LoadedScene) -> ColourState:
@@ -203,7 +220,7 @@ class Colour(Method[ColourConfig, ColourState]):
         renderer = scene.shared("renderer", lambda: MeshRenderer(mesh.vertices, mesh.faces, mesh.colors))
         match = self.config.gatsloc.match
         return ColourState(table, TableMatrices.of(table, match.gate_spacing, match.group_rows), learned.encoder,
-                           renderer)
+                           renderer, ViewDescriptors.from_arrays(scene.artifacts[self.name].arrays))
 
     def _encoded(self, frame: Frame, state: ColourState, clock: StageClock) -> tuple[GridInput, np.ndarray, np.ndarray]:
         gi = grid_input(frame.color, None, frame.intrinsics)
@@ -286,15 +303,22 @@ class Colour(Method[ColourConfig, ColourState]):
             return None
         return Refined(refined, int(inl.sum()), len(q))
 
-    def _refine(self, poses: list[np.ndarray], gi: GridInput, fine: np.ndarray,
-                state: ColourState) -> tuple[Refined | None, float]:
-        """Every pose through the first render-match round; the `continue_best` with the most
-        inliers through the other rounds, and the one with the most at the end answers.
-        runner_up: the first-round inliers of the best hypothesis that is another place than
-        the answer, over the answer's own first-round inliers (0 when there is none)."""
+    def _refine(self, poses: list[np.ndarray], gi: GridInput, fine: np.ndarray, state: ColourState,
+                more: Callable[[], list[np.ndarray]] | None = None) -> tuple[Refined | None, float]:
+        """Every pose through the first render-match round, and those of `more` too when none
+        of them reaches `retrieval.below_inliers`; the `continue_best` with the most inliers
+        through the other rounds, and the one with the most at the end answers. runner_up: the
+        first-round inliers of the best hypothesis that is another place than the answer, over
+        the answer's own first-round inliers (0 when there is none)."""
         cfg = self.config
-        first = [r for r in (self._render_match(p, gi, fine, state, cfg.refine_px[0], cfg.seed) for p in poses)
-                 if r is not None]
+
+        def first_round(starts: list[np.ndarray]) -> list[Refined]:
+            return [r for r in (self._render_match(p, gi, fine, state, cfg.refine_px[0], cfg.seed) for p in starts)
+                    if r is not None]
+
+        first = first_round(poses)
+        if more is not None and max((r.inliers for r in first), default=0) < cfg.retrieval.below_inliers:
+            first += first_round(more())
         if not first:
             return None, 0.0
         first.sort(key=lambda r: -r.inliers)
@@ -337,6 +361,22 @@ class Colour(Method[ColourConfig, ColourState]):
         return bool(np.linalg.norm(a[:3, 3] - b[:3, 3]) < self.config.distinct_m
                     and rotation_error_deg(a[:3, :3], b[:3, :3]) < self.config.distinct_deg)
 
+    def _retrieved(self, coarse: np.ndarray, state: ColourState, frame: Frame) -> list[np.ndarray]:
+        """The poses of the `retrieval.candidates` distinct views most like the frame, each
+        turned to agree with the client's gravity when it sent one."""
+        chosen: list[np.ndarray] = []
+        if len(state.views) == 0 or self.config.retrieval.candidates <= 0:
+            return chosen
+        for i in state.views.ranked(coarse):
+            pose = state.views.poses[i].astype(np.float64)
+            if all(not self._same_place(pose, c) for c in chosen):
+                chosen.append(pose)
+                if len(chosen) == self.config.retrieval.candidates:
+                    break
+        if frame.gravity is not None and chosen:
+            return list(frame.gravity.align(np.stack(chosen)))
+        return chosen
+
     def track(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome | None:
         """The prior refined by render matching: no routing over the table, no RANSAC over it."""
         assert frame.prior is not None
@@ -355,7 +395,7 @@ class Colour(Method[ColourConfig, ColourState]):
         gi, fine, coarse = self._encoded(frame, state, clock)
         poses, correspondences = self._hypotheses(gi, fine, coarse, state, frame)
         clock.lap("solve_pose")
-        best, runner_up = self._refine(poses, gi, fine, state)
+        best, runner_up = self._refine(poses, gi, fine, state, lambda: self._retrieved(coarse, state, frame))
         clock.lap("refine")
         best = self._aligned(best, frame, state, clock)
         return self._outcome(best, runner_up, clock, correspondences)

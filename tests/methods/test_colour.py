@@ -13,6 +13,7 @@ from core.timing import StageClock
 from methods import build
 from methods.base import Frame, Prior
 from methods.colour import _p3p, merged_bins
+from methods.gatsloc.encoder import grid_input
 from methods.gatsloc.table import VertexTable
 from scenes import open_dataset
 from service.scene.registration import load_record, prepare_record
@@ -54,12 +55,13 @@ def test_p3p_recovers_a_pose_among_outliers():
 
 @pytest.fixture(scope="module")
 def colour_scene():
-    """The sample scene registered for 'colour' (its 'gatsloc' learned from 400 views)."""
+    """The sample scene registered for 'colour' (its 'gatsloc' learned from 400 views, and as many
+    retrieval views)."""
     ds = open_dataset(SAMPLE)
     mesh = ds.reference_mesh("sample")
     frames = list(ds.frames(ds.sequences()[0]))
     gatsloc = build("gatsloc", overrides={"learn": {"views": 400}})
-    colour = build("colour", overrides={"gatsloc": {"learn": {"views": 400}}})
+    colour = build("colour", overrides={"gatsloc": {"learn": {"views": 400}}, "retrieval": {"views": 400}})
     record = prepare_record(mesh, [gatsloc, colour], "sample")
     record.version = 1
     return colour, load_record(record, [gatsloc, colour]), frames
@@ -141,3 +143,43 @@ def test_hypotheses_far_below_the_best_are_not_refined(colour_scene):
         method.config = config
     assert len(kept[1.0]) == 1 and len(kept[0.0]) >= len(kept[config.refine_share]) >= 1
     assert any(np.allclose(kept[1.0][0], p) for p in kept[0.0])
+
+
+@pytest.mark.slow
+def test_a_render_retrieves_the_view_it_was_rendered_from(colour_scene):
+    """The stored descriptors are those of colour-only encodings: a view rendered again at its
+    pose and in its camera ranks first among them."""
+    method, scene, _ = colour_scene
+    state = scene.state("colour")
+    assert len(state.views) == 400 and state.views.descriptors.shape == (400, state.encoder.dim)
+    intr = Intrinsics(230.0, 230.0, 159.5, 119.5, 320, 240)
+    firsts = 0
+    for i in (0, 57, 211):
+        r = state.renderer.render(state.views.poses[i].astype(np.float64), intr, with_vertex=False)
+        gi = grid_input(r.color, None, intr)
+        _, coarse = state.encoder.encode(gi.x)
+        firsts += int(state.views.ranked(coarse)[0] == i)
+    assert firsts >= 2
+
+
+@pytest.mark.slow
+def test_retrieved_views_localise_where_the_table_gives_no_hypothesis(colour_scene):
+    """With no RANSAC hypothesis over the table, the answers come from the retrieved views
+    alone; without those views too there is none."""
+    method, scene, frames = colour_scene
+    config = method.config
+    right = 0
+    try:
+        method.config = replace(config, hypotheses=0)
+        for f in frames[::2]:
+            out = method.localize(Frame(f.color, np.zeros_like(f.depth), f.intrinsics), scene)
+            if out.world_from_camera is not None:
+                t, r = _error(out.world_from_camera, f.world_from_camera)
+                right += t < 0.10 and r < 10
+        method.config = replace(config, hypotheses=0, retrieval=replace(config.retrieval, candidates=0))
+        f = frames[0]
+        none = method.localize(Frame(f.color, np.zeros_like(f.depth), f.intrinsics), scene)
+    finally:
+        method.config = config
+    assert right >= 2, f"{right} of {len(frames[::2])} frames within 10 cm, 10 deg from retrieved views"
+    assert none.world_from_camera is None and none.status == "failed"
