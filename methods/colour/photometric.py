@@ -36,7 +36,10 @@ class PhotometricConfig:
     the robust weight starts to fall, in normalised intensity; max_move_m, max_move_deg: an
     alignment that moves the pose further is not taken (it has slid off the surface it started on)."""
 
-    widths: tuple[int, ...] = (80, 160)
+    # from 40 pixels wide the alignment reaches what render matching leaves 10-40 cm short (its
+    # matches pull toward the render's camera, mostly along the optical axis); from 20 it slides
+    # off the surfaces it started on
+    widths: tuple[int, ...] = (40, 80, 160)
     iterations: int = 10
     settled: float = 3e-4
     sigma_px: float = 3.0
@@ -44,8 +47,8 @@ class PhotometricConfig:
     max_points: int = 3000
     min_gradient: float = 0.05
     huber: float = 0.5
-    max_move_m: float = 0.15
-    max_move_deg: float = 6.0
+    max_move_m: float = 0.3
+    max_move_deg: float = 10.0
 
 
 @dataclass
