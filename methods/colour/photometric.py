@@ -34,12 +34,14 @@ class PhotometricConfig:
     strongest normalised gradient, and max_points the most of them; min_gradient: a pixel of a
     weaker gradient (normalised intensity per pixel) is no texture and does not enter; huber: where
     the robust weight starts to fall, in normalised intensity; max_move_m, max_move_deg: an
-    alignment that moves the pose further is not taken (it has slid off the surface it started on)."""
+    alignment that moves the pose further is not taken (it has slid off the surface it started on);
+    wider: coarser widths that make a second start toward the first level (empty: none)."""
 
-    # from 40 pixels wide the alignment reaches what render matching leaves 10-40 cm short (its
-    # matches pull toward the render's camera, mostly along the optical axis); from 20 it slides
-    # off the surfaces it started on
-    widths: tuple[int, ...] = (40, 80, 160)
+    widths: tuple[int, ...] = (80, 160)
+    # a start at 40 pixels wide reaches what render matching leaves 10-40 cm short (its matches
+    # pull toward the render's camera, mostly along the optical axis), but also moves some
+    # answers that were right; whichever start ends the first level better goes on
+    wider: tuple[int, ...] = (40,)
     iterations: int = 10
     settled: float = 3e-4
     sigma_px: float = 3.0
@@ -160,46 +162,73 @@ def _gauss_newton(points: np.ndarray, template: np.ndarray, frame: np.ndarray, i
     return m, residual, inside
 
 
+def _level(gray: np.ndarray, intr: Intrinsics, pose: np.ndarray, renderer: MeshRenderer, width: int,
+           cfg: PhotometricConfig) -> tuple[np.ndarray, float, int] | None:
+    """One level: the frame shrunk to `width`, a render at `pose` in that camera, and
+    Gauss-Newton from it. The moved pose, the level's robust residual and the points inside the
+    frame; None when too little of the render has a surface or texture, or it diverges."""
+    k = max(1, round(intr.width / width))
+    li = level_intrinsics(intr, k)
+    frame = normalised(box_down(gray, k), None, cfg.sigma_px)
+    gy, gx = np.gradient(frame)
+    stacked = np.ascontiguousarray(np.stack([frame, gx, gy], axis=-1), np.float32)
+    r = renderer.render(pose, li, with_vertex=False)
+    valid = r.depth > 0
+    if valid.sum() < 100:
+        return None
+    tmpl = normalised(luminance(r.color), valid, cfg.sigma_px)
+    ty, tx = np.gradient(tmpl)
+    mag = np.hypot(tx, ty)
+    # away from the render's silhouette, where the normalisation sees no surface
+    inner = valid & (gaussian_filter(valid.astype(np.float32), 1.0) > 0.99)
+    textured = inner & (mag >= cfg.min_gradient)
+    n = min(int(cfg.keep * inner.sum()), int(textured.sum()), cfg.max_points)
+    if n < 50:
+        return None
+    score = np.where(textured, mag, -1.0)
+    idx = np.argpartition(-score.ravel(), n - 1)[:n]
+    rows, cols = np.unravel_index(idx, score.shape)
+    z = r.depth[rows, cols].astype(np.float32)
+    pts = np.stack([(cols + 0.5 - li.cx) / li.fx * z, (rows + 0.5 - li.cy) / li.fy * z, z], axis=1)
+    m, residual, points = _gauss_newton(pts, tmpl[rows, cols], stacked, li, cfg.iterations, cfg.huber, cfg.settled)
+    if not np.isfinite(m).all():
+        return None
+    return pose @ invert_rigid(m), residual, points
+
+
+def _levels(gray: np.ndarray, intr: Intrinsics, pose: np.ndarray, renderer: MeshRenderer,
+            widths: tuple[int, ...], cfg: PhotometricConfig) -> tuple[np.ndarray, float, int] | None:
+    residual, points = float("inf"), 0
+    for width in widths:
+        out = _level(gray, intr, pose, renderer, width, cfg)
+        if out is None:
+            return None
+        pose, residual, points = out
+    return pose, residual, points
+
+
 def align(color: np.ndarray, intr: Intrinsics, world_from_camera: np.ndarray, renderer: MeshRenderer,
           cfg: PhotometricConfig) -> Aligned | None:
     """The pose of the frame (color (H, W, 3) uint8 in `intr`) aligned with renders of the mesh,
     from `world_from_camera`; None when the config has no level, when too little of the render
     has a surface or texture, or when the alignment moves further than the config allows (or
-    diverges)."""
+    diverges). With `wider` levels, the first level is also reached through them, and the
+    alignment goes on from whichever of the two ends it with the lower residual."""
     if not cfg.widths:
         return None
     gray = luminance(color)
-    pose = world_from_camera
-    residual, points = float("inf"), 0
-    for width in cfg.widths:
-        k = max(1, round(intr.width / width))
-        li = level_intrinsics(intr, k)
-        frame = normalised(box_down(gray, k), None, cfg.sigma_px)
-        gy, gx = np.gradient(frame)
-        stacked = np.ascontiguousarray(np.stack([frame, gx, gy], axis=-1), np.float32)
-        r = renderer.render(pose, li, with_vertex=False)
-        valid = r.depth > 0
-        if valid.sum() < 100:
+    first, rest = cfg.widths[:1], cfg.widths[1:]
+    starts = [s for s in (_levels(gray, intr, world_from_camera, renderer, first, cfg),
+                          _levels(gray, intr, world_from_camera, renderer, (*cfg.wider, *first), cfg)
+                          if cfg.wider else None) if s is not None]
+    if not starts:
+        return None
+    pose, residual, points = min(starts, key=lambda s: s[1])
+    if rest:
+        out = _levels(gray, intr, pose, renderer, rest, cfg)
+        if out is None:
             return None
-        tmpl = normalised(luminance(r.color), valid, cfg.sigma_px)
-        ty, tx = np.gradient(tmpl)
-        mag = np.hypot(tx, ty)
-        # away from the render's silhouette, where the normalisation sees no surface
-        inner = valid & (gaussian_filter(valid.astype(np.float32), 1.0) > 0.99)
-        textured = inner & (mag >= cfg.min_gradient)
-        n = min(int(cfg.keep * inner.sum()), int(textured.sum()), cfg.max_points)
-        if n < 50:
-            return None
-        score = np.where(textured, mag, -1.0)
-        idx = np.argpartition(-score.ravel(), n - 1)[:n]
-        rows, cols = np.unravel_index(idx, score.shape)
-        z = r.depth[rows, cols].astype(np.float32)
-        pts = np.stack([(cols + 0.5 - li.cx) / li.fx * z, (rows + 0.5 - li.cy) / li.fy * z, z], axis=1)
-        m, residual, points = _gauss_newton(pts, tmpl[rows, cols], stacked, li, cfg.iterations,
-                                            cfg.huber, cfg.settled)
-        if not np.isfinite(m).all():
-            return None
-        pose = pose @ invert_rigid(m)
+        pose, residual, points = out
     moved_m = float(np.linalg.norm(pose[:3, 3] - world_from_camera[:3, 3]))
     moved_deg = rotation_error_deg(world_from_camera[:3, :3], pose[:3, :3])
     if moved_m > cfg.max_move_m or moved_deg > cfg.max_move_deg:

@@ -65,8 +65,7 @@ def test_the_true_pose_stays_where_it_is(sample):
     f = frames[0]
     image = renderer.render(f.world_from_camera, f.intrinsics, with_vertex=False).color
     out = align(image, f.intrinsics, f.world_from_camera, renderer, PhotometricConfig())
-    # within a fraction of what one pixel of the finest level (160 wide) spans at the scene's depth
-    assert out is not None and out.moved_m < 0.012 and out.moved_deg < 0.3
+    assert out is not None and out.moved_m < 0.008 and out.moved_deg < 0.3
 
 
 def test_no_texture_and_sliding_too_far_give_nothing(sample):
@@ -100,14 +99,14 @@ def test_levels_keep_the_camera_and_the_normalisation_cancels_gain_and_offset():
     assert np.all(c[:, :10] == 0)
 
 
-def test_the_coarsest_level_reaches_a_pose_left_short_along_the_optical_axis(sample):
+def test_the_wider_start_reaches_a_pose_left_short_along_the_optical_axis(sample):
     """Render matching leaves answers 10-40 cm behind the camera along its axis; from 25 cm
-    there, the default levels (from 40 pixels wide) come back within 2 cm on most frames, and
-    the 80-pixel start alone does so on fewer."""
+    there, the default alignment (with its second start at 40 pixels wide) comes back within 2
+    cm on most frames, and the 80-pixel start alone on fewer."""
     _, renderer, frames = sample
     reached = {}
-    for widths in ((40, 80, 160), (80, 160)):
-        cfg = PhotometricConfig(widths=widths)
+    for wider in ((40,), ()):
+        cfg = PhotometricConfig(wider=wider)
         near = 0
         for f in frames[:6]:
             image = _shaded(renderer.render(f.world_from_camera, f.intrinsics, with_vertex=False).color)
@@ -115,5 +114,5 @@ def test_the_coarsest_level_reaches_a_pose_left_short_along_the_optical_axis(sam
             start[:3, 3] -= 0.25 * start[:3, 2]
             out = align(image, f.intrinsics, start, renderer, cfg)
             near += out is not None and np.linalg.norm(out.world_from_camera[:3, 3] - f.world_from_camera[:3, 3]) < 0.02
-        reached[widths] = near
-    assert reached[(40, 80, 160)] >= 4 and reached[(40, 80, 160)] > reached[(80, 160)], reached
+        reached[wider] = near
+    assert reached[(40,)] >= 4 and reached[(40,)] > reached[()], reached
