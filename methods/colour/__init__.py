@@ -15,7 +15,8 @@ table) and stores its own retrieval views, learned in the same job.
    the frame in that first round (the table's routing found too little), the poses of a few
    distinct views of the scene that look most like the frame go through it too
    (`methods.colour.retrieval`: descriptors of renders kept at registration; render matching
-   converges from a metre or more away). The best after the first round goes on through more
+   converges from a metre or more away), and the best few of all repeat that round from where
+   it left them. The best after the first round goes on through more
    rounds, each with a tighter threshold (a closer render matches finer).
 4. The refined hypothesis with the most inliers is aligned photometrically with renders at it
    (`methods.colour.photometric`): the frame's own pixels place it finer than its cells do.
@@ -306,7 +307,8 @@ class Colour(Method[ColourConfig, ColourState]):
     def _refine(self, poses: list[np.ndarray], gi: GridInput, fine: np.ndarray, state: ColourState,
                 more: Callable[[], list[np.ndarray]] | None = None) -> tuple[Refined | None, float]:
         """Every pose through the first render-match round, and those of `more` too when none
-        of them reaches `retrieval.below_inliers`; the `continue_best` with the most inliers
+        of them reaches `retrieval.below_inliers` (then the best few of all through
+        `retrieval.settle` more first rounds); the `continue_best` with the most inliers
         through the other rounds, and the one with the most at the end answers. runner_up: the
         first-round inliers of the best hypothesis that is another place than the answer, over
         the answer's own first-round inliers (0 when there is none)."""
@@ -319,6 +321,13 @@ class Colour(Method[ColourConfig, ColourState]):
         first = first_round(poses)
         if more is not None and max((r.inliers for r in first), default=0) < cfg.retrieval.below_inliers:
             first += first_round(more())
+            for _ in range(cfg.retrieval.settle):
+                first.sort(key=lambda r: -r.inliers)
+                for i, r in enumerate(first[: cfg.retrieval.candidates]):
+                    again = self._render_match(r.world_from_camera, gi, fine, state, cfg.refine_px[0], cfg.seed)
+                    # a round that finds fewer inliers than the one before it keeps the one before
+                    if again is not None and again.inliers > r.inliers:
+                        first[i] = again
         if not first:
             return None, 0.0
         first.sort(key=lambda r: -r.inliers)

@@ -166,7 +166,8 @@ def _level(gray: np.ndarray, intr: Intrinsics, pose: np.ndarray, renderer: MeshR
            cfg: PhotometricConfig) -> tuple[np.ndarray, float, int] | None:
     """One level: the frame shrunk to `width`, a render at `pose` in that camera, and
     Gauss-Newton from it. The moved pose, the level's robust residual and the points inside the
-    frame; None when too little of the render has a surface or texture, or it diverges."""
+    frame; None when too little of the render has a surface or texture, too little of it lands
+    in the frame, or it diverges."""
     k = max(1, round(intr.width / width))
     li = level_intrinsics(intr, k)
     frame = normalised(box_down(gray, k), None, cfg.sigma_px)
@@ -191,7 +192,7 @@ def _level(gray: np.ndarray, intr: Intrinsics, pose: np.ndarray, renderer: MeshR
     z = r.depth[rows, cols].astype(np.float32)
     pts = np.stack([(cols + 0.5 - li.cx) / li.fx * z, (rows + 0.5 - li.cy) / li.fy * z, z], axis=1)
     m, residual, points = _gauss_newton(pts, tmpl[rows, cols], stacked, li, cfg.iterations, cfg.huber, cfg.settled)
-    if not np.isfinite(m).all():
+    if not np.isfinite(m).all() or not np.isfinite(residual):   # diverged, or too little landed in the frame
         return None
     return pose @ invert_rigid(m), residual, points
 

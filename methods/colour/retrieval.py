@@ -25,12 +25,15 @@ class RetrievalConfig:
     """views: renders over the pose envelope that form the index (0: no index, no fallback);
     candidates: distinct views of the top of the ranking that are render-matched;
     below_inliers: the fallback runs when no first render-match round of the table's hypotheses
-    has this many inliers (right answers mostly have several hundred); seed: of the views'
-    poses and fields of view."""
+    has this many inliers (right answers mostly have several hundred); settle: more first
+    rounds, at the first round's threshold, for the best `candidates` of what the fallback
+    gives (a view a metre or two away comes within some tens of centimetres in one round, from
+    where the next converges); seed: of the views' poses and fields of view."""
 
     views: int = 1200
     candidates: int = 3
     below_inliers: int = 150
+    settle: int = 2
     seed: int = 5
 
 

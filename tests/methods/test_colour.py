@@ -12,7 +12,7 @@ from core.gravity import Gravity
 from core.timing import StageClock
 from methods import build
 from methods.base import Frame, Prior
-from methods.colour import _p3p, merged_bins
+from methods.colour import _p3p, confidence, merged_bins
 from methods.gatsloc.encoder import grid_input
 from methods.gatsloc.table import VertexTable
 from scenes import open_dataset
@@ -85,7 +85,7 @@ def test_colour_localises_frames_without_depth_and_flags_what_it_cannot_trust(co
         t, r = _error(out.world_from_camera, f.world_from_camera)
         right += t < 0.10 and r < 10
         wrong_ok += out.status == "ok" and not (t < 0.25 and r < 10)
-        assert len(out.confidence_features or []) == 4 and 0.0 <= out.confidence <= 1.0
+        assert len(out.confidence_features or []) == len(confidence.FEATURES) and 0.0 <= out.confidence <= 1.0
     assert answered >= len(frames) // 2
     assert right >= 2, f"{right} of {len(frames)} frames within 10 cm, 10 deg"
     assert wrong_ok == 0
@@ -183,3 +183,30 @@ def test_retrieved_views_localise_where_the_table_gives_no_hypothesis(colour_sce
         method.config = config
     assert right >= 2, f"{right} of {len(frames[::2])} frames within 10 cm, 10 deg from retrieved views"
     assert none.world_from_camera is None and none.status == "failed"
+
+
+@pytest.mark.slow
+def test_settling_rounds_bring_a_far_retrieved_view_closer(colour_scene):
+    """A view half a metre and more from the frame comes closer in one round and closer still in
+    the rounds after it; a round that finds fewer inliers never replaces the one before."""
+    method, scene, frames = colour_scene
+    state = scene.state("colour")
+    config = method.config
+    rng = np.random.default_rng(3)
+    errors: dict[int, list[float]] = {0: [], 2: []}
+    try:
+        for f in frames[:6]:
+            start = f.world_from_camera.copy()
+            step = rng.normal(size=3)
+            start[:3, 3] += 0.6 * step / np.linalg.norm(step)
+            gi, fine, _ = method._encoded(Frame(f.color, np.zeros_like(f.depth), f.intrinsics), state, StageClock())
+            for settle in errors:
+                method.config = replace(config, refine_px=config.refine_px[:1],
+                                        retrieval=replace(config.retrieval, settle=settle))
+                best, _ = method._refine([], gi, fine, state, lambda s=start: [s])
+                t = np.inf if best is None else _error(best.world_from_camera, f.world_from_camera)[0]
+                errors[settle].append(t)
+    finally:
+        method.config = config
+    e0, e2 = np.array(errors[0]), np.array(errors[2])
+    assert np.sum(e2 < e0) >= 5 and np.median(e2) < 0.75 * np.median(e0), errors
