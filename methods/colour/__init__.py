@@ -95,7 +95,7 @@ class ColourConfig:
     min_similarity: float = 0.3
     min_inliers: int = 12
     refine_share: float = 0.6
-    gravity_slack_deg: float = 15.0
+    gravity_slack_deg: float = 25.0
     distinct_m: float = 0.25
     distinct_deg: float = 10.0
     seed: int = 0
@@ -236,8 +236,10 @@ class Colour(Method[ColourConfig, ColourState]):
         left unexplained, and the number of matches; those with fewer inliers than
         `refine_share` of the most any has are left out. With gravity, a pose more than
         `gravity_slack_deg` from it is no hypothesis (the search goes on, up to twice as many
-        draws). Those kept are not turned to agree with it: the render matching that follows
-        places them better than a client's gravity, which is off by a degree or two."""
+        draws; a pose over the table's cells can be in the right place and tilted by more than
+        ten degrees). No start is turned to agree with it: render matching converges from a
+        start some degrees off, and a turned start changes the place it converges to more often
+        for the worse than for the better."""
         cfg = self.config
         # every cell enters the routing, at the one distance bin of the merged table
         m = route(replace(gi, depth=np.ones_like(gi.depth)), fine, coarse, state.table, state.matrices,
@@ -307,8 +309,9 @@ class Colour(Method[ColourConfig, ColourState]):
     def _refine(self, poses: list[np.ndarray], gi: GridInput, fine: np.ndarray, state: ColourState,
                 more: Callable[[], list[np.ndarray]] | None = None) -> tuple[Refined | None, float]:
         """Every pose through the first render-match round, and those of `more` too when none
-        of them reaches `retrieval.below_inliers` (then the best few of all through
-        `retrieval.settle` more first rounds); the `continue_best` with the most inliers
+        of them reaches `retrieval.below_inliers` (then the best few of all through up to
+        `retrieval.settle` more first rounds until one reaches it); the `continue_best` with
+        the most inliers
         through the other rounds, and the one with the most at the end answers. runner_up: the
         first-round inliers of the best hypothesis that is another place than the answer, over
         the answer's own first-round inliers (0 when there is none)."""
@@ -322,6 +325,8 @@ class Colour(Method[ColourConfig, ColourState]):
         if more is not None and max((r.inliers for r in first), default=0) < cfg.retrieval.below_inliers:
             first += first_round(more())
             for _ in range(cfg.retrieval.settle):
+                if max((r.inliers for r in first), default=0) >= cfg.retrieval.below_inliers:
+                    break   # a start good enough for the later rounds
                 first.sort(key=lambda r: -r.inliers)
                 for i, r in enumerate(first[: cfg.retrieval.candidates]):
                     again = self._render_match(r.world_from_camera, gi, fine, state, cfg.refine_px[0], cfg.seed)
@@ -370,9 +375,8 @@ class Colour(Method[ColourConfig, ColourState]):
         return bool(np.linalg.norm(a[:3, 3] - b[:3, 3]) < self.config.distinct_m
                     and rotation_error_deg(a[:3, :3], b[:3, :3]) < self.config.distinct_deg)
 
-    def _retrieved(self, coarse: np.ndarray, state: ColourState, frame: Frame) -> list[np.ndarray]:
-        """The poses of the `retrieval.candidates` distinct views most like the frame, each
-        turned to agree with the client's gravity when it sent one."""
+    def _retrieved(self, coarse: np.ndarray, state: ColourState) -> list[np.ndarray]:
+        """The poses of the `retrieval.candidates` distinct views most like the frame."""
         chosen: list[np.ndarray] = []
         if len(state.views) == 0 or self.config.retrieval.candidates <= 0:
             return chosen
@@ -382,8 +386,6 @@ class Colour(Method[ColourConfig, ColourState]):
                 chosen.append(pose)
                 if len(chosen) == self.config.retrieval.candidates:
                     break
-        if frame.gravity is not None and chosen:
-            return list(frame.gravity.align(np.stack(chosen)))
         return chosen
 
     def track(self, frame: Frame, scene: LoadedScene, clock: StageClock) -> Outcome | None:
@@ -404,7 +406,7 @@ class Colour(Method[ColourConfig, ColourState]):
         gi, fine, coarse = self._encoded(frame, state, clock)
         poses, correspondences = self._hypotheses(gi, fine, coarse, state, frame)
         clock.lap("solve_pose")
-        best, runner_up = self._refine(poses, gi, fine, state, lambda: self._retrieved(coarse, state, frame))
+        best, runner_up = self._refine(poses, gi, fine, state, lambda: self._retrieved(coarse, state))
         clock.lap("refine")
         best = self._aligned(best, frame, state, clock)
         return self._outcome(best, runner_up, clock, correspondences)

@@ -25,10 +25,11 @@ class RetrievalConfig:
     """views: renders over the pose envelope that form the index (0: no index, no fallback);
     candidates: distinct views of the top of the ranking that are render-matched;
     below_inliers: the fallback runs when no first render-match round of the table's hypotheses
-    has this many inliers (right answers mostly have several hundred); settle: more first
-    rounds, at the first round's threshold, for the best `candidates` of what the fallback
-    gives (a view a metre or two away comes within some tens of centimetres in one round, from
-    where the next converges); seed: of the views' poses and fields of view."""
+    has this many inliers (right answers mostly have several hundred); settle: the most further
+    first rounds, at the first round's threshold, for the best `candidates` of what the
+    fallback gives, until one reaches below_inliers (a view a metre or two away comes within
+    some tens of centimetres in one round, from where the next converges); seed: of the views'
+    poses and fields of view."""
 
     views: int = 1200
     candidates: int = 3

@@ -188,7 +188,7 @@ def test_retrieved_views_localise_where_the_table_gives_no_hypothesis(colour_sce
 @pytest.mark.slow
 def test_settling_rounds_bring_a_far_retrieved_view_closer(colour_scene):
     """A view half a metre and more from the frame comes closer in one round and closer still in
-    the rounds after it; a round that finds fewer inliers never replaces the one before."""
+    the rounds after it (here all of them: no start is taken as good enough)."""
     method, scene, frames = colour_scene
     state = scene.state("colour")
     config = method.config
@@ -202,7 +202,7 @@ def test_settling_rounds_bring_a_far_retrieved_view_closer(colour_scene):
             gi, fine, _ = method._encoded(Frame(f.color, np.zeros_like(f.depth), f.intrinsics), state, StageClock())
             for settle in errors:
                 method.config = replace(config, refine_px=config.refine_px[:1],
-                                        retrieval=replace(config.retrieval, settle=settle))
+                                        retrieval=replace(config.retrieval, settle=settle, below_inliers=10**6))
                 best, _ = method._refine([], gi, fine, state, lambda s=start: [s])
                 t = np.inf if best is None else _error(best.world_from_camera, f.world_from_camera)[0]
                 errors[settle].append(t)
