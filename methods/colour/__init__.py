@@ -16,8 +16,8 @@ table) and stores its own retrieval views, learned in the same job.
    distinct views of the scene that look most like the frame go through it too
    (`methods.colour.retrieval`: descriptors of renders kept at registration; render matching
    converges from a metre or more away), and the best few of all repeat that round from where
-   it left them. The best after the first round goes on through more
-   rounds, each with a tighter threshold (a closer render matches finer).
+   it left them. The best after the first round goes on through more rounds, each with a
+   tighter threshold (a closer render matches finer).
 4. The refined hypothesis with the most inliers is aligned photometrically with renders at it
    (`methods.colour.photometric`): the frame's own pixels place it finer than its cells do.
 5. Its confidence is a logistic model of its inliers, their share, how close the best other
@@ -311,8 +311,8 @@ class Colour(Method[ColourConfig, ColourState]):
         """Every pose through the first render-match round, and those of `more` too when none
         of them reaches `retrieval.below_inliers` (then the best few of all through up to
         `retrieval.settle` more first rounds until one reaches it); the `continue_best` with
-        the most inliers
-        through the other rounds, and the one with the most at the end answers. runner_up: the
+        the most inliers through the other rounds, and the one with the most at the end
+        answers. runner_up: the
         first-round inliers of the best hypothesis that is another place than the answer, over
         the answer's own first-round inliers (0 when there is none)."""
         cfg = self.config
