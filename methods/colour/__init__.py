@@ -312,14 +312,15 @@ class Colour(Method[ColourConfig, ColourState]):
         of them reaches `retrieval.below_inliers` (then the best few of all through up to
         `retrieval.settle` more first rounds until one reaches it); the `continue_best` with
         the most inliers through the other rounds, and the one with the most at the end
-        answers. runner_up: the
-        first-round inliers of the best hypothesis that is another place than the answer, over
-        the answer's own first-round inliers (0 when there is none)."""
+        answers. runner_up: the first-round inliers of the best hypothesis that is another place
+        than the answer, over the answer's own first-round inliers (0 when there is none)."""
         cfg = self.config
 
+        def first_match(pose: np.ndarray) -> Refined | None:
+            return self._render_match(pose, gi, fine, state, cfg.refine_px[0], cfg.seed)
+
         def first_round(starts: list[np.ndarray]) -> list[Refined]:
-            return [r for r in (self._render_match(p, gi, fine, state, cfg.refine_px[0], cfg.seed) for p in starts)
-                    if r is not None]
+            return [r for r in (first_match(p) for p in starts) if r is not None]
 
         first = first_round(poses)
         if more is not None and max((r.inliers for r in first), default=0) < cfg.retrieval.below_inliers:
@@ -329,7 +330,7 @@ class Colour(Method[ColourConfig, ColourState]):
                     break   # a start good enough for the later rounds
                 first.sort(key=lambda r: -r.inliers)
                 for i, r in enumerate(first[: cfg.retrieval.candidates]):
-                    again = self._render_match(r.world_from_camera, gi, fine, state, cfg.refine_px[0], cfg.seed)
+                    again = first_match(r.world_from_camera)
                     # a round that finds fewer inliers than the one before it keeps the one before
                     if again is not None and again.inliers > r.inliers:
                         first[i] = again

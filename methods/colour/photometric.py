@@ -219,9 +219,8 @@ def align(color: np.ndarray, intr: Intrinsics, world_from_camera: np.ndarray, re
         return None
     gray = luminance(color)
     first, rest = cfg.widths[:1], cfg.widths[1:]
-    starts = [s for s in (_levels(gray, intr, world_from_camera, renderer, first, cfg),
-                          _levels(gray, intr, world_from_camera, renderer, (*cfg.wider, *first), cfg)
-                          if cfg.wider else None) if s is not None]
+    paths = [first, (*cfg.wider, *first)] if cfg.wider else [first]
+    starts = [s for s in (_levels(gray, intr, world_from_camera, renderer, w, cfg) for w in paths) if s is not None]
     if not starts:
         return None
     pose, residual, points = min(starts, key=lambda s: s[1])

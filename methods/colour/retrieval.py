@@ -11,7 +11,7 @@ views near the top are enough to start from where the table's routing found noth
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -78,7 +78,7 @@ def build_descriptors(vertices: np.ndarray, up: np.ndarray, renderer: MeshRender
                       progress: Callable[[float], None] | None = None) -> ViewDescriptors:
     """`cfg.views` renders over the envelope of `learn` (its limits and render size, not its
     count or seed), each encoded without depth."""
-    envelope = LearnConfig(**{**learn.__dict__, "views": cfg.views, "seed": cfg.seed})
+    envelope = replace(learn, views=cfg.views, seed=cfg.seed)
     poses = envelope_poses(vertices, up, renderer, envelope) if cfg.views > 0 else np.zeros((0, 4, 4))
     rng = np.random.default_rng(cfg.seed + 1)
     out = np.zeros((len(poses), encoder.dim), np.float16)
